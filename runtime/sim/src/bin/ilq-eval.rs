@@ -1,0 +1,100 @@
+//! `ilq-eval`: closed-loop evaluation of a policy in a D4RL locomotion env.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Context};
+use clap::Parser;
+use ilq_sim::eval::mean_std;
+use ilq_sim::policy::{UniformRandom, Zero};
+use ilq_sim::{evaluate, Env, EnvKind, Policy};
+
+/// Runs deterministic episodes of a policy and reports returns, D4RL normalized scores, env
+/// throughput and the policy's per-step latency.
+#[derive(Parser)]
+#[command(version)]
+struct Args {
+    /// The policy: `random` (uniform actions in [-1, 1]) or `zero`.
+    #[arg(long)]
+    policy: String,
+    /// hopper, halfcheetah or walker2d (a D4RL task name such as hopper-medium-v2 also works).
+    #[arg(long)]
+    env: String,
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    /// Seeds the initial states (and the random policy).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Folder with hopper.xml, half_cheetah.xml and walker2d.xml (default: .deps/mjcf of this checkout).
+    #[arg(long)]
+    mjcf_dir: Option<PathBuf>,
+    /// End with one JSON object on the last line of stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+fn policy_from_arg(spec: &str, seed: u64) -> anyhow::Result<Box<dyn Policy>> {
+    match spec {
+        "random" => Ok(Box::new(UniformRandom::new(seed ^ 0x9e37_79b9_7f4a_7c15))),
+        "zero" => Ok(Box::new(Zero)),
+        other => bail!("--policy `{other}`: expected `random` or `zero`"),
+    }
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    if args.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let kind: EnvKind = args.env.parse()?;
+    let mjcf_dir = args.mjcf_dir.unwrap_or_else(ilq_sim::env::default_mjcf_dir);
+    let mut env = Env::new(kind, &mjcf_dir, args.seed)?;
+    let mut policy = policy_from_arg(&args.policy, args.seed)?;
+    let report = evaluate(&mut env, policy.as_mut(), args.episodes).context("evaluation failed")?;
+
+    let scores = report.scores();
+    for (i, (r, (s, len))) in report.returns.iter().zip(scores.iter().zip(&report.lengths)).enumerate() {
+        println!("episode {i:>3}: return {r:>10.2}  score {s:>7.2}  length {len:>4}");
+    }
+    let (return_mean, return_std) = mean_std(&report.returns);
+    let (score_mean, score_std) = mean_std(&scores);
+    let lat = report.latency().context("no control steps were timed")?;
+    println!("{kind} {}: return {return_mean:.2} ± {return_std:.2}, D4RL score {score_mean:.2} ± {score_std:.2}", report.policy);
+    println!(
+        "env {:.0} steps/s; policy latency p50 {:.3} us, p99 {:.3} us, max {:.3} us",
+        report.env_steps_per_s(),
+        lat.p50_us,
+        lat.p99_us,
+        lat.max_us
+    );
+    if args.json {
+        let summary = serde_json::json!({
+            "env": kind.name(),
+            "policy": report.policy,
+            "backend": "builtin",
+            "episodes": args.episodes,
+            "seed": args.seed,
+            "returns": report.returns,
+            "lengths": report.lengths,
+            "return_mean": return_mean,
+            "return_std": return_std,
+            "score_mean": score_mean,
+            "score_std": score_std,
+            "env_steps_per_s": report.env_steps_per_s(),
+            "latency_p50_us": lat.p50_us,
+            "latency_p99_us": lat.p99_us,
+            "latency_max_us": lat.max_us,
+        });
+        println!("{summary}");
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run(Args::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("ilq-eval: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

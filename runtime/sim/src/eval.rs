@@ -1,0 +1,102 @@
+//! The closed loop: deterministic episodes of a policy in an env, with the D4RL normalized score
+//! and the latency of every control step.
+
+use std::time::Instant;
+
+use crate::env::{Env, MAX_EPISODE_STEPS};
+use crate::latency::LatencySummary;
+use crate::policy::{Policy, PolicyError};
+use crate::score;
+use crate::SimError;
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error("policy `{policy}` failed at step {step} of episode {episode}: {source}")]
+    Policy { policy: String, episode: usize, step: usize, source: PolicyError },
+    #[error("policy `{policy}` returned a non-finite action {action:?} at step {step} of episode {episode}")]
+    NonFiniteAction { policy: String, episode: usize, step: usize, action: Vec<f64> },
+}
+
+/// What [`evaluate`] measured.
+#[derive(Clone, Debug)]
+pub struct EvalReport {
+    pub env: crate::EnvKind,
+    pub policy: String,
+    /// Undiscounted return of each episode.
+    pub returns: Vec<f64>,
+    pub lengths: Vec<usize>,
+    /// Nanoseconds of each `Policy::act` call.
+    pub act_nanos: Vec<u64>,
+    /// Seconds spent inside `Env::step`.
+    pub env_seconds: f64,
+}
+
+/// Mean and population standard deviation (numpy's default, as D4RL reports).
+pub fn mean_std(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len().max(1) as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let var = xs.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / n;
+    (mean, var.sqrt())
+}
+
+impl EvalReport {
+    pub fn scores(&self) -> Vec<f64> {
+        let refs = score::ref_returns(self.env.name()).expect("every EnvKind has D4RL reference returns");
+        self.returns.iter().map(|&r| refs.normalize(r)).collect()
+    }
+
+    pub fn steps(&self) -> usize {
+        self.lengths.iter().sum()
+    }
+
+    pub fn env_steps_per_s(&self) -> f64 {
+        self.steps() as f64 / self.env_seconds.max(f64::MIN_POSITIVE)
+    }
+
+    pub fn latency(&self) -> Option<LatencySummary> {
+        LatencySummary::from_nanos(&mut self.act_nanos.clone())
+    }
+}
+
+/// Runs `episodes` episodes from `env`'s seeded resets. The env's own seed decides the initial
+/// states, so two policies evaluated from envs with the same seed start from the same states.
+pub fn evaluate(env: &mut Env, policy: &mut dyn Policy, episodes: usize) -> Result<EvalReport, EvalError> {
+    let name = policy.name();
+    let mut report = EvalReport {
+        env: env.kind(),
+        policy: name.clone(),
+        returns: Vec::with_capacity(episodes),
+        lengths: Vec::with_capacity(episodes),
+        act_nanos: Vec::with_capacity(episodes * MAX_EPISODE_STEPS),
+        env_seconds: 0.0,
+    };
+    let mut action = vec![0.0; env.act_dim()];
+    let mut obs = vec![0.0; env.obs_dim()];
+    for episode in 0..episodes {
+        obs.copy_from_slice(env.reset());
+        let (mut ret, mut len) = (0.0, 0);
+        loop {
+            let t0 = Instant::now();
+            let acted = policy.act(&obs, &mut action);
+            report.act_nanos.push(t0.elapsed().as_nanos() as u64);
+            acted.map_err(|source| EvalError::Policy { policy: name.clone(), episode, step: len, source })?;
+            if action.iter().any(|a| !a.is_finite()) {
+                return Err(EvalError::NonFiniteAction { policy: name, episode, step: len, action });
+            }
+            let t1 = Instant::now();
+            let step = env.step(&action)?;
+            report.env_seconds += t1.elapsed().as_secs_f64();
+            obs.copy_from_slice(env.obs());
+            ret += step.reward;
+            len += 1;
+            if step.done() {
+                break;
+            }
+        }
+        report.returns.push(ret);
+        report.lengths.push(len);
+    }
+    Ok(report)
+}

@@ -1,0 +1,15 @@
+//! The simulation side of the runtime: D4RL locomotion environments in MuJoCo, D4RL normalized
+//! scores, and the closed-loop evaluator that runs a policy and times every control step.
+//! It never links libtorch.
+
+pub mod env;
+pub mod error;
+pub mod eval;
+pub mod latency;
+pub mod policy;
+pub mod score;
+
+pub use env::{Env, EnvKind, Step, MAX_EPISODE_STEPS};
+pub use error::SimError;
+pub use eval::{evaluate, EvalReport};
+pub use policy::Policy;

@@ -1,0 +1,3 @@
+fn main() {
+    build_rpath::bake(&["DEP_TCH_LIBTORCH_LIB", "MUJOCO_DYNAMIC_LINK_DIR"]);
+}

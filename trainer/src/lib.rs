@@ -1,0 +1,4 @@
+//! The trainer: everything that needs libtorch.
+
+pub mod malloc;
+pub mod system;
