@@ -267,6 +267,11 @@ impl Env {
         self.t
     }
 
+    /// The default pose (the model's `qpos0`) that resets add noise to.
+    pub fn init_qpos(&self) -> &[f64] {
+        &self.init_qpos
+    }
+
     pub fn qpos(&self) -> &[f64] {
         self.data.qpos()
     }

@@ -25,18 +25,19 @@ const fn refs(min: f64, max: f64) -> RefReturns {
 /// version (`hopper-medium`).
 pub fn ref_returns(task: &str) -> Result<RefReturns, SimError> {
     let unknown = || SimError::UnknownTask(task.to_string());
-    let (family, rest) = task.split_once('-').unwrap_or((task, ""));
-    let locomotion = match family {
+    let mut words: Vec<&str> = task.split('-').collect();
+    let locomotion = match words[0] {
         "hopper" => Some(refs(-20.272305, 3234.3)),
         "halfcheetah" => Some(refs(-280.178953, 12135.0)),
         "walker2d" => Some(refs(1.629008, 4592.3)),
         _ => None,
     };
     if let Some(r) = locomotion {
-        let level = rest.strip_suffix("-v2").unwrap_or(rest);
-        let well_formed = level.is_empty()
-            || level.split('-').all(|w| !w.is_empty() && w.bytes().all(|b| b.is_ascii_lowercase()));
-        return if well_formed && !level.starts_with('v') { Ok(r) } else { Err(unknown()) };
+        if words.len() > 1 && words.last() == Some(&"v2") {
+            words.pop();
+        }
+        let level_ok = words[1..].iter().all(|w| !w.is_empty() && w.bytes().all(|b| b.is_ascii_lowercase()));
+        return if level_ok { Ok(r) } else { Err(unknown()) };
     }
     match task {
         "maze2d-umaze-v1" => Ok(refs(23.85, 161.86)),
