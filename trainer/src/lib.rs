@@ -1,4 +1,14 @@
 //! The trainer: everything that needs libtorch.
 
+pub mod actor;
+pub mod atomic;
+pub mod behavior;
+pub mod checkpoint;
 pub mod malloc;
+pub mod nets;
+pub mod optim;
+pub mod progress;
+pub mod replay;
+pub mod rng;
+pub mod sac;
 pub mod system;

@@ -3,7 +3,12 @@
 use std::process::ExitCode;
 use std::time::Instant;
 
+use std::path::PathBuf;
+
+use anyhow::Context;
 use clap::{Parser, Subcommand};
+use ilq_sim::EnvKind;
+use ilq_trainer::behavior::{self, BehaviorConfig};
 use ilq_trainer::{malloc, system};
 use tch::{Kind, Tensor};
 
@@ -19,12 +24,56 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Behavior policies by online SAC (how D4RL's datasets were made).
+    Behavior {
+        #[command(subcommand)]
+        command: BehaviorCommand,
+    },
     /// Print what the trainer runs on: device, threads, and a timed MLP-sized matmul.
     Info {
         /// One JSON object on the last line of stdout.
         #[arg(long)]
         json: bool,
     },
+}
+
+#[derive(Subcommand)]
+enum BehaviorCommand {
+    /// Train (or resume, if OUT holds a run) SAC online; saves an actor every --checkpoint-every steps.
+    Train {
+        /// hopper, halfcheetah or walker2d.
+        #[arg(long)]
+        env: String,
+        /// Run folder: config.json, actor-<step>.safetensors/.json, state.*, progress.csv.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1_000_000)]
+        steps: usize,
+        #[arg(long, default_value_t = 20_000)]
+        checkpoint_every: usize,
+        #[arg(long, default_value_t = 5_000)]
+        learning_starts: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+}
+
+fn behavior_cmd(cmd: BehaviorCommand) -> anyhow::Result<()> {
+    match cmd {
+        BehaviorCommand::Train { env, out, steps, checkpoint_every, learning_starts, seed, quiet } => {
+            let kind: EnvKind = env.parse()?;
+            if checkpoint_every == 0 {
+                anyhow::bail!("--checkpoint-every must be at least 1");
+            }
+            let cfg = BehaviorConfig { total_steps: steps, checkpoint_every, learning_starts, ..BehaviorConfig::new(kind, seed) };
+            let mjcf = ilq_sim::env::default_mjcf_dir();
+            behavior::train(&out, &cfg, &mjcf, system::default_device(), !quiet)
+                .with_context(|| format!("behavior training in {}", out.display()))
+        }
+    }
 }
 
 fn info(json: bool, malloc_tuned: bool) -> anyhow::Result<()> {
@@ -63,6 +112,7 @@ fn main() -> ExitCode {
     system::set_threads(cli.threads);
     let result = match cli.command {
         Command::Info { json } => info(json, malloc_tuned),
+        Command::Behavior { command } => behavior_cmd(command),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,123 @@
+//! Named f32 tensors in safetensors files with string metadata: checkpoints and exported weights.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::{Dtype, TensorView};
+use tch::{Device, Kind, Tensor};
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: not a safetensors file: {reason}")]
+    Format { path: PathBuf, reason: String },
+    #[error("{path}: tensor `{name}` is missing")]
+    Missing { path: PathBuf, name: String },
+    #[error("{path}: tensor `{name}` has shape {got:?}, expected {expected:?}")]
+    Shape { path: PathBuf, name: String, got: Vec<i64>, expected: Vec<i64> },
+    #[error("{path}: tensor `{name}` is {got:?}, expected F32")]
+    Dtype { path: PathBuf, name: String, got: Dtype },
+    #[error("{path}: metadata `{key}` is missing")]
+    MissingMeta { path: PathBuf, key: String },
+    #[error("{path}: metadata `{key}` = `{value}`: {reason}")]
+    BadMeta { path: PathBuf, key: String, value: String, reason: String },
+}
+
+/// Writes `tensors` (moved to the CPU as f32) and `metadata` to `path` atomically.
+pub fn save(path: &Path, tensors: &[(String, Tensor)], metadata: &HashMap<String, String>) -> Result<(), CheckpointError> {
+    let io = |source| CheckpointError::Io { path: path.to_path_buf(), source };
+    let data: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(name, t)| {
+            let t = t.detach().to_device(Device::Cpu).to_kind(Kind::Float).contiguous();
+            let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
+            let values = Vec::<f32>::try_from(t.reshape([-1])).expect("an f32 CPU tensor converts to Vec<f32>");
+            let bytes = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+            (name.clone(), shape, bytes)
+        })
+        .collect();
+    let views: Vec<(String, TensorView)> = data
+        .iter()
+        .map(|(n, s, b)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), b).expect("shape matches the data")))
+        .collect();
+    let bytes = safetensors::serialize(views, Some(metadata.clone()))
+        .map_err(|e| CheckpointError::Format { path: path.to_path_buf(), reason: e.to_string() })?;
+    crate::atomic::write(path, &bytes).map_err(io)
+}
+
+/// A loaded tensor file; `get` checks names and shapes and says which file was wrong.
+pub struct Tensors {
+    pub path: PathBuf,
+    pub tensors: HashMap<String, Tensor>,
+    pub metadata: HashMap<String, String>,
+}
+
+impl Tensors {
+    pub fn load(path: &Path) -> Result<Tensors, CheckpointError> {
+        let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })?;
+        let format = |reason: String| CheckpointError::Format { path: path.to_path_buf(), reason };
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| format(e.to_string()))?;
+        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format(e.to_string()))?;
+        let mut tensors = HashMap::new();
+        for (name, view) in st.tensors() {
+            if view.dtype() != Dtype::F32 {
+                return Err(CheckpointError::Dtype { path: path.to_path_buf(), name, got: view.dtype() });
+            }
+            let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
+            let t = Tensor::from_data_size(view.data(), &shape, Kind::Float);
+            tensors.insert(name, t);
+        }
+        Ok(Tensors { path: path.to_path_buf(), tensors, metadata: meta.metadata().clone().unwrap_or_default() })
+    }
+
+    pub fn get(&self, name: &str, expected: &[i64]) -> Result<&Tensor, CheckpointError> {
+        let t = self
+            .tensors
+            .get(name)
+            .ok_or_else(|| CheckpointError::Missing { path: self.path.clone(), name: name.to_string() })?;
+        if t.size() != expected {
+            return Err(CheckpointError::Shape { path: self.path.clone(), name: name.into(), got: t.size(), expected: expected.to_vec() });
+        }
+        Ok(t)
+    }
+
+    pub fn meta(&self, key: &str) -> Result<&str, CheckpointError> {
+        self.metadata
+            .get(key)
+            .map(String::as_str)
+            .ok_or_else(|| CheckpointError::MissingMeta { path: self.path.clone(), key: key.into() })
+    }
+
+    /// Parses metadata `key`, naming the file and key when it does not parse.
+    pub fn meta_parse<T: std::str::FromStr>(&self, key: &str) -> Result<T, CheckpointError>
+    where
+        T::Err: std::fmt::Display,
+    {
+        let value = self.meta(key)?;
+        value.parse().map_err(|e: T::Err| CheckpointError::BadMeta {
+            path: self.path.clone(),
+            key: key.into(),
+            value: value.into(),
+            reason: e.to_string(),
+        })
+    }
+
+    /// Copies every variable of `vs` from the tensor of the same name (`{prefix}{name}`).
+    pub fn load_into(&self, vs: &tch::nn::VarStore, prefix: &str) -> Result<(), CheckpointError> {
+        tch::no_grad(|| {
+            for (name, mut var) in vs.variables() {
+                let src = self.get(&format!("{prefix}{name}"), &var.size())?;
+                var.copy_(src);
+            }
+            Ok(())
+        })
+    }
+}
+
+/// Every variable of `vs` as `({prefix}{name}, tensor)`, in name order.
+pub fn named(vs: &tch::nn::VarStore, prefix: &str) -> Vec<(String, Tensor)> {
+    let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().map(|(n, t)| (format!("{prefix}{n}"), t)).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}

@@ -1,0 +1,165 @@
+//! The networks every algorithm here is built from: MLPs (optionally a batched ensemble of them,
+//! for twin critics and dynamics ensembles) and the tanh-Gaussian actor.
+
+use serde::{Deserialize, Serialize};
+use tch::nn::{Init, Path};
+use tch::{Kind, Tensor};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    Relu,
+    Mish,
+    /// x * sigmoid(x), MOPO's dynamics activation.
+    Swish,
+}
+
+impl Activation {
+    pub fn apply(self, x: &Tensor) -> Tensor {
+        match self {
+            Activation::Relu => x.relu(),
+            Activation::Mish => x.mish(),
+            Activation::Swish => x.silu(),
+        }
+    }
+}
+
+/// An MLP whose layer `i` holds `w{i}` `[in, out]` and `b{i}` `[out]`, or for an ensemble of
+/// `E` members `[E, in, out]` and `[E, 1, out]`, evaluated for all members at once with one
+/// batched matmul per layer. Initialised like PyTorch's `nn.Linear`: U(±1/sqrt(in)).
+#[derive(Debug)]
+pub struct Mlp {
+    layers: Vec<(Tensor, Tensor)>,
+    activation: Activation,
+    members: Option<i64>,
+}
+
+impl Mlp {
+    /// `sizes` = [input, hidden..., output]; no activation after the output layer.
+    pub fn new(p: &Path, sizes: &[i64], activation: Activation, members: Option<i64>) -> Mlp {
+        let layers = sizes
+            .windows(2)
+            .enumerate()
+            .map(|(i, io)| {
+                let bound = 1.0 / (io[0] as f64).sqrt();
+                let init = Init::Uniform { lo: -bound, up: bound };
+                let (ws, bs): (Vec<i64>, Vec<i64>) = match members {
+                    Some(e) => (vec![e, io[0], io[1]], vec![e, 1, io[1]]),
+                    None => (vec![io[0], io[1]], vec![io[1]]),
+                };
+                (p.var(&format!("w{i}"), &ws, init), p.var(&format!("b{i}"), &bs, init))
+            })
+            .collect();
+        Mlp { layers, activation, members }
+    }
+
+    /// `x`: `[B, in]`, or for an ensemble `[E, B, in]` (a `[B, in]` input is shared by all
+    /// members). Returns `[B, out]` or `[E, B, out]`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let mut h = match self.members {
+            Some(e) if x.dim() == 2 => x.unsqueeze(0).expand([e, -1, -1], false),
+            _ => x.shallow_clone(),
+        };
+        let last = self.layers.len() - 1;
+        for (i, (w, b)) in self.layers.iter().enumerate() {
+            h = match self.members {
+                Some(_) => b.baddbmm(&h, w, 1.0, 1.0),
+                None => b.addmm(&h, w),
+            };
+            if i < last {
+                h = self.activation.apply(&h);
+            }
+        }
+        h
+    }
+
+    pub fn weights(&self) -> impl Iterator<Item = &Tensor> {
+        self.layers.iter().map(|(w, _)| w)
+    }
+}
+
+/// rlkit's bounds on the actor's log standard deviation.
+pub const LOG_STD_MIN: f64 = -20.0;
+pub const LOG_STD_MAX: f64 = 2.0;
+
+/// A tanh-squashed Gaussian policy: the MLP outputs `[mean, log_std]`, actions are
+/// `tanh(mean + std * noise)`; the deterministic action is `tanh(mean)`.
+#[derive(Debug)]
+pub struct GaussianActor {
+    pub net: Mlp,
+    pub act_dim: i64,
+}
+
+impl GaussianActor {
+    pub fn new(p: &Path, obs_dim: i64, hidden: &[i64], act_dim: i64) -> Self {
+        let mut sizes = vec![obs_dim];
+        sizes.extend_from_slice(hidden);
+        sizes.push(2 * act_dim);
+        GaussianActor { net: Mlp::new(p, &sizes, Activation::Relu, None), act_dim }
+    }
+
+    /// `(mean, log_std)`, each `[B, act_dim]`.
+    pub fn dist(&self, obs: &Tensor) -> (Tensor, Tensor) {
+        let out = self.net.forward(obs);
+        let mean = out.narrow(-1, 0, self.act_dim);
+        let log_std = out.narrow(-1, self.act_dim, self.act_dim).clamp(LOG_STD_MIN, LOG_STD_MAX);
+        (mean, log_std)
+    }
+
+    pub fn deterministic(&self, obs: &Tensor) -> Tensor {
+        self.dist(obs).0.tanh()
+    }
+
+    /// A reparameterised sample from `noise` ~ N(0, I) (same shape as the action) and its
+    /// log-probability `[B]`, with the tanh change of variables
+    /// log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), which stays finite for large |u|.
+    pub fn sample(&self, obs: &Tensor, noise: &Tensor) -> (Tensor, Tensor) {
+        let (mean, log_std) = self.dist(obs);
+        let u = &mean + log_std.exp() * noise;
+        let gauss = -(noise.square() * 0.5) - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln();
+        let squash = (std::f64::consts::LN_2 - &u - (&u * -2.0).softplus()) * 2.0;
+        let log_prob = (gauss - squash).sum_dim_intlist(-1, false, Kind::Float);
+        (u.tanh(), log_prob)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::nn::VarStore;
+    use tch::Device;
+
+    #[test]
+    fn ensemble_members_are_independent_mlps() {
+        tch::manual_seed(0);
+        let vs = VarStore::new(Device::Cpu);
+        let ens = Mlp::new(&vs.root(), &[3, 8, 2], Activation::Swish, Some(4));
+        let x = Tensor::randn([5, 3], (Kind::Float, Device::Cpu));
+        let y = ens.forward(&x);
+        assert_eq!(y.size(), [4, 5, 2]);
+        // Member 2 by hand.
+        let (w0, b0) = (&ens.layers[0].0.get(2), &ens.layers[0].1.get(2));
+        let (w1, b1) = (&ens.layers[1].0.get(2), &ens.layers[1].1.get(2));
+        let h = (x.matmul(w0) + b0).silu();
+        let y2 = h.matmul(w1) + b1;
+        assert!((y.get(2) - y2).abs().max().double_value(&[]) < 1e-6);
+    }
+
+    #[test]
+    fn tanh_gaussian_log_prob_matches_the_change_of_variables() {
+        tch::manual_seed(1);
+        let vs = VarStore::new(Device::Cpu);
+        let actor = GaussianActor::new(&vs.root(), 4, &[16], 2);
+        let obs = Tensor::randn([3, 4], (Kind::Float, Device::Cpu));
+        let noise = Tensor::randn([3, 2], (Kind::Float, Device::Cpu));
+        let (a, logp) = actor.sample(&obs, &noise);
+        let (mean, log_std) = actor.dist(&obs);
+        let std = log_std.exp();
+        let u = &mean + &std * &noise;
+        // N(u; mean, std) density, then divide by |d tanh/du| = 1 - tanh(u)^2.
+        let normal = (-(&u - &mean).square() / (2.0 * std.square())).exp() / (&std * (2.0 * std::f64::consts::PI).sqrt());
+        let expect = (normal.log() - (1.0 - u.tanh().square()).log()).sum_dim_intlist(-1, false, Kind::Float);
+        assert!((logp - expect).abs().max().double_value(&[]) < 1e-4);
+        assert!(a.abs().max().double_value(&[]) < 1.0);
+    }
+}

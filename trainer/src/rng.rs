@@ -1,0 +1,95 @@
+//! All training randomness (minibatch indices, policy noise, exploration) comes from one seeded
+//! ChaCha stream owned by Rust, so a checkpoint can store its exact position and a resumed run
+//! draws the same numbers an uninterrupted one would. libtorch's global generator is used only to
+//! initialise weights.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Tensor};
+
+pub struct TrainRng {
+    rng: ChaCha8Rng,
+    buf: Vec<f32>,
+}
+
+/// Where a [`TrainRng`] is in its stream.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RngState {
+    pub seed: [u8; 32],
+    pub stream: u64,
+    /// `u128` does not survive JSON numbers: kept as a decimal string.
+    pub word_pos: String,
+}
+
+impl TrainRng {
+    pub fn new(seed: u64) -> Self {
+        TrainRng { rng: ChaCha8Rng::seed_from_u64(seed), buf: Vec::new() }
+    }
+
+    pub fn state(&self) -> RngState {
+        RngState {
+            seed: self.rng.get_seed(),
+            stream: self.rng.get_stream(),
+            word_pos: self.rng.get_word_pos().to_string(),
+        }
+    }
+
+    pub fn from_state(s: &RngState) -> Result<Self, std::num::ParseIntError> {
+        let mut rng = ChaCha8Rng::from_seed(s.seed);
+        rng.set_stream(s.stream);
+        rng.set_word_pos(s.word_pos.parse()?);
+        Ok(TrainRng { rng, buf: Vec::new() })
+    }
+
+    fn tensor(&mut self, shape: &[i64], device: Device, mut draw: impl FnMut(&mut ChaCha8Rng) -> f32) -> Tensor {
+        let n = shape.iter().product::<i64>() as usize;
+        self.buf.clear();
+        self.buf.extend((0..n).map(|_| draw(&mut self.rng)));
+        Tensor::from_slice(&self.buf).reshape(shape).to_device(device)
+    }
+
+    /// Standard normal f32 samples.
+    pub fn normal(&mut self, shape: &[i64], device: Device) -> Tensor {
+        self.tensor(shape, device, |r| r.sample(StandardNormal))
+    }
+
+    /// Uniform f32 samples in [lo, hi).
+    pub fn uniform(&mut self, shape: &[i64], lo: f32, hi: f32, device: Device) -> Tensor {
+        self.tensor(shape, device, |r| r.random_range(lo..hi))
+    }
+
+    /// `count` indices drawn uniformly from `0..n`, as an i64 tensor.
+    pub fn indices(&mut self, n: usize, count: usize, device: Device) -> Tensor {
+        let idx: Vec<i64> = (0..count).map(|_| self.rng.random_range(0..n as i64)).collect();
+        Tensor::from_slice(&idx).to_device(device)
+    }
+
+    /// A uniform integer in `0..n`.
+    pub fn below(&mut self, n: u64) -> u64 {
+        self.rng.random_range(0..n)
+    }
+
+    /// A fresh seed for a sub-task (an evaluation env, a collection run).
+    pub fn next_seed(&mut self) -> u64 {
+        self.rng.random()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_restored_state_continues_the_same_stream() {
+        let mut a = TrainRng::new(9);
+        let _ = a.normal(&[100], Device::Cpu);
+        let saved = serde_json::to_string(&a.state()).unwrap();
+        let expect = Vec::<f32>::try_from(a.normal(&[50], Device::Cpu)).unwrap();
+        let mut b = TrainRng::from_state(&serde_json::from_str(&saved).unwrap()).unwrap();
+        let got = Vec::<f32>::try_from(b.normal(&[50], Device::Cpu)).unwrap();
+        assert_eq!(expect, got);
+        assert_eq!(a.indices(1000, 5, Device::Cpu).size(), [5]);
+    }
+}
