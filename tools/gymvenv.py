@@ -1,4 +1,5 @@
-"""A private Python venv with gymnasium[mujoco]==1.4.0 for the scripts that compare against it.
+"""A private Python venv with gymnasium[mujoco]==1.4.0 (and h5py) for the scripts and tests that
+compare against Python tools.
 
 `ensure()` creates `.deps/venv-gym` on first use (from PyPI) and re-runs the calling script inside it.
 """
@@ -9,7 +10,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 VENV = ROOT / ".deps" / "venv-gym"
-PACKAGES = ["gymnasium[mujoco]==1.4.0", "mujoco==3.17.0", "numpy"]
+PACKAGES = ["gymnasium[mujoco]==1.4.0", "mujoco==3.17.0", "numpy", "h5py"]
 
 
 def ensure():

@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 use tch::Device;
 
 use crate::actor::{self, TorchPolicy};
+use crate::collect::{self, Sample};
 use crate::checkpoint::Tensors;
 use crate::replay::Replay;
 use crate::rng::{RngState, TrainRng};
@@ -113,38 +114,19 @@ fn to_f32(x: &[f64]) -> Vec<f32> {
 
 /// Replays the training-time interaction of `dir`'s run for steps `[0, upto)`: each interval
 /// between checkpoints is acted by that interval's first checkpoint, with the training-time
-/// exploration and a seed derived from the run's seed and the interval. Calls `sink` per
-/// transition with (obs, action, reward, next_obs, terminated, truncated).
-pub fn regenerate_training_samples(
-    dir: &Path,
-    upto: usize,
-    mjcf_dir: &Path,
-    mut sink: impl FnMut(&[f32], &[f32], f32, &[f32], bool, bool),
-) -> anyhow::Result<()> {
+/// exploration (uniform before `learning_starts`) and a seed derived from the run's seed and
+/// the interval.
+pub fn regenerate_training_samples(dir: &Path, upto: usize, mjcf_dir: &Path, mut sink: impl FnMut(&Sample)) -> anyhow::Result<()> {
     let cfg = read_config(dir)?;
-    let mut step = 0;
-    while step < upto {
-        let interval = step / cfg.checkpoint_every;
-        let seed = cfg.seed ^ (0x5eed_0000 + interval as u64);
-        let mut rng = TrainRng::new(seed);
+    let mut start = 0;
+    while start < upto {
+        let seed = cfg.seed ^ (0x5eed_0000 + (start / cfg.checkpoint_every) as u64);
+        let end = (start + cfg.checkpoint_every).min(upto);
+        let policy = actor::load(&actor_path(dir, start), Device::Cpu)?;
         let mut env = Env::new(cfg.env, mjcf_dir, seed)?;
-        let end = ((interval + 1) * cfg.checkpoint_every).min(upto);
-        let policy = actor::load(&actor_path(dir, interval * cfg.checkpoint_every), Device::Cpu)?;
-        let mut obs = to_f32(env.obs());
-        while step < end {
-            let act: Vec<f32> = if step < cfg.learning_starts {
-                Vec::<f32>::try_from(rng.uniform(&[cfg.env.act_dim() as i64], -1.0, 1.0, Device::Cpu))?
-            } else {
-                let o = tch::Tensor::from_slice(&obs).unsqueeze(0);
-                let noise = rng.normal(&[1, cfg.env.act_dim() as i64], Device::Cpu);
-                Vec::<f32>::try_from(tch::no_grad(|| policy.actor.sample(&o, &noise).0).view([-1]))?
-            };
-            let s = env.step(&act.iter().map(|&a| a as f64).collect::<Vec<_>>())?;
-            let next = to_f32(env.obs());
-            sink(&obs, &act, s.reward as f32, &next, s.terminated, s.truncated);
-            obs = if s.done() { to_f32(env.reset()) } else { next };
-            step += 1;
-        }
+        let uniform = cfg.learning_starts.saturating_sub(start);
+        collect::rollout(&mut env, Some(&policy.actor), uniform, end - start, &mut TrainRng::new(seed), &mut sink)?;
+        start = end;
     }
     Ok(())
 }
@@ -180,7 +162,7 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
             Some(r) => replay = r,
             None => {
                 eprintln!("rebuilding the replay buffer of steps 0..{step} from the saved actors ...");
-                regenerate_training_samples(dir, step, mjcf_dir, |o, a, r, n, term, _| replay.push(o, a, r, n, term))?;
+                regenerate_training_samples(dir, step, mjcf_dir, |s| replay.push(s.obs, s.act, s.reward, s.next_obs, s.terminated))?;
             }
         }
         eprintln!("resuming {} at step {step} ({} transitions in replay)", dir.display(), replay.len());
@@ -228,11 +210,7 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
         if step >= cfg.total_steps {
             break;
         }
-        let act: Vec<f32> = if step < cfg.learning_starts {
-            Vec::<f32>::try_from(rng.uniform(&[act_dim as i64], -1.0, 1.0, Device::Cpu))?
-        } else {
-            sac.explore(&obs, &mut rng)
-        };
+        let (act, _) = collect::act((step >= cfg.learning_starts).then_some(&sac.actor), &obs, act_dim, &mut rng);
         let s = env.step(&act.iter().map(|&a| a as f64).collect::<Vec<_>>())?;
         let next = to_f32(env.obs());
         replay.push(&obs, &act, s.reward as f32, &next, s.terminated);

@@ -4,6 +4,8 @@ pub mod actor;
 pub mod atomic;
 pub mod behavior;
 pub mod checkpoint;
+pub mod collect;
+pub mod dataset;
 pub mod malloc;
 pub mod nets;
 pub mod optim;

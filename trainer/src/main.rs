@@ -9,6 +9,8 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use ilq_sim::EnvKind;
 use ilq_trainer::behavior::{self, BehaviorConfig};
+use ilq_trainer::collect::{self, CollectRequest, Level};
+use ilq_trainer::dataset::D4rlData;
 use ilq_trainer::{malloc, system};
 use tch::{Kind, Tensor};
 
@@ -29,8 +31,48 @@ enum Command {
         #[command(subcommand)]
         command: BehaviorCommand,
     },
+    /// Regenerate a D4RL locomotion dataset from the behavior checkpoints (D4RL's protocol).
+    Collect {
+        #[arg(long)]
+        env: String,
+        /// random, medium, medium-replay, medium-expert or expert.
+        #[arg(long)]
+        level: String,
+        /// The HDF5 file to write (D4RL layout).
+        #[arg(long)]
+        out: PathBuf,
+        /// Transitions (default as D4RL: 1M, medium-expert 2M, medium-replay all of the run up to medium).
+        #[arg(long)]
+        transitions: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Behavior run folder (default models/behavior/<env>).
+        #[arg(long)]
+        behavior: Option<PathBuf>,
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Inspect D4RL-format files.
+    Dataset {
+        #[command(subcommand)]
+        command: DatasetCommand,
+    },
     /// Print what the trainer runs on: device, threads, and a timed MLP-sized matmul.
     Info {
+        /// One JSON object on the last line of stdout.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum DatasetCommand {
+    /// Transitions, episodes, return statistics and the normalized score of the data.
+    Info {
+        file: PathBuf,
+        /// The env (default: from metadata/env, the file name, or the dimensions).
+        #[arg(long)]
+        env: Option<String>,
         /// One JSON object on the last line of stdout.
         #[arg(long)]
         json: bool,
@@ -59,6 +101,13 @@ enum BehaviorCommand {
         #[arg(long)]
         quiet: bool,
     },
+    /// Which checkpoints of a run stand for D4RL's medium and expert levels, and their scores.
+    Levels {
+        /// Run folder (e.g. models/behavior/hopper).
+        dir: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn behavior_cmd(cmd: BehaviorCommand) -> anyhow::Result<()> {
@@ -72,6 +121,71 @@ fn behavior_cmd(cmd: BehaviorCommand) -> anyhow::Result<()> {
             let mjcf = ilq_sim::env::default_mjcf_dir();
             behavior::train(&out, &cfg, &mjcf, system::default_device(), !quiet)
                 .with_context(|| format!("behavior training in {}", out.display()))
+        }
+        BehaviorCommand::Levels { dir, json } => {
+            let lv = collect::levels(&dir)?;
+            for (name, c) in [("medium", &lv.medium), ("expert", &lv.expert)] {
+                println!("{name:>6}: step {:>7}, eval return {:.1} ± {:.1}, D4RL score {:.1}", c.step, c.eval_return_mean, c.eval_return_std, c.eval_score_mean);
+            }
+            if json {
+                println!("{}", serde_json::json!({"medium": lv.medium, "expert": lv.expert}));
+            }
+            Ok(())
+        }
+    }
+}
+
+fn collect_cmd(env: String, level: String, out: PathBuf, transitions: Option<usize>, seed: u64, behavior: Option<PathBuf>, quiet: bool) -> anyhow::Result<()> {
+    let kind: EnvKind = env.parse()?;
+    let level: Level = level.parse()?;
+    if transitions == Some(0) {
+        anyhow::bail!("--transitions must be at least 1");
+    }
+    let req = CollectRequest {
+        env: kind,
+        level,
+        behavior_dir: behavior.unwrap_or_else(|| PathBuf::from("models/behavior").join(kind.name())),
+        transitions,
+        seed,
+        mjcf_dir: ilq_sim::env::default_mjcf_dir(),
+        progress: !quiet,
+    };
+    let t0 = Instant::now();
+    let data = collect::collect(&req)?;
+    let secs = t0.elapsed().as_secs_f64();
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
+    }
+    data.write(&out)?;
+    let s = data.summary(&out, kind);
+    println!(
+        "{}: {} transitions, {} episodes, return {:.1} ± {:.1}, D4RL score {:.1}, {:.0} steps/s",
+        out.display(), s.rows, s.episodes, s.return_mean, s.return_std, s.score_mean, s.rows as f64 / secs
+    );
+    Ok(())
+}
+
+fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
+    match cmd {
+        DatasetCommand::Info { file, env, json } => {
+            let env: Option<EnvKind> = env.map(|e| e.parse()).transpose()?;
+            let data = D4rlData::read(&file, env)?;
+            let kind = env.or_else(|| data.infer_env(&file)).with_context(|| {
+                format!("{}: cannot tell hopper, halfcheetah or walker2d apart from the data; pass --env", file.display())
+            })?;
+            data.check_env(&file, kind)?;
+            let s = data.summary(&file, kind);
+            println!("{} ({})", s.file, s.env);
+            println!("  rows {}, q-learning transitions {}, episodes {} ({} terminals, {} timeouts)", s.rows, s.transitions, s.episodes, s.terminals, s.timeouts);
+            println!("  episode return {:.1} ± {:.1} (min {:.1}, max {:.1})", s.return_mean, s.return_std, s.return_min, s.return_max);
+            println!("  D4RL normalized score {:.1} ± {:.1}", s.score_mean, s.score_std);
+            for (k, v) in &s.metadata {
+                println!("  {k}: {v}");
+            }
+            if json {
+                println!("{}", serde_json::to_string(&s)?);
+            }
+            Ok(())
         }
     }
 }
@@ -113,6 +227,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Info { json } => info(json, malloc_tuned),
         Command::Behavior { command } => behavior_cmd(command),
+        Command::Collect { env, level, out, transitions, seed, behavior, quiet } => collect_cmd(env, level, out, transitions, seed, behavior, quiet),
+        Command::Dataset { command } => dataset_cmd(command),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -73,6 +73,10 @@ impl Mlp {
         h
     }
 
+    pub fn device(&self) -> tch::Device {
+        self.layers[0].0.device()
+    }
+
     pub fn weights(&self) -> impl Iterator<Item = &Tensor> {
         self.layers.iter().map(|(w, _)| w)
     }

@@ -175,13 +175,6 @@ impl Sac {
         SacStats { critic_loss: critic_loss.detach(), actor_loss: actor_loss.detach(), alpha, q_mean: q.detach().mean(Kind::Float) }
     }
 
-    /// A stochastic action for one observation (exploration).
-    pub fn explore(&self, obs: &[f32], rng: &mut TrainRng) -> Vec<f32> {
-        let o = Tensor::from_slice(obs).to_device(self.device).unsqueeze(0);
-        let a = tch::no_grad(|| self.actor.sample(&o, &rng.normal(&[1, self.act_dim], self.device)).0);
-        Vec::<f32>::try_from(a.view([-1]).to_device(Device::Cpu)).expect("f32 action")
-    }
-
     /// Every tensor of the learner state, optimizer moments included.
     pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
         let mut out = checkpoint::named(&self.actor_vs, "actor.");

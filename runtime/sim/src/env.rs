@@ -65,6 +65,16 @@ impl EnvKind {
         }
     }
 
+    /// Generalized coordinates (`qpos` length).
+    pub fn nq(self) -> usize {
+        self.model_sizes().0
+    }
+
+    /// Degrees of freedom (`qvel` length).
+    pub fn nv(self) -> usize {
+        self.model_sizes().1
+    }
+
     /// Observation: `qpos[1:] ++ qvel` (x is not observed).
     pub fn obs_dim(self) -> usize {
         let (nq, nv, _) = self.model_sizes();

@@ -1,0 +1,282 @@
+//! Regenerating D4RL's locomotion datasets by D4RL's protocol from the behavior checkpoints:
+//! sampled (stochastic) actions, 1000-step episodes, `terminals`/`timeouts` as D4RL, and the
+//! `infos/*` and `metadata/*` entries its files carry.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use anyhow::{bail, Context};
+use ilq_sim::{Env, EnvKind};
+use tch::{Device, Tensor};
+
+use crate::actor;
+use crate::behavior::{self, CheckpointInfo};
+use crate::dataset::{D4rlData, Infos};
+use crate::nets::GaussianActor;
+use crate::rng::TrainRng;
+
+/// D4RL's dataset levels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Level {
+    Random,
+    Medium,
+    MediumReplay,
+    MediumExpert,
+    Expert,
+}
+
+impl Level {
+    pub const ALL: [Level; 5] = [Level::Random, Level::Medium, Level::MediumReplay, Level::MediumExpert, Level::Expert];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Level::Random => "random",
+            Level::Medium => "medium",
+            Level::MediumReplay => "medium-replay",
+            Level::MediumExpert => "medium-expert",
+            Level::Expert => "expert",
+        }
+    }
+
+    /// D4RL's sizes: 1M transitions, 2M for medium-expert; medium-replay is whatever the run
+    /// produced until it reached medium.
+    pub fn default_transitions(self) -> Option<usize> {
+        match self {
+            Level::MediumReplay => None,
+            Level::MediumExpert => Some(2_000_000),
+            _ => Some(1_000_000),
+        }
+    }
+}
+
+impl FromStr for Level {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Level> {
+        Level::ALL
+            .into_iter()
+            .find(|l| l.name() == s)
+            .ok_or_else(|| anyhow::anyhow!("unknown level `{s}`: expected random, medium, medium-replay, medium-expert or expert"))
+    }
+}
+
+/// One environment step as D4RL records it.
+pub struct Sample<'a> {
+    pub obs: &'a [f32],
+    pub act: &'a [f32],
+    pub reward: f32,
+    pub next_obs: &'a [f32],
+    pub terminated: bool,
+    pub truncated: bool,
+    /// State at `obs` (before the action).
+    pub qpos: &'a [f64],
+    pub qvel: &'a [f64],
+    pub log_prob: f32,
+}
+
+/// A stochastic action: uniform in [-1, 1] without an actor, else sampled from the tanh-Gaussian.
+pub fn act(actor: Option<&GaussianActor>, obs: &[f32], act_dim: usize, rng: &mut TrainRng) -> (Vec<f32>, f32) {
+    match actor {
+        None => {
+            let a = Vec::<f32>::try_from(rng.uniform(&[act_dim as i64], -1.0, 1.0, Device::Cpu)).expect("f32");
+            (a, -(act_dim as f32) * std::f32::consts::LN_2)
+        }
+        Some(actor) => {
+            let device = actor.net.device();
+            let o = Tensor::from_slice(obs).to_device(device).unsqueeze(0);
+            let noise = rng.normal(&[1, act_dim as i64], device);
+            let (a, logp) = tch::no_grad(|| actor.sample(&o, &noise));
+            (Vec::<f32>::try_from(a.view([-1]).to_device(Device::Cpu)).expect("f32"), logp.double_value(&[0]) as f32)
+        }
+    }
+}
+
+fn to_f32(x: &[f64]) -> Vec<f32> {
+    x.iter().map(|&v| v as f32).collect()
+}
+
+/// Runs `steps` env steps with `actor` (resetting after each episode end) and hands every step
+/// to `sink`. `uniform_until` steps act uniformly first (SAC's warm-up).
+pub fn rollout(env: &mut Env, actor: Option<&GaussianActor>, uniform_until: usize, steps: usize, rng: &mut TrainRng, mut sink: impl FnMut(&Sample)) -> anyhow::Result<()> {
+    let act_dim = env.act_dim();
+    let mut obs = to_f32(env.obs());
+    let mut action = vec![0.0f64; act_dim];
+    for i in 0..steps {
+        let (qpos, qvel) = (env.qpos().to_vec(), env.qvel().to_vec());
+        let (a, log_prob) = act(if i < uniform_until { None } else { actor }, &obs, act_dim, rng);
+        for (d, &s) in action.iter_mut().zip(&a) {
+            *d = s as f64;
+        }
+        let s = env.step(&action)?;
+        let next = to_f32(env.obs());
+        sink(&Sample { obs: &obs, act: &a, reward: s.reward as f32, next_obs: &next, terminated: s.terminated, truncated: s.truncated, qpos: &qpos, qvel: &qvel, log_prob });
+        obs = if s.done() { to_f32(env.reset()) } else { next };
+    }
+    Ok(())
+}
+
+/// Accumulates samples into the D4RL arrays.
+pub struct Builder {
+    data: D4rlData,
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
+    log_probs: Vec<f32>,
+    next_obs: Vec<f32>,
+}
+
+impl Builder {
+    pub fn new(env: EnvKind) -> Self {
+        let data = D4rlData { obs_dim: env.obs_dim(), act_dim: env.act_dim(), ..Default::default() };
+        Builder { data, qpos: Vec::new(), qvel: Vec::new(), log_probs: Vec::new(), next_obs: Vec::new() }
+    }
+
+    pub fn push(&mut self, s: &Sample) {
+        let d = &mut self.data;
+        d.observations.extend_from_slice(s.obs);
+        d.actions.extend_from_slice(s.act);
+        d.rewards.push(s.reward);
+        d.terminals.push(s.terminated);
+        d.timeouts.push(s.truncated);
+        self.next_obs.extend_from_slice(s.next_obs);
+        self.qpos.extend_from_slice(s.qpos);
+        self.qvel.extend_from_slice(s.qvel);
+        self.log_probs.push(s.log_prob);
+    }
+
+    pub fn len(&self) -> usize {
+        self.data.rewards.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.data.rewards.is_empty()
+    }
+
+    /// Drops the rows after the last episode end (D4RL cuts medium there before appending expert).
+    pub fn cut_at_last_episode_end(&mut self) {
+        let d = &self.data;
+        let keep = (0..d.len()).rev().find(|&i| d.terminals[i] || d.timeouts[i]).map_or(0, |i| i + 1);
+        let (o, a) = (d.obs_dim, d.act_dim);
+        let (nq, nv) = (self.qpos.len() / d.len().max(1), self.qvel.len() / d.len().max(1));
+        let d = &mut self.data;
+        d.observations.truncate(keep * o);
+        d.actions.truncate(keep * a);
+        d.rewards.truncate(keep);
+        d.terminals.truncate(keep);
+        d.timeouts.truncate(keep);
+        self.next_obs.truncate(keep * o);
+        self.qpos.truncate(keep * nq);
+        self.qvel.truncate(keep * nv);
+        self.log_probs.truncate(keep);
+    }
+
+    pub fn finish(mut self, metadata: BTreeMap<String, String>) -> D4rlData {
+        self.data.next_observations = Some(self.next_obs);
+        self.data.infos = Infos { qpos: Some(self.qpos), qvel: Some(self.qvel), action_log_probs: Some(self.log_probs) };
+        self.data.metadata = metadata;
+        self.data
+    }
+}
+
+/// The behavior checkpoints that stand for D4RL's levels in a run folder.
+#[derive(Clone, Debug)]
+pub struct Levels {
+    /// The best evaluated checkpoint (D4RL: SAC trained to completion).
+    pub expert: CheckpointInfo,
+    /// The first checkpoint whose evaluation return reached a third of the expert's (D4RL:
+    /// "stopped early at about a third of expert return").
+    pub medium: CheckpointInfo,
+}
+
+pub fn levels(behavior_dir: &Path) -> anyhow::Result<Levels> {
+    let cps = behavior::checkpoints(behavior_dir)?;
+    let expert = cps
+        .iter()
+        .max_by(|a, b| a.eval_return_mean.total_cmp(&b.eval_return_mean))
+        .cloned()
+        .with_context(|| format!("{}: no behavior checkpoints (actor-*.json)", behavior_dir.display()))?;
+    let medium = cps
+        .iter()
+        .find(|c| c.step > 0 && c.eval_return_mean >= expert.eval_return_mean / 3.0)
+        .cloned()
+        .unwrap_or_else(|| expert.clone());
+    Ok(Levels { expert, medium })
+}
+
+/// What `ilq collect` was asked for.
+pub struct CollectRequest {
+    pub env: EnvKind,
+    pub level: Level,
+    pub behavior_dir: PathBuf,
+    pub transitions: Option<usize>,
+    pub seed: u64,
+    pub mjcf_dir: PathBuf,
+    pub progress: bool,
+}
+
+/// Collects one dataset in memory.
+pub fn collect(req: &CollectRequest) -> anyhow::Result<D4rlData> {
+    let mut meta = BTreeMap::from([
+        ("metadata/generator".to_string(), "ilq-rs collect".to_string()),
+        ("metadata/env".to_string(), format!("{}-{}-v2", req.env, req.level.name())),
+        ("metadata/seed".to_string(), req.seed.to_string()),
+        ("metadata/mujoco".to_string(), "3.17.0".to_string()),
+    ]);
+    let mut b = Builder::new(req.env);
+    let bar_total = req.transitions.or(req.level.default_transitions()).unwrap_or(0) as u64;
+    let bar = crate::progress::bar(bar_total, req.progress);
+    let run = |b: &mut Builder, actor_step: Option<usize>, n: usize, seed: u64| -> anyhow::Result<()> {
+        let mut env = Env::new(req.env, &req.mjcf_dir, seed)?;
+        let mut rng = TrainRng::new(seed);
+        let loaded = actor_step.map(|s| actor::load(&behavior::actor_path(&req.behavior_dir, s), Device::Cpu)).transpose()?;
+        rollout(&mut env, loaded.as_ref().map(|a| &a.actor), 0, n, &mut rng, |s| {
+            b.push(s);
+            bar.inc(1);
+        })
+    };
+    let levels = || levels(&req.behavior_dir);
+    let n = |default: usize| req.transitions.unwrap_or(default);
+    match req.level {
+        Level::Random => {
+            meta.insert("metadata/algorithm".into(), "uniform random actions".into());
+            run(&mut b, None, n(1_000_000), req.seed)?;
+        }
+        Level::Medium | Level::Expert => {
+            let lv = levels()?;
+            let cp = if req.level == Level::Medium { lv.medium } else { lv.expert };
+            describe_checkpoint(&mut meta, "metadata/policy", &req.behavior_dir, &cp);
+            run(&mut b, Some(cp.step), n(1_000_000), req.seed)?;
+        }
+        Level::MediumExpert => {
+            let lv = levels()?;
+            let half = n(2_000_000) / 2;
+            describe_checkpoint(&mut meta, "metadata/policy_medium", &req.behavior_dir, &lv.medium);
+            describe_checkpoint(&mut meta, "metadata/policy_expert", &req.behavior_dir, &lv.expert);
+            run(&mut b, Some(lv.medium.step), half, req.seed)?;
+            b.cut_at_last_episode_end();
+            run(&mut b, Some(lv.expert.step), half, req.seed.wrapping_add(1))?;
+        }
+        Level::MediumReplay => {
+            let lv = levels()?;
+            describe_checkpoint(&mut meta, "metadata/policy", &req.behavior_dir, &lv.medium);
+            meta.insert("metadata/algorithm".into(), "SAC training-time samples up to the medium checkpoint, regenerated".into());
+            let cap = req.transitions.unwrap_or(usize::MAX);
+            behavior::regenerate_training_samples(&req.behavior_dir, lv.medium.step.min(cap), &req.mjcf_dir, |s| {
+                b.push(s);
+                bar.inc(1);
+            })?;
+        }
+    }
+    bar.finish_and_clear();
+    if b.is_empty() {
+        bail!("no transitions were collected");
+    }
+    Ok(b.finish(meta))
+}
+
+fn describe_checkpoint(meta: &mut BTreeMap<String, String>, key: &str, dir: &Path, cp: &CheckpointInfo) {
+    meta.insert("metadata/algorithm".into(), "SAC (behavior policy, sampled actions)".into());
+    meta.insert(format!("{key}/checkpoint"), behavior::actor_path(dir, cp.step).display().to_string());
+    meta.insert(format!("{key}/step"), cp.step.to_string());
+    meta.insert(format!("{key}/eval_return_mean"), format!("{:.3}", cp.eval_return_mean));
+    meta.insert(format!("{key}/eval_score_mean"), format!("{:.3}", cp.eval_score_mean));
+}

@@ -1,0 +1,404 @@
+//! D4RL-format HDF5 datasets: read a user's real D4RL files, write files of the same layout, and
+//! turn them into Q-learning transitions with `d4rl.qlearning_dataset` semantics.
+
+use std::collections::BTreeMap;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use hdf5::types::{FloatSize, TypeDescriptor, VarLenUnicode};
+use hdf5_metno as hdf5;
+use ilq_sim::EnvKind;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("{path}: {reason}")]
+    Open { path: PathBuf, reason: String },
+    #[error("{path}: `{key}` is missing (a D4RL file has observations, actions, rewards, terminals, timeouts)")]
+    Missing { path: PathBuf, key: String },
+    #[error("{path}: `{key}` has shape {got:?}, expected {expected}")]
+    Shape { path: PathBuf, key: String, got: Vec<usize>, expected: String },
+    #[error("{path}: `{key}` is {got}, expected {expected}")]
+    Dtype { path: PathBuf, key: String, got: String, expected: String },
+    #[error("{path}: `{key}` row {row} column {col} is {value}, expected a finite number")]
+    NotFinite { path: PathBuf, key: String, row: usize, col: usize, value: f64 },
+    #[error("{path}: `{key}`: {reason}")]
+    Read { path: PathBuf, key: String, reason: String },
+    #[error("{path}: {what} (N = {n}) does not fit {env}: {reason}")]
+    Env { path: PathBuf, what: String, n: usize, env: EnvKind, reason: String },
+    #[error("{path}: writing failed: {reason}")]
+    Write { path: PathBuf, reason: String },
+}
+
+/// The `infos/*` arrays D4RL files carry.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Infos {
+    /// `(N, nq)`, f64.
+    pub qpos: Option<Vec<f64>>,
+    /// `(N, nv)`, f64.
+    pub qvel: Option<Vec<f64>>,
+    /// `(N,)`: log-probability of each action under the behavior policy.
+    pub action_log_probs: Option<Vec<f32>>,
+}
+
+/// The arrays of a D4RL file, row-major.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct D4rlData {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub observations: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    /// The env really terminated at this step.
+    pub terminals: Vec<bool>,
+    /// The 1000-step limit ended the episode at this step.
+    pub timeouts: Vec<bool>,
+    pub next_observations: Option<Vec<f32>>,
+    pub infos: Infos,
+    /// Scalar `metadata/*` entries (numbers and strings), as text.
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// Transitions as `d4rl.qlearning_dataset` builds them.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Transitions {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub obs: Vec<f32>,
+    pub act: Vec<f32>,
+    pub rew: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    /// 1.0 where the transition is terminal (timeouts are not).
+    pub done: Vec<f32>,
+}
+
+impl Transitions {
+    pub fn len(&self) -> usize {
+        self.rew.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rew.is_empty()
+    }
+}
+
+fn shape_err(path: &Path, key: &str, got: Vec<usize>, expected: String) -> DatasetError {
+    DatasetError::Shape { path: path.into(), key: key.into(), got, expected }
+}
+
+fn describe(t: &TypeDescriptor) -> String {
+    format!("{t}")
+}
+
+struct Reader<'a> {
+    path: &'a Path,
+    file: hdf5::File,
+}
+
+impl Reader<'_> {
+    fn dataset(&self, key: &str) -> Result<Option<hdf5::Dataset>, DatasetError> {
+        if !self.file.link_exists(key) {
+            return Ok(None);
+        }
+        self.file.dataset(key).map(Some).map_err(|e| self.read_err(key, e))
+    }
+
+    fn read_err(&self, key: &str, e: impl std::fmt::Display) -> DatasetError {
+        DatasetError::Read { path: self.path.into(), key: key.into(), reason: e.to_string() }
+    }
+
+    fn required(&self, key: &str) -> Result<hdf5::Dataset, DatasetError> {
+        self.dataset(key)?.ok_or_else(|| DatasetError::Missing { path: self.path.into(), key: key.into() })
+    }
+
+    fn descriptor(&self, key: &str, ds: &hdf5::Dataset) -> Result<TypeDescriptor, DatasetError> {
+        ds.dtype().and_then(|t| t.to_descriptor()).map_err(|e| self.read_err(key, e))
+    }
+
+    /// A float array (f32 or f64 in the file) of `rows` rows, each `width` wide (`None`: 1-D).
+    fn floats<T: hdf5::H5Type + Copy + Into<f64>>(&self, key: &str, ds: &hdf5::Dataset, rows: Option<usize>, width: Option<usize>) -> Result<(Vec<T>, usize, usize), DatasetError> {
+        let t = self.descriptor(key, ds)?;
+        if !matches!(t, TypeDescriptor::Float(FloatSize::U4) | TypeDescriptor::Float(FloatSize::U8)) {
+            return Err(DatasetError::Dtype { path: self.path.into(), key: key.into(), got: describe(&t), expected: "float32 or float64".into() });
+        }
+        let shape = ds.shape();
+        let (n, w) = match (shape.as_slice(), width) {
+            ([n], None) => (*n, 1),
+            ([n, 1], None) => (*n, 1),
+            ([n, w], Some(want)) if *w == want => (*n, *w),
+            ([n, w], Some(want)) if want == 0 => (*n, *w),
+            (_, None) => return Err(shape_err(self.path, key, shape, "(N,)".into())),
+            (_, Some(want)) => {
+                let expected = if want == 0 { "(N, D)".to_string() } else { format!("(N, {want})") };
+                return Err(shape_err(self.path, key, shape, expected));
+            }
+        };
+        if let Some(rows) = rows {
+            if n != rows {
+                return Err(shape_err(self.path, key, shape, format!("{rows} rows like `observations`")));
+            }
+        }
+        let values: Vec<T> = ds.read_raw().map_err(|e| self.read_err(key, e))?;
+        if let Some(i) = values.iter().position(|v| !(*v).into().is_finite()) {
+            return Err(DatasetError::NotFinite { path: self.path.into(), key: key.into(), row: i / w, col: i % w, value: values[i].into() });
+        }
+        Ok((values, n, w))
+    }
+
+    /// Flags stored as bool (h5py's enum), integers or floats (older D4RL files), `rows` long.
+    fn flags(&self, key: &str, ds: &hdf5::Dataset, rows: usize) -> Result<Vec<bool>, DatasetError> {
+        let shape = ds.shape();
+        if !(shape == [rows] || shape == [rows, 1]) {
+            return Err(shape_err(self.path, key, shape, format!("({rows},) like `rewards`")));
+        }
+        let bad = |got: String| DatasetError::Dtype { path: self.path.into(), key: key.into(), got, expected: "bool, integer or float".into() };
+        let read = |e| self.read_err(key, e);
+        match self.descriptor(key, ds)? {
+            TypeDescriptor::Boolean => ds.read_raw::<bool>().map_err(read),
+            TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => Ok(ds.read_raw::<i64>().map_err(read)?.iter().map(|&v| v != 0).collect()),
+            TypeDescriptor::Float(_) => Ok(ds.read_raw::<f64>().map_err(read)?.iter().map(|&v| v != 0.0).collect()),
+            other => Err(bad(describe(&other))),
+        }
+    }
+
+    /// Scalar entries under `metadata/`, as text; arrays (policy weights) are skipped.
+    fn metadata(&self) -> BTreeMap<String, String> {
+        let mut out = BTreeMap::new();
+        let Ok(group) = self.file.group("metadata") else { return out };
+        let mut stack = vec![("metadata".to_string(), group)];
+        while let Some((prefix, g)) = stack.pop() {
+            for name in g.member_names().unwrap_or_default() {
+                let key = format!("{prefix}/{name}");
+                if let Ok(sub) = g.group(&name) {
+                    stack.push((key, sub));
+                } else if let Ok(ds) = g.dataset(&name) {
+                    if let Some(v) = scalar_text(&ds) {
+                        out.insert(key, v);
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+fn scalar_text(ds: &hdf5::Dataset) -> Option<String> {
+    if ds.size() != 1 {
+        return None;
+    }
+    let t = ds.dtype().ok()?.to_descriptor().ok()?;
+    match t {
+        TypeDescriptor::VarLenUnicode => ds.read_scalar::<VarLenUnicode>().ok().map(|s| s.as_str().to_string()),
+        TypeDescriptor::VarLenAscii => ds.read_scalar::<hdf5::types::VarLenAscii>().ok().map(|s| s.as_str().to_string()),
+        TypeDescriptor::FixedAscii(_) | TypeDescriptor::FixedUnicode(_) => {
+            ds.read_raw::<u8>().ok().map(|b| String::from_utf8_lossy(&b).trim_end_matches('\0').to_string())
+        }
+        TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => ds.read_raw::<i64>().ok().map(|v| v[0].to_string()),
+        TypeDescriptor::Float(_) => ds.read_raw::<f64>().ok().map(|v| v[0].to_string()),
+        TypeDescriptor::Boolean => ds.read_raw::<bool>().ok().map(|v| v[0].to_string()),
+        _ => None,
+    }
+}
+
+impl D4rlData {
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+
+    /// Reads and validates a D4RL file; with `env`, also checks the dimensions against it.
+    pub fn read(path: &Path, env: Option<EnvKind>) -> Result<D4rlData, DatasetError> {
+        if !path.is_file() {
+            return Err(DatasetError::Open { path: path.into(), reason: "no such file".into() });
+        }
+        let file = hdf5::File::open(path).map_err(|e| DatasetError::Open { path: path.into(), reason: format!("not an HDF5 file ({e})") })?;
+        let r = Reader { path, file };
+        let want = |d: Option<usize>| Some(d.unwrap_or(0));
+        let (observations, n, obs_dim) = r.floats::<f32>("observations", &r.required("observations")?, None, want(env.map(|e| e.obs_dim())))?;
+        let (actions, _, act_dim) = r.floats::<f32>("actions", &r.required("actions")?, Some(n), want(env.map(|e| e.act_dim())))?;
+        let (rewards, _, _) = r.floats::<f32>("rewards", &r.required("rewards")?, Some(n), None)?;
+        let terminals = r.flags("terminals", &r.required("terminals")?, n)?;
+        let timeouts = r.flags("timeouts", &r.required("timeouts")?, n)?;
+        let next_observations = match r.dataset("next_observations")? {
+            Some(ds) => Some(r.floats::<f32>("next_observations", &ds, Some(n), Some(obs_dim))?.0),
+            None => None,
+        };
+        let mut infos = Infos::default();
+        if let Some(ds) = r.dataset("infos/qpos")? {
+            infos.qpos = Some(r.floats::<f64>("infos/qpos", &ds, Some(n), want(env.map(|e| e.nq())))?.0);
+        }
+        if let Some(ds) = r.dataset("infos/qvel")? {
+            infos.qvel = Some(r.floats::<f64>("infos/qvel", &ds, Some(n), want(env.map(|e| e.nv())))?.0);
+        }
+        if let Some(ds) = r.dataset("infos/action_log_probs")? {
+            infos.action_log_probs = Some(r.floats::<f32>("infos/action_log_probs", &ds, Some(n), None)?.0);
+        }
+        Ok(D4rlData { obs_dim, act_dim, observations, actions, rewards, terminals, timeouts, next_observations, infos, metadata: r.metadata() })
+    }
+
+    /// Writes the D4RL layout (atomically: temp file, then rename).
+    pub fn write(&self, path: &Path) -> Result<(), DatasetError> {
+        let err = |e: &dyn std::fmt::Display| DatasetError::Write { path: path.into(), reason: e.to_string() };
+        let tmp = crate::atomic::temp_path(path).map_err(|e| err(&e))?;
+        let result = (|| -> hdf5::Result<()> {
+            let f = hdf5::File::create(&tmp)?;
+            let n = self.len();
+            let matrix = |name: &str, data: &[f32], w: usize| -> hdf5::Result<()> {
+                f.new_dataset::<f32>().shape([n, w]).create(name)?.write_raw(data)
+            };
+            matrix("observations", &self.observations, self.obs_dim)?;
+            matrix("actions", &self.actions, self.act_dim)?;
+            if let Some(next) = &self.next_observations {
+                matrix("next_observations", next, self.obs_dim)?;
+            }
+            f.new_dataset::<f32>().shape([n]).create("rewards")?.write_raw(&self.rewards)?;
+            f.new_dataset::<bool>().shape([n]).create("terminals")?.write_raw(&self.terminals)?;
+            f.new_dataset::<bool>().shape([n]).create("timeouts")?.write_raw(&self.timeouts)?;
+            let infos = f.create_group("infos")?;
+            for (name, data) in [("qpos", &self.infos.qpos), ("qvel", &self.infos.qvel)] {
+                if let Some(d) = data {
+                    infos.new_dataset::<f64>().shape([n, d.len() / n.max(1)]).create(name)?.write_raw(d)?;
+                }
+            }
+            if let Some(lp) = &self.infos.action_log_probs {
+                infos.new_dataset::<f32>().shape([n]).create("action_log_probs")?.write_raw(lp)?;
+            }
+            f.create_group("metadata")?;
+            for (key, value) in &self.metadata {
+                let key = if key.starts_with("metadata/") { key.clone() } else { format!("metadata/{key}") };
+                let (parent, name) = key.rsplit_once('/').expect("starts with metadata/");
+                let mut group = f.group("metadata")?;
+                let mut path = String::from("metadata");
+                for part in parent.split('/').skip(1) {
+                    path = format!("{path}/{part}");
+                    group = if f.link_exists(&path) { f.group(&path)? } else { group.create_group(part)? };
+                }
+                let v: VarLenUnicode = value.parse().map_err(|e| hdf5::Error::from(format!("metadata {key}: {e}")))?;
+                group.new_dataset::<VarLenUnicode>().create(name)?.write_scalar(&v)?;
+            }
+            f.flush()
+        })();
+        match result {
+            Ok(()) => std::fs::rename(&tmp, path).map_err(|e| err(&e)),
+            Err(e) => {
+                let _ = std::fs::remove_file(&tmp);
+                Err(err(&e))
+            }
+        }
+    }
+
+    /// Episodes as row ranges: each ends at a terminal or timeout; a trailing run of rows that
+    /// neither ends (the collection stopped mid-episode) is the last range, flagged incomplete.
+    pub fn episodes(&self) -> Vec<(Range<usize>, bool)> {
+        let mut out = Vec::new();
+        let mut start = 0;
+        for i in 0..self.len() {
+            if self.terminals[i] || self.timeouts[i] {
+                out.push((start..i + 1, true));
+                start = i + 1;
+            }
+        }
+        if start < self.len() {
+            out.push((start..self.len(), false));
+        }
+        out
+    }
+
+    /// `d4rl.qlearning_dataset`: next_obs = obs[i+1], the timed-out last step of each episode is
+    /// dropped (its successor is another episode's start), done = terminals, and the final row
+    /// is dropped (it has no successor).
+    pub fn qlearning(&self) -> Transitions {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let mut t = Transitions { obs_dim: o, act_dim: a, ..Default::default() };
+        for i in 0..self.len().saturating_sub(1) {
+            if self.timeouts[i] {
+                continue;
+            }
+            t.obs.extend_from_slice(&self.observations[i * o..(i + 1) * o]);
+            t.next_obs.extend_from_slice(&self.observations[(i + 1) * o..(i + 2) * o]);
+            t.act.extend_from_slice(&self.actions[i * a..(i + 1) * a]);
+            t.rew.push(self.rewards[i]);
+            t.done.push(self.terminals[i] as u8 as f32);
+        }
+        t
+    }
+
+    /// Checks the dimensions against `env` (for files read without one).
+    pub fn check_env(&self, path: &Path, env: EnvKind) -> Result<(), DatasetError> {
+        let e = |what: &str, reason: String| DatasetError::Env { path: path.into(), what: what.into(), n: self.len(), env, reason };
+        if self.obs_dim != env.obs_dim() {
+            return Err(e("observations", format!("rows have {} values, {env} observations have {}", self.obs_dim, env.obs_dim())));
+        }
+        if self.act_dim != env.act_dim() {
+            return Err(e("actions", format!("rows have {} values, {env} actions have {}", self.act_dim, env.act_dim())));
+        }
+        Ok(())
+    }
+}
+
+/// What `ilq dataset info` reports.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Summary {
+    pub file: String,
+    pub env: String,
+    pub rows: usize,
+    pub transitions: usize,
+    pub episodes: usize,
+    pub terminals: usize,
+    pub timeouts: usize,
+    pub return_mean: f64,
+    pub return_std: f64,
+    pub return_min: f64,
+    pub return_max: f64,
+    pub score_mean: f64,
+    pub score_std: f64,
+    pub has_next_observations: bool,
+    pub metadata: BTreeMap<String, String>,
+}
+
+impl D4rlData {
+    /// Return statistics over complete episodes (all rows if none is complete).
+    pub fn summary(&self, path: &Path, env: EnvKind) -> Summary {
+        let episodes = self.episodes();
+        let complete: Vec<&Range<usize>> = episodes.iter().filter(|(_, done)| *done).map(|(r, _)| r).collect();
+        let ranges: Vec<&Range<usize>> = if complete.is_empty() { episodes.iter().map(|(r, _)| r).collect() } else { complete };
+        let returns: Vec<f64> = ranges.iter().map(|r| self.rewards[(*r).clone()].iter().map(|&x| x as f64).sum()).collect();
+        let refs = ilq_sim::score::ref_returns(env.name()).expect("every env has reference returns");
+        let scores: Vec<f64> = returns.iter().map(|&r| refs.normalize(r)).collect();
+        let (return_mean, return_std) = ilq_sim::eval::mean_std(&returns);
+        let (score_mean, score_std) = ilq_sim::eval::mean_std(&scores);
+        Summary {
+            file: path.display().to_string(),
+            env: env.name().into(),
+            rows: self.len(),
+            transitions: self.qlearning().len(),
+            episodes: returns.len(),
+            terminals: self.terminals.iter().filter(|&&t| t).count(),
+            timeouts: self.timeouts.iter().filter(|&&t| t).count(),
+            return_mean,
+            return_std,
+            return_min: returns.iter().copied().fold(f64::INFINITY, f64::min),
+            return_max: returns.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            score_mean,
+            score_std,
+            has_next_observations: self.next_observations.is_some(),
+            metadata: self.metadata.clone(),
+        }
+    }
+
+    /// The env a file belongs to: `metadata/env`, else the file name (`hopper-medium-v2.hdf5`),
+    /// else the only env with these dimensions.
+    pub fn infer_env(&self, path: &Path) -> Option<EnvKind> {
+        let from_name = |s: &str| s.parse::<EnvKind>().ok();
+        self.metadata
+            .get("metadata/env")
+            .and_then(|e| from_name(e))
+            .or_else(|| path.file_name().and_then(|n| n.to_str()).and_then(from_name))
+            .or_else(|| {
+                let fits: Vec<EnvKind> = EnvKind::ALL.into_iter().filter(|e| e.obs_dim() == self.obs_dim && e.act_dim() == self.act_dim).collect();
+                (fits.len() == 1).then(|| fits[0])
+            })
+    }
+}
