@@ -1,0 +1,44 @@
+//! The `ilq` command line end to end: collection into a file, `dataset info`, and refusals
+//! that name what was wrong (exit code 1, no panic).
+
+use std::process::{Command, Output};
+
+fn ilq(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_ilq")).args(args).output().unwrap()
+}
+
+fn assert_refused(args: &[&str], expected: &str) {
+    let out = ilq(args);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{args:?}: {stderr}");
+    assert!(stderr.contains(expected), "{args:?}: {stderr}");
+    assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+}
+
+#[test]
+fn collect_random_then_dataset_info() {
+    let dir = std::env::temp_dir().join(format!("ilq-cli-test-{}", std::process::id()));
+    let file = dir.join("walker2d-random-v2.hdf5");
+    let out = ilq(&["collect", "--env", "walker2d", "--level", "random", "--transitions", "3000", "--seed", "2", "--out", file.to_str().unwrap(), "--quiet"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = ilq(&["dataset", "info", file.to_str().unwrap(), "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let v: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert_eq!(v["env"], "walker2d", "from metadata/env: walker2d and halfcheetah share dimensions");
+    assert_eq!(v["rows"], 3000);
+    assert!(v["episodes"].as_u64().unwrap() > 10);
+    // Uniform actions make Walker2d fall at once: D4RL's random level scores about 0.
+    assert!(v["score_mean"].as_f64().unwrap().abs() < 5.0);
+    // Asking for the wrong env is refused with both dimensions named.
+    assert_refused(&["dataset", "info", file.to_str().unwrap(), "--env", "hopper"], "`observations` has shape [3000, 17], expected (N, 11)");
+}
+
+#[test]
+fn bad_arguments_are_refused_clearly() {
+    assert_refused(&["collect", "--env", "hopper", "--level", "good", "--out", "/tmp/x.hdf5"], "unknown level `good`");
+    assert_refused(&["collect", "--env", "ant", "--level", "random", "--out", "/tmp/x.hdf5"], "unknown environment `ant`");
+    assert_refused(&["collect", "--env", "hopper", "--level", "medium", "--behavior", "/nonexistent", "--out", "/tmp/x.hdf5"], "/nonexistent");
+    assert_refused(&["dataset", "info", "/nonexistent.hdf5"], "/nonexistent.hdf5: no such file");
+    assert_refused(&["behavior", "train", "--env", "hopper", "--out", "/tmp/x", "--checkpoint-every", "0"], "--checkpoint-every must be at least 1");
+}

@@ -1,0 +1,208 @@
+//! D4RL file I/O: round trip, `qlearning_dataset` semantics on a hand-made file, h5py reading
+//! our files (when Python has h5py), and refusal of bad files naming the key.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use hdf5_metno as hdf5;
+use ilq_sim::EnvKind;
+use ilq_trainer::dataset::{D4rlData, DatasetError, Infos};
+
+/// Debian's HDF5 is the serial (not thread-safe) build: opening a file that another test thread
+/// has just written can fail on HDF5's file lock, so the tests here take turns.
+static HDF5: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    HDF5.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("ilq-dataset-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+/// Hopper-shaped data: episode A ends by termination at row 2, episode B by timeout at row 5,
+/// rows 6-7 are an unfinished episode. Values encode (row, column) so mix-ups show.
+fn sample() -> D4rlData {
+    let n = 8;
+    let (o, a) = (11, 3);
+    let obs: Vec<f32> = (0..n * o).map(|i| (i / o) as f32 + (i % o) as f32 / 100.0).collect();
+    let act: Vec<f32> = (0..n * a).map(|i| -((i / a) as f32) - (i % a) as f32 / 10.0).collect();
+    let mut terminals = vec![false; n];
+    let mut timeouts = vec![false; n];
+    terminals[2] = true;
+    timeouts[5] = true;
+    D4rlData {
+        obs_dim: o,
+        act_dim: a,
+        next_observations: Some(obs.iter().map(|v| v + 1.0).collect()),
+        observations: obs,
+        actions: act,
+        rewards: (0..n).map(|i| i as f32 * 0.5).collect(),
+        terminals,
+        timeouts,
+        infos: Infos {
+            qpos: Some((0..n * 6).map(|i| i as f64 * 1e-3).collect()),
+            qvel: Some((0..n * 6).map(|i| -(i as f64) * 1e-3).collect()),
+            action_log_probs: Some(vec![-1.5; n]),
+        },
+        metadata: BTreeMap::from([
+            ("metadata/algorithm".to_string(), "test".to_string()),
+            ("metadata/policy/step".to_string(), "42".to_string()),
+        ]),
+    }
+}
+
+#[test]
+fn write_then_read_round_trips_every_array() {
+    let _turn = serial();
+    let path = tmp("roundtrip.hdf5");
+    let d = sample();
+    d.write(&path).unwrap();
+    let back = D4rlData::read(&path, Some(EnvKind::Hopper)).unwrap();
+    assert_eq!(back, d);
+    // No temporary file is left behind.
+    let leftovers: Vec<_> = std::fs::read_dir(path.parent().unwrap()).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains(".tmp-")).collect();
+    assert!(leftovers.is_empty());
+}
+
+#[test]
+fn qlearning_dataset_semantics() {
+    let d = sample();
+    let t = d.qlearning();
+    // Rows 0..7 minus the timed-out row 5; row 7 has no successor.
+    let kept = [0usize, 1, 2, 3, 4, 6];
+    assert_eq!(t.len(), kept.len());
+    for (j, &i) in kept.iter().enumerate() {
+        assert_eq!(t.obs[j * 11], i as f32, "obs of transition {j}");
+        assert_eq!(t.next_obs[j * 11], (i + 1) as f32, "next_obs = obs[i+1] (not next_observations)");
+        assert_eq!(t.act[j * 3], -(i as f32));
+        assert_eq!(t.rew[j], i as f32 * 0.5);
+        assert_eq!(t.done[j], if i == 2 { 1.0 } else { 0.0 }, "done = terminals only");
+    }
+    let eps = d.episodes();
+    assert_eq!(eps, vec![(0..3, true), (3..6, true), (6..8, false)]);
+    let s = d.summary(Path::new("x"), EnvKind::Hopper);
+    assert_eq!((s.episodes, s.terminals, s.timeouts, s.transitions), (2, 1, 1, 6));
+    // Returns of the complete episodes: 0+0.5+1 and 1.5+2+2.5.
+    assert!((s.return_mean - 3.75).abs() < 1e-9 && (s.return_min - 1.5).abs() < 1e-9);
+}
+
+fn python_with_h5py() -> Option<PathBuf> {
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("../.deps/venv-gym/bin/python");
+    [venv, PathBuf::from("python3")].into_iter().find(|py| {
+        Command::new(py).args(["-c", "import h5py"]).output().map(|o| o.status.success()).unwrap_or(false)
+    })
+}
+
+#[test]
+fn h5py_reads_our_files_like_d4rl_files() {
+    let _turn = serial();
+    let Some(py) = python_with_h5py() else {
+        eprintln!("skipped: no Python with h5py (tools/gym-fixtures creates .deps/venv-gym with it)");
+        return;
+    };
+    let path = tmp("h5py.hdf5");
+    sample().write(&path).unwrap();
+    let script = r#"
+import sys, json, h5py
+f = h5py.File(sys.argv[1], 'r')
+out = {}
+def visit(name, obj):
+    if isinstance(obj, h5py.Dataset):
+        v = obj[()]
+        out[name] = [list(obj.shape), str(obj.dtype), v.decode() if isinstance(v, bytes) else None]
+f.visititems(visit)
+out['@sum_obs'] = float(f['observations'][:].sum())
+out['@terminals'] = [bool(x) for x in f['terminals'][:]]
+print(json.dumps(out))
+"#;
+    let o = Command::new(&py).args(["-c", script, path.to_str().unwrap()]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["observations"][0], serde_json::json!([8, 11]));
+    assert_eq!(v["observations"][1], "float32");
+    assert_eq!(v["actions"][1], "float32");
+    assert_eq!(v["rewards"][0], serde_json::json!([8]));
+    assert_eq!(v["terminals"][1], "bool");
+    assert_eq!(v["timeouts"][1], "bool");
+    assert_eq!(v["infos/qpos"][0], serde_json::json!([8, 6]));
+    assert_eq!(v["infos/action_log_probs"][0], serde_json::json!([8]));
+    assert_eq!(v["metadata/policy/step"][2], "42");
+    assert_eq!(v["@terminals"], serde_json::json!([false, false, true, false, false, false, false, false]));
+    let expect: f32 = sample().observations.iter().sum();
+    assert!((v["@sum_obs"].as_f64().unwrap() - expect as f64).abs() < 1e-3);
+}
+
+/// A D4RL file with one dataset replaced or removed, written with hdf5 directly.
+fn broken(name: &str, edit: impl Fn(&hdf5::File)) -> PathBuf {
+    let path = tmp(name);
+    sample().write(&path).unwrap();
+    let f = hdf5::File::open_rw(&path).unwrap();
+    edit(&f);
+    drop(f);
+    path
+}
+
+fn err(path: &Path) -> String {
+    let e: DatasetError = D4rlData::read(path, Some(EnvKind::Hopper)).unwrap_err();
+    let s = e.to_string();
+    assert!(s.starts_with(&path.display().to_string()), "names the file: {s}");
+    s
+}
+
+#[test]
+fn bad_files_are_refused_naming_the_key_and_what_was_expected() {
+    let _turn = serial();
+    let p = broken("missing.hdf5", |f| f.unlink("timeouts").unwrap());
+    assert!(err(&p).contains("`timeouts` is missing"));
+
+    let p = broken("shape.hdf5", |f| {
+        f.unlink("rewards").unwrap();
+        f.new_dataset::<f32>().shape([7]).create("rewards").unwrap().write_raw(&[0.0f32; 7]).unwrap();
+    });
+    assert!(err(&p).contains("`rewards` has shape [7], expected 8 rows like `observations`"), "{}", err(&p));
+
+    let p = broken("nan.hdf5", |f| {
+        f.unlink("actions").unwrap();
+        let mut a = vec![0.0f32; 24];
+        a[7] = f32::NAN;
+        f.new_dataset::<f32>().shape([8, 3]).create("actions").unwrap().write_raw(&a).unwrap();
+    });
+    assert!(err(&p).contains("`actions` row 2 column 1 is NaN, expected a finite number"), "{}", err(&p));
+
+    let p = broken("dtype.hdf5", |f| {
+        f.unlink("observations").unwrap();
+        f.new_dataset::<i32>().shape([8, 11]).create("observations").unwrap().write_raw(&[1i32; 88]).unwrap();
+    });
+    assert!(err(&p).contains("`observations` is"), "{}", err(&p));
+    assert!(err(&p).contains("expected float32 or float64"));
+
+    // A walker2d-sized file is not hopper data.
+    let p = tmp("dims.hdf5");
+    let mut d = sample();
+    d.obs_dim = 17;
+    d.observations = vec![0.0; 8 * 17];
+    d.next_observations = None;
+    d.write(&p).unwrap();
+    assert!(err(&p).contains("`observations` has shape [8, 17], expected (N, 11)"), "{}", err(&p));
+
+    let p = tmp("not-hdf5.hdf5");
+    std::fs::write(&p, b"hello").unwrap();
+    assert!(err(&p).contains("not an HDF5 file"));
+    assert!(err(&tmp("absent.hdf5")).contains("no such file"));
+}
+
+#[test]
+fn terminals_stored_as_floats_like_old_d4rl_files_are_accepted() {
+    let _turn = serial();
+    let p = broken("float-terminals.hdf5", |f| {
+        f.unlink("terminals").unwrap();
+        let mut t = vec![0.0f32; 8];
+        t[2] = 1.0;
+        f.new_dataset::<f32>().shape([8]).create("terminals").unwrap().write_raw(&t).unwrap();
+    });
+    assert_eq!(D4rlData::read(&p, None).unwrap().terminals, sample().terminals);
+}
