@@ -1,3 +1,29 @@
+use std::path::PathBuf;
+
 fn main() {
     build_rpath::bake(&["DEP_TCH_LIBTORCH_LIB", "MUJOCO_DYNAMIC_LINK_DIR", "ILQ_HDF5_LIB_DIR"]);
+    onnx_bindings();
+    commit();
+}
+
+/// Rust types for ONNX's protobuf schema, compiled from the onnx.proto that tools/setup unpacks
+/// (protox is a protobuf compiler in Rust: no protoc needed).
+fn onnx_bindings() {
+    println!("cargo::rerun-if-env-changed=ILQ_ONNX_PROTO");
+    let proto = PathBuf::from(std::env::var("ILQ_ONNX_PROTO").expect("ILQ_ONNX_PROTO is set by .cargo/config.toml"));
+    println!("cargo::rerun-if-changed={}", proto.display());
+    let dir = proto.parent().expect("onnx.proto has a folder");
+    let fds = protox::compile([&proto], [dir]).unwrap_or_else(|e| panic!("{}: {e} (run tools/setup)", proto.display()));
+    prost_build::Config::new().compile_fds(fds).expect("prost generates the ONNX types");
+}
+
+/// The commit the binary was built from, for the metadata of exported files.
+fn commit() {
+    let git = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.git");
+    for f in ["HEAD", "refs/heads", "index"] {
+        println!("cargo::rerun-if-changed={}", git.join(f).display());
+    }
+    let out = std::process::Command::new("git").args(["describe", "--always", "--dirty", "--abbrev=12"]).output();
+    let commit = out.ok().filter(|o| o.status.success()).map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+    println!("cargo::rustc-env=ILQ_GIT_COMMIT={}", commit.unwrap_or_else(|| "unknown".into()));
 }

@@ -5,4 +5,9 @@ fn main() {
     if let Ok(dir) = std::env::var("ILQ_MJCF_DIR") {
         println!("cargo::rustc-env=ILQ_DEFAULT_MJCF_DIR={dir}");
     }
+    // ONNX Runtime is loaded at run time (ort's load-dynamic); default to the one in .deps.
+    println!("cargo::rerun-if-env-changed=ILQ_ORT_DYLIB");
+    if let Ok(lib) = std::env::var("ILQ_ORT_DYLIB") {
+        println!("cargo::rustc-env=ILQ_DEFAULT_ORT_DYLIB={lib}");
+    }
 }

@@ -6,6 +6,7 @@ pub mod behavior;
 pub mod checkpoint;
 pub mod collect;
 pub mod dataset;
+pub mod export;
 pub mod malloc;
 pub mod nets;
 pub mod optim;

@@ -11,6 +11,7 @@ use ilq_sim::EnvKind;
 use ilq_trainer::behavior::{self, BehaviorConfig};
 use ilq_trainer::collect::{self, CollectRequest, Level};
 use ilq_trainer::dataset::D4rlData;
+use ilq_trainer::export::ExportedPolicy;
 use ilq_trainer::{malloc, system};
 use tch::{Kind, Tensor};
 
@@ -51,6 +52,14 @@ enum Command {
         behavior: Option<PathBuf>,
         #[arg(long)]
         quiet: bool,
+    },
+    /// Export an actor checkpoint as PREFIX.safetensors (ilq-core) and PREFIX.onnx.
+    Export {
+        /// An actor checkpoint (e.g. models/behavior/hopper/actor-0100000.safetensors).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Inspect D4RL-format files.
     Dataset {
@@ -165,6 +174,14 @@ fn collect_cmd(env: String, level: String, out: PathBuf, transitions: Option<usi
     Ok(())
 }
 
+fn export_cmd(checkpoint: &std::path::Path, out: &std::path::Path) -> anyhow::Result<()> {
+    let actor = ilq_trainer::actor::load(checkpoint, tch::Device::Cpu)?;
+    let policy = ExportedPolicy::from_actor(&actor, None);
+    let (st, onnx) = policy.write(out)?;
+    println!("{} ({} -> {:?} -> {}): {} and {}", checkpoint.display(), policy.obs_dim(), actor.hidden, policy.act_dim(), st.display(), onnx.display());
+    Ok(())
+}
+
 fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
     match cmd {
         DatasetCommand::Info { file, env, json } => {
@@ -229,6 +246,7 @@ fn main() -> ExitCode {
         Command::Behavior { command } => behavior_cmd(command),
         Command::Collect { env, level, out, transitions, seed, behavior, quiet } => collect_cmd(env, level, out, transitions, seed, behavior, quiet),
         Command::Dataset { command } => dataset_cmd(command),
+        Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use anyhow::{bail, Context};
 use clap::Parser;
 use ilq_sim::eval::mean_std;
+use ilq_sim::backends::{self, OnnxPolicy, RuntimePolicy};
 use ilq_sim::policy::{UniformRandom, Zero};
 use ilq_sim::{evaluate, Env, EnvKind, Policy};
 
@@ -14,9 +15,13 @@ use ilq_sim::{evaluate, Env, EnvKind, Policy};
 #[derive(Parser)]
 #[command(version)]
 struct Args {
-    /// The policy: `random` (uniform actions in [-1, 1]) or `zero`.
+    /// An exported policy (`PREFIX.safetensors`, `PREFIX.onnx` or `PREFIX`), or a built-in:
+    /// `random` (uniform actions in [-1, 1]) or `zero`.
     #[arg(long)]
     policy: String,
+    /// Who runs an exported policy: `runtime` (ilq-core) or `onnx` (ONNX Runtime).
+    #[arg(long, default_value = "runtime")]
+    backend: String,
     /// hopper, halfcheetah or walker2d (a D4RL task name such as hopper-medium-v2 also works).
     #[arg(long)]
     env: String,
@@ -33,11 +38,18 @@ struct Args {
     json: bool,
 }
 
-fn policy_from_arg(spec: &str, seed: u64) -> anyhow::Result<Box<dyn Policy>> {
+/// The policy and the name of the backend that runs it.
+fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow::Result<(Box<dyn Policy>, &'static str)> {
     match spec {
-        "random" => Ok(Box::new(UniformRandom::new(seed ^ 0x9e37_79b9_7f4a_7c15))),
-        "zero" => Ok(Box::new(Zero)),
-        other => bail!("--policy `{other}`: expected `random` or `zero`"),
+        "random" => return Ok((Box::new(UniformRandom::new(seed ^ 0x9e37_79b9_7f4a_7c15)), "builtin")),
+        "zero" => return Ok((Box::new(Zero), "builtin")),
+        _ => {}
+    }
+    let path = PathBuf::from(spec);
+    match backend {
+        "runtime" => Ok((Box::new(RuntimePolicy::load(&backends::sibling(&path, "safetensors"), env)?), "runtime")),
+        "onnx" => Ok((Box::new(OnnxPolicy::load(&backends::sibling(&path, "onnx"), env)?), "onnx")),
+        other => bail!("--backend `{other}`: expected `runtime` or `onnx`"),
     }
 }
 
@@ -47,8 +59,8 @@ fn run(args: Args) -> anyhow::Result<()> {
     }
     let kind: EnvKind = args.env.parse()?;
     let mjcf_dir = args.mjcf_dir.unwrap_or_else(ilq_sim::env::default_mjcf_dir);
+    let (mut policy, backend) = policy_from_arg(&args.policy, &args.backend, kind, args.seed)?;
     let mut env = Env::new(kind, &mjcf_dir, args.seed)?;
-    let mut policy = policy_from_arg(&args.policy, args.seed)?;
     let report = evaluate(&mut env, policy.as_mut(), args.episodes).context("evaluation failed")?;
 
     let scores = report.scores();
@@ -70,7 +82,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         let summary = serde_json::json!({
             "env": kind.name(),
             "policy": report.policy,
-            "backend": "builtin",
+            "backend": backend,
             "episodes": args.episodes,
             "seed": args.seed,
             "returns": report.returns,

@@ -1,0 +1,69 @@
+use core::fmt;
+
+/// A tensor or metadata name inside an error, copied so errors outlive the buffer.
+pub type Name = heapless::String<48>;
+
+pub(crate) fn name(s: &str) -> Name {
+    let mut n = Name::new();
+    for c in s.chars() {
+        if n.push(c).is_err() {
+            break;
+        }
+    }
+    n
+}
+
+/// Everything that can be wrong with an exported policy or a call to it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Error {
+    /// Shorter than the 8-byte header length, or than the header it announces.
+    Truncated { needed: usize, len: usize },
+    /// The header is not the JSON safetensors writes.
+    BadHeader,
+    /// More tensors or metadata entries than the fixed capacity.
+    TooMany { what: &'static str, capacity: usize },
+    /// A tensor of rank above 4.
+    RankTooHigh { tensor: Name },
+    UnknownDtype { tensor: Name },
+    /// `data_offsets` outside the data section, overlapping, or not the size of the shape.
+    BadOffsets { tensor: Name },
+    /// f32 data that does not start on a 4-byte boundary (align the buffer: see `Aligned`).
+    Misaligned { tensor: Name },
+    MissingTensor { tensor: Name },
+    WrongDtype { tensor: Name },
+    WrongShape { tensor: Name, expected: [usize; 2], got: [usize; 2] },
+    NotFinite { tensor: Name, index: usize },
+    MissingMetadata { key: Name },
+    BadMetadata { key: Name },
+    /// A layer wider than the policy's const capacity `W`.
+    TooWide { width: usize, capacity: usize },
+    ObsLength { expected: usize, got: usize },
+    ActionLength { expected: usize, got: usize },
+    ObsNotFinite { index: usize },
+}
+
+impl fmt::Display for Error {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Error::Truncated { needed, len } => write!(f, "truncated file: {len} bytes, the header needs {needed}"),
+            Error::BadHeader => write!(f, "the safetensors header is not valid JSON of the expected form"),
+            Error::TooMany { what, capacity } => write!(f, "more than {capacity} {what}"),
+            Error::RankTooHigh { tensor } => write!(f, "tensor `{tensor}` has rank above 4"),
+            Error::UnknownDtype { tensor } => write!(f, "tensor `{tensor}` has an unknown dtype"),
+            Error::BadOffsets { tensor } => write!(f, "tensor `{tensor}`: data_offsets do not match its shape or the file"),
+            Error::Misaligned { tensor } => write!(f, "tensor `{tensor}`: data is not 4-byte aligned in memory"),
+            Error::MissingTensor { tensor } => write!(f, "tensor `{tensor}` is missing"),
+            Error::WrongDtype { tensor } => write!(f, "tensor `{tensor}` is not F32"),
+            Error::WrongShape { tensor, expected, got } => write!(f, "tensor `{tensor}` has shape {got:?}, expected {expected:?}"),
+            Error::NotFinite { tensor, index } => write!(f, "tensor `{tensor}` element {index} is not finite"),
+            Error::MissingMetadata { key } => write!(f, "metadata `{key}` is missing"),
+            Error::BadMetadata { key } => write!(f, "metadata `{key}` has an unexpected value"),
+            Error::TooWide { width, capacity } => write!(f, "a layer is {width} wide, this build holds at most {capacity}"),
+            Error::ObsLength { expected, got } => write!(f, "observation has {got} values, the policy expects {expected}"),
+            Error::ActionLength { expected, got } => write!(f, "action buffer has {got} values, the policy writes {expected}"),
+            Error::ObsNotFinite { index } => write!(f, "observation element {index} is not finite"),
+        }
+    }
+}
+
+impl core::error::Error for Error {}

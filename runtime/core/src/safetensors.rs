@@ -1,0 +1,217 @@
+//! The safetensors format read in place: 8-byte little-endian header length, a JSON header
+//! `{"name": {"dtype", "shape", "data_offsets"}, "__metadata__": {..}}`, then the data section.
+//! Names and metadata stay borrowed from the buffer; tensors are checked against the data
+//! section (in bounds, sized like their shape, non-overlapping).
+
+use core::fmt;
+
+use serde::de::{self, Deserialize, Deserializer, IgnoredAny, MapAccess, Visitor};
+
+use crate::error::{name, Error};
+
+pub const MAX_TENSORS: usize = 32;
+pub const MAX_METADATA: usize = 16;
+pub const MAX_RANK: usize = 4;
+/// Headers above this are refused before parsing (ours are about 1 KiB).
+pub const MAX_HEADER: usize = 64 * 1024;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Dtype {
+    F64,
+    F32,
+    F16,
+    BF16,
+    I64,
+    I32,
+    I16,
+    I8,
+    U8,
+    Bool,
+}
+
+impl Dtype {
+    fn parse(s: &str) -> Option<Dtype> {
+        Some(match s {
+            "F64" => Dtype::F64,
+            "F32" => Dtype::F32,
+            "F16" => Dtype::F16,
+            "BF16" => Dtype::BF16,
+            "I64" => Dtype::I64,
+            "I32" => Dtype::I32,
+            "I16" => Dtype::I16,
+            "I8" => Dtype::I8,
+            "U8" => Dtype::U8,
+            "BOOL" => Dtype::Bool,
+            _ => return None,
+        })
+    }
+
+    pub fn size(self) -> usize {
+        match self {
+            Dtype::F64 | Dtype::I64 => 8,
+            Dtype::F32 | Dtype::I32 => 4,
+            Dtype::F16 | Dtype::BF16 | Dtype::I16 => 2,
+            Dtype::I8 | Dtype::U8 | Dtype::Bool => 1,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TensorInfo {
+    pub dtype: Dtype,
+    pub shape: heapless::Vec<usize, MAX_RANK>,
+    /// Byte range inside the data section.
+    pub start: usize,
+    pub end: usize,
+}
+
+#[derive(serde::Deserialize)]
+struct RawInfo<'a> {
+    dtype: &'a str,
+    shape: heapless::Vec<usize, 8>,
+    data_offsets: [usize; 2],
+}
+
+struct Header<'a> {
+    tensors: heapless::Vec<(&'a str, RawInfo<'a>), MAX_TENSORS>,
+    metadata: heapless::Vec<(&'a str, &'a str), MAX_METADATA>,
+    overflow: Option<&'static str>,
+}
+
+struct Metadata<'a>(heapless::Vec<(&'a str, &'a str), MAX_METADATA>, bool);
+
+impl<'de> Deserialize<'de> for Metadata<'de> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = Metadata<'de>;
+            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+                f.write_str("a map of strings")
+            }
+            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Self::Value, A::Error> {
+                let mut m = Metadata(heapless::Vec::new(), false);
+                while let Some((k, v)) = map.next_entry::<&'de str, &'de str>()? {
+                    m.1 |= m.0.push((k, v)).is_err();
+                }
+                Ok(m)
+            }
+        }
+        d.deserialize_map(V)
+    }
+}
+
+impl<'de> Deserialize<'de> for Header<'de> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = Header<'de>;
+            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+                f.write_str("a safetensors header")
+            }
+            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Self::Value, A::Error> {
+                let mut h = Header { tensors: heapless::Vec::new(), metadata: heapless::Vec::new(), overflow: None };
+                while let Some(key) = map.next_key::<&'de str>()? {
+                    if key == "__metadata__" {
+                        let m: Metadata<'de> = map.next_value()?;
+                        h.metadata = m.0;
+                        if m.1 {
+                            h.overflow = Some("metadata entries");
+                        }
+                    } else if h.tensors.len() == MAX_TENSORS {
+                        let _: IgnoredAny = map.next_value()?;
+                        h.overflow = Some("tensors");
+                    } else {
+                        let info: RawInfo<'de> = map.next_value()?;
+                        let _ = h.tensors.push((key, info));
+                    }
+                }
+                Ok(h)
+            }
+        }
+        d.deserialize_map(V).map_err(|e: D::Error| de::Error::custom(e))
+    }
+}
+
+/// A parsed safetensors buffer; tensors and metadata borrow from it.
+#[derive(Debug)]
+pub struct SafeTensors<'a> {
+    tensors: heapless::Vec<(&'a str, TensorInfo), MAX_TENSORS>,
+    metadata: heapless::Vec<(&'a str, &'a str), MAX_METADATA>,
+    data: &'a [u8],
+}
+
+impl<'a> SafeTensors<'a> {
+    pub fn parse(buf: &'a [u8]) -> Result<SafeTensors<'a>, Error> {
+        let len_bytes: [u8; 8] = buf.get(..8).and_then(|b| b.try_into().ok()).ok_or(Error::Truncated { needed: 8, len: buf.len() })?;
+        let n = u64::from_le_bytes(len_bytes);
+        if n > MAX_HEADER as u64 {
+            return Err(Error::BadHeader);
+        }
+        let header_end = 8 + n as usize;
+        let header = buf.get(8..header_end).ok_or(Error::Truncated { needed: header_end, len: buf.len() })?;
+        // The writer pads the header with spaces to an 8-byte boundary.
+        let json_len = header.iter().rposition(|&b| b != b' ').map_or(0, |i| i + 1);
+        let (h, _): (Header<'a>, usize) = serde_json_core::from_slice(&header[..json_len]).map_err(|_| Error::BadHeader)?;
+        if let Some(what) = h.overflow {
+            let capacity = if what == "tensors" { MAX_TENSORS } else { MAX_METADATA };
+            return Err(Error::TooMany { what, capacity });
+        }
+        let data = &buf[header_end..];
+        let mut tensors: heapless::Vec<(&'a str, TensorInfo), MAX_TENSORS> = heapless::Vec::new();
+        for (tname, raw) in h.tensors {
+            let dtype = Dtype::parse(raw.dtype).ok_or_else(|| Error::UnknownDtype { tensor: name(tname) })?;
+            if raw.shape.len() > MAX_RANK {
+                return Err(Error::RankTooHigh { tensor: name(tname) });
+            }
+            let numel = raw.shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d));
+            let [start, end] = raw.data_offsets;
+            let sized = numel.and_then(|n| n.checked_mul(dtype.size())) == Some(end.wrapping_sub(start));
+            if start > end || end > data.len() || !sized {
+                return Err(Error::BadOffsets { tensor: name(tname) });
+            }
+            if tensors.iter().any(|(_, t)| start < t.end && t.start < end) {
+                return Err(Error::BadOffsets { tensor: name(tname) });
+            }
+            let shape = raw.shape.iter().copied().collect();
+            let _ = tensors.push((tname, TensorInfo { dtype, shape, start, end }));
+        }
+        Ok(SafeTensors { tensors, metadata: h.metadata, data })
+    }
+
+    pub fn tensors(&self) -> impl Iterator<Item = (&'a str, &TensorInfo)> {
+        self.tensors.iter().map(|(n, t)| (*n, t))
+    }
+
+    pub fn info(&self, tensor: &str) -> Option<&TensorInfo> {
+        self.tensors.iter().find(|(n, _)| *n == tensor).map(|(_, t)| t)
+    }
+
+    pub fn metadata(&self, key: &str) -> Option<&'a str> {
+        self.metadata.iter().find(|(k, _)| *k == key).map(|(_, v)| *v)
+    }
+
+    /// The f32 elements of `tensor`, viewed in place (the data must be 4-byte aligned in
+    /// memory) and checked to be finite.
+    pub fn f32s(&self, tensor: &str) -> Result<(&'a [f32], &TensorInfo), Error> {
+        let info = self.info(tensor).ok_or_else(|| Error::MissingTensor { tensor: name(tensor) })?;
+        if info.dtype != Dtype::F32 || cfg!(target_endian = "big") {
+            return Err(Error::WrongDtype { tensor: name(tensor) });
+        }
+        let bytes: &'a [u8] = &self.data[info.start..info.end];
+        // SAFETY: every bit pattern is a valid f32; the prefix/suffix check below rejects any
+        // misalignment, so the middle covers all bytes.
+        let (pre, values, post) = unsafe { bytes.align_to::<f32>() };
+        if !pre.is_empty() || !post.is_empty() {
+            return Err(Error::Misaligned { tensor: name(tensor) });
+        }
+        if let Some(index) = values.iter().position(|v| !v.is_finite()) {
+            return Err(Error::NotFinite { tensor: name(tensor), index });
+        }
+        Ok((values, info))
+    }
+}
+
+/// A byte buffer with the 8-byte alignment zero-copy f32 views need (`include_bytes!` only
+/// guarantees 1): `static POLICY: &Aligned<[u8]> = &Aligned(*include_bytes!("policy.safetensors"));`
+#[repr(C, align(8))]
+pub struct Aligned<T: ?Sized>(pub T);
