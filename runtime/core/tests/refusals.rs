@@ -1,0 +1,91 @@
+//! Every way an exported policy file can be wrong gets its own typed error.
+
+mod common;
+
+use ilq_core::{Error, Policy};
+
+fn load(file: &[u8]) -> Result<Policy<'static, 64>, Error> {
+    // Leaks one small aligned copy per call: fine in a test, keeps the borrow simple.
+    let words: &'static [u64] = Box::leak(common::aligned(file).into_boxed_slice());
+    Policy::<64>::load(common::as_bytes(words, file.len()))
+}
+
+fn small(edit: impl FnOnce(&mut Vec<(String, Vec<usize>, Vec<f32>)>, &mut std::collections::HashMap<String, String>)) -> Vec<u8> {
+    common::policy_file(5, &[8, 8], 2, edit)
+}
+
+#[test]
+fn a_good_file_loads_and_runs() {
+    let p = load(&small(|_, _| {})).unwrap();
+    assert_eq!((p.obs_dim(), p.act_dim(), p.env()), (5, 2, "hopper"));
+    let mut a = [0.0f32; 2];
+    p.forward(&[0.1, 0.2, 0.3, 0.4, 0.5], &mut a).unwrap();
+    assert!(a.iter().all(|v| v.abs() < 1.0));
+}
+
+#[test]
+fn truncated_files() {
+    let f = small(|_, _| {});
+    assert!(matches!(load(&f[..4]), Err(Error::Truncated { needed: 8, len: 4 })));
+    assert!(matches!(load(&f[..20]), Err(Error::Truncated { .. })));
+    // Header intact, data cut: the tensors' offsets run past the end.
+    let header_len = u64::from_le_bytes(f[..8].try_into().unwrap()) as usize;
+    assert!(matches!(load(&f[..8 + header_len + 10]), Err(Error::BadOffsets { .. })));
+}
+
+#[test]
+fn bad_json_and_bad_offsets() {
+    let mut f = small(|_, _| {});
+    f[9] = b'#';
+    assert_eq!(load(&f).unwrap_err(), Error::BadHeader);
+    // An absurd header length.
+    let mut g = small(|_, _| {});
+    g[..8].copy_from_slice(&u64::MAX.to_le_bytes());
+    assert_eq!(load(&g).unwrap_err(), Error::BadHeader);
+}
+
+#[test]
+fn wrong_shapes_and_missing_tensors() {
+    let e = load(&small(|t, _| t.retain(|(n, _, _)| n != "obs_std"))).unwrap_err();
+    assert_eq!(e.to_string(), "tensor `obs_std` is missing");
+    let e = load(&small(|t, _| {
+        let k = t.iter_mut().find(|(n, _, _)| n == "layers.1.kernel").unwrap();
+        k.1 = vec![4, 16];
+    }))
+    .unwrap_err();
+    assert_eq!(e.to_string(), "tensor `layers.1.kernel` has shape [4, 16], expected [8, 16]");
+}
+
+#[test]
+fn non_finite_weights() {
+    let e = load(&small(|t, _| t.iter_mut().find(|(n, _, _)| n == "layers.0.bias").unwrap().2[3] = f32::NAN)).unwrap_err();
+    assert_eq!(e.to_string(), "tensor `layers.0.bias` element 3 is not finite");
+}
+
+#[test]
+fn misaligned_buffers() {
+    let f = small(|_, _| {});
+    let words = common::aligned(&[&[0u8][..], &f].concat());
+    let shifted = &common::as_bytes(&words, f.len() + 1)[1..];
+    assert!(matches!(Policy::<64>::load(shifted), Err(Error::Misaligned { .. })));
+}
+
+#[test]
+fn metadata_and_capacity() {
+    let e = load(&small(|_, m| {
+        m.insert("format".into(), "other/2".into());
+    }))
+    .unwrap_err();
+    assert_eq!(e.to_string(), "metadata `format` has an unexpected value");
+    let e = load(&common::policy_file(5, &[100], 2, |_, _| {})).unwrap_err();
+    assert_eq!(e, Error::TooWide { width: 100, capacity: 64 });
+}
+
+#[test]
+fn bad_calls() {
+    let p = load(&small(|_, _| {})).unwrap();
+    let mut a = [0.0f32; 2];
+    assert_eq!(p.forward(&[0.0; 4], &mut a).unwrap_err(), Error::ObsLength { expected: 5, got: 4 });
+    assert_eq!(p.forward(&[0.0; 5], &mut [0.0; 3]).unwrap_err(), Error::ActionLength { expected: 2, got: 3 });
+    assert_eq!(p.forward(&[0.0, f32::INFINITY, 0.0, 0.0, 0.0], &mut a).unwrap_err(), Error::ObsNotFinite { index: 1 });
+}

@@ -1,0 +1,82 @@
+//! An exported actor computes the same function in libtorch (the trainer), ONNX Runtime and
+//! ilq-core: within 1e-5 on 1000 random observations, for every env, with a non-trivial
+//! observation normalisation and action bounds (so the ONNX folding is exercised too).
+
+use ilq_sim::backends::{OnnxPolicy, RuntimePolicy};
+use ilq_sim::{EnvKind, Policy};
+use ilq_trainer::actor::ActorFile;
+use ilq_trainer::export::ExportedPolicy;
+use ilq_trainer::nets::GaussianActor;
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+fn random_actor(env: EnvKind, hidden: &[i64], seed: i64) -> ActorFile {
+    tch::manual_seed(seed);
+    let vs = VarStore::new(Device::Cpu);
+    let actor = GaussianActor::new(&vs.root(), env.obs_dim() as i64, hidden, env.act_dim() as i64);
+    ActorFile { env, hidden: hidden.to_vec(), vs, actor, metadata: Default::default() }
+}
+
+/// The trainer's deterministic action, with the exported normalisation and bounds applied.
+fn torch_actions(a: &ActorFile, p: &ExportedPolicy, obs: &Tensor) -> Tensor {
+    let mean = Tensor::from_slice(&p.obs_mean);
+    let std = Tensor::from_slice(&p.obs_std);
+    let (lo, hi) = (Tensor::from_slice(&p.action_low), Tensor::from_slice(&p.action_high));
+    let y = tch::no_grad(|| a.actor.deterministic(&((obs - mean) / std)));
+    &lo + (y + 1.0) * 0.5 * (hi - &lo)
+}
+
+#[test]
+fn tch_onnx_and_the_runtime_agree_to_1e5() {
+    let dir = std::env::temp_dir().join(format!("ilq-export-test-{}", std::process::id()));
+    for (i, env) in EnvKind::ALL.into_iter().enumerate() {
+        let actor = random_actor(env, &[256, 256, 256], i as i64);
+        let (o, a) = (env.obs_dim(), env.act_dim());
+        let mut p = ExportedPolicy::from_actor(&actor, Some(((0..o).map(|j| j as f32 * 0.1).collect(), (0..o).map(|j| 0.5 + j as f32 * 0.05).collect())));
+        p.action_low = (0..a).map(|j| -1.0 - j as f32 * 0.1).collect();
+        p.action_high = (0..a).map(|j| 0.5 + j as f32 * 0.2).collect();
+        let prefix = dir.join(env.name());
+        let (st, onnx) = p.write(&prefix).unwrap();
+
+        let obs = Tensor::randn([1000, o as i64], (Kind::Float, Device::Cpu)) * 3.0;
+        let expect = Vec::<f32>::try_from(torch_actions(&actor, &p, &obs).view([-1])).unwrap();
+        let obs_v = Vec::<f32>::try_from(obs.view([-1])).unwrap();
+
+        let mut onnx_policy = OnnxPolicy::load(&onnx, env).unwrap();
+        let mut onnx_out = vec![0.0f32; 1000 * a];
+        onnx_policy.run_batch(&obs_v, &mut onnx_out).unwrap();
+
+        let mut runtime = RuntimePolicy::load(&st, env).unwrap();
+        let (mut worst_onnx, mut worst_rt) = (0.0f32, 0.0f32);
+        let mut act = vec![0.0f64; a];
+        for r in 0..1000 {
+            let row: Vec<f64> = obs_v[r * o..(r + 1) * o].iter().map(|&v| v as f64).collect();
+            runtime.act(&row, &mut act).unwrap();
+            for j in 0..a {
+                let e = expect[r * a + j];
+                worst_rt = worst_rt.max((act[j] as f32 - e).abs());
+                worst_onnx = worst_onnx.max((onnx_out[r * a + j] - e).abs());
+            }
+        }
+        eprintln!("{env}: max |runtime - tch| {worst_rt:e}, max |onnx - tch| {worst_onnx:e}");
+        assert!(worst_rt <= 1e-5 && worst_onnx <= 1e-5, "{env}: runtime {worst_rt}, onnx {worst_onnx}");
+    }
+}
+
+#[test]
+fn the_scalar_and_simd_kernels_agree() {
+    let actor = random_actor(EnvKind::Walker2d, &[256, 256], 7);
+    let p = ExportedPolicy::from_actor(&actor, None);
+    let dir = std::env::temp_dir().join(format!("ilq-kernel-test-{}", std::process::id()));
+    let (st, _) = p.write(&dir.join("walker")).unwrap();
+    let rt = RuntimePolicy::load(&st, EnvKind::Walker2d).unwrap();
+    let fast = rt.core().clone();
+    let scalar = rt.core().clone().with_kernel(ilq_core::Kernel::Scalar).unwrap();
+    let obs: Vec<f32> = (0..17).map(|i| (i as f32 * 0.7).sin() * 2.0).collect();
+    let (mut a, mut b) = ([0.0f32; 6], [0.0f32; 6]);
+    fast.forward(&obs, &mut a).unwrap();
+    scalar.forward(&obs, &mut b).unwrap();
+    for j in 0..6 {
+        assert!((a[j] - b[j]).abs() < 1e-5, "{:?} vs {:?}", a, b);
+    }
+}
