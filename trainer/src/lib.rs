@@ -1,8 +1,10 @@
 //! The trainer: everything that needs libtorch.
 
 pub mod actor;
+pub mod alloc_count;
 pub mod atomic;
 pub mod behavior;
+pub mod bench;
 pub mod checkpoint;
 pub mod collect;
 pub mod dataset;

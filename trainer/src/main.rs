@@ -61,6 +61,23 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Batch-1 and batch-256 latency of an exported policy in the runtime, ONNX Runtime and libtorch.
+    Bench {
+        /// The export prefix (PREFIX.safetensors and PREFIX.onnx).
+        #[arg(long)]
+        policy: PathBuf,
+        /// The env the policy is for (default: the policy's metadata).
+        #[arg(long)]
+        env: Option<String>,
+        #[arg(long, default_value_t = 20)]
+        rounds: usize,
+        /// Batch-1 calls per backend per round (batch 256: a sixteenth).
+        #[arg(long, default_value_t = 500)]
+        calls: usize,
+        /// One JSON array on the last line of stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Inspect D4RL-format files.
     Dataset {
         #[command(subcommand)]
@@ -182,6 +199,21 @@ fn export_cmd(checkpoint: &std::path::Path, out: &std::path::Path) -> anyhow::Re
     Ok(())
 }
 
+fn bench_cmd(prefix: &std::path::Path, env: Option<String>, rounds: usize, calls: usize, json: bool) -> anyhow::Result<()> {
+    let st = ilq_sim::backends::sibling(prefix, "safetensors");
+    let env: EnvKind = match env {
+        Some(e) => e.parse()?,
+        None => ilq_trainer::checkpoint::Tensors::load(&st)?.meta("env")?.parse()?,
+    };
+    tch::set_num_threads(1);
+    let rows = ilq_trainer::bench::run(prefix, env, rounds.max(1), calls.max(1), 200)?;
+    ilq_trainer::bench::print(&rows);
+    if json {
+        println!("{}", ilq_trainer::bench::to_json(&rows));
+    }
+    Ok(())
+}
+
 fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
     match cmd {
         DatasetCommand::Info { file, env, json } => {
@@ -237,6 +269,9 @@ fn info(json: bool, malloc_tuned: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
+#[global_allocator]
+static ALLOC: ilq_trainer::alloc_count::Counting = ilq_trainer::alloc_count::Counting;
+
 fn main() -> ExitCode {
     let malloc_tuned = malloc::tune();
     let cli = Cli::parse();
@@ -247,6 +282,7 @@ fn main() -> ExitCode {
         Command::Collect { env, level, out, transitions, seed, behavior, quiet } => collect_cmd(env, level, out, transitions, seed, behavior, quiet),
         Command::Dataset { command } => dataset_cmd(command),
         Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
+        Command::Bench { policy, env, rounds, calls, json } => bench_cmd(&policy, env, rounds, calls, json),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

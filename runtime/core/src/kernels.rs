@@ -49,55 +49,60 @@ fn scalar(kernel: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], relu: bool) {
 mod avx2 {
     use core::arch::x86_64::*;
 
-    /// Outputs per register block: 8 accumulators of 8 lanes stay in registers across all inputs.
-    const TILE: usize = 64;
+    /// Input rows folded into `y` per pass: each weight is used once per call, so the layer
+    /// streams its kernel from cache; walking four rows in memory order keeps the prefetchers
+    /// fed and spends one load and one store of `y` per four FMAs.
+    const ROWS: usize = 4;
 
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn dense(kernel: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], relu: bool) {
         let (out, inp) = (bias.len(), x.len());
         debug_assert!(kernel.len() == inp * out && y.len() >= out);
-        let k = kernel.as_ptr();
-        let zero = _mm256_setzero_ps();
-        let mut o = 0;
-        // SAFETY (all loads and stores below): o + 8 * lanes <= out and i < inp keep every
-        // offset i * out + o + .. inside `kernel` (inp * out) and `bias`/`y` (out).
-        while o + TILE <= out {
+        let y = &mut y[..out];
+        y.copy_from_slice(bias);
+        let (k, yp) = (kernel.as_ptr(), y.as_mut_ptr());
+        let vec_end = out - out % 8;
+        let mut i = 0;
+        // SAFETY (all loads and stores below): o + 8 <= vec_end <= out and i + ROWS <= inp keep
+        // every offset (i + r) * out + o + 7 inside `kernel` (inp * out) and o + 7 inside `y`.
+        while i + ROWS <= inp {
             unsafe {
-                let mut acc = [zero; 8];
-                for (j, a) in acc.iter_mut().enumerate() {
-                    *a = _mm256_loadu_ps(bias.as_ptr().add(o + 8 * j));
-                }
-                for (i, &xi) in x.iter().enumerate() {
-                    let xb = _mm256_set1_ps(xi);
-                    let row = k.add(i * out + o);
-                    for (j, a) in acc.iter_mut().enumerate() {
-                        *a = _mm256_fmadd_ps(xb, _mm256_loadu_ps(row.add(8 * j)), *a);
+                let xs = [_mm256_set1_ps(x[i]), _mm256_set1_ps(x[i + 1]), _mm256_set1_ps(x[i + 2]), _mm256_set1_ps(x[i + 3])];
+                let rows = [k.add(i * out), k.add((i + 1) * out), k.add((i + 2) * out), k.add((i + 3) * out)];
+                let mut o = 0;
+                while o < vec_end {
+                    let mut acc = _mm256_loadu_ps(yp.add(o));
+                    for r in 0..ROWS {
+                        acc = _mm256_fmadd_ps(xs[r], _mm256_loadu_ps(rows[r].add(o)), acc);
                     }
-                }
-                for (j, a) in acc.iter().enumerate() {
-                    let v = if relu { _mm256_max_ps(*a, zero) } else { *a };
-                    _mm256_storeu_ps(y.as_mut_ptr().add(o + 8 * j), v);
+                    _mm256_storeu_ps(yp.add(o), acc);
+                    o += 8;
                 }
             }
-            o += TILE;
+            for o in vec_end..out {
+                y[o] += (0..ROWS).map(|r| x[i + r] * kernel[(i + r) * out + o]).sum::<f32>();
+            }
+            i += ROWS;
         }
-        while o + 8 <= out {
+        while i < inp {
             unsafe {
-                let mut a = _mm256_loadu_ps(bias.as_ptr().add(o));
-                for (i, &xi) in x.iter().enumerate() {
-                    a = _mm256_fmadd_ps(_mm256_set1_ps(xi), _mm256_loadu_ps(k.add(i * out + o)), a);
+                let xb = _mm256_set1_ps(x[i]);
+                let row = k.add(i * out);
+                let mut o = 0;
+                while o < vec_end {
+                    _mm256_storeu_ps(yp.add(o), _mm256_fmadd_ps(xb, _mm256_loadu_ps(row.add(o)), _mm256_loadu_ps(yp.add(o))));
+                    o += 8;
                 }
-                let v = if relu { _mm256_max_ps(a, zero) } else { a };
-                _mm256_storeu_ps(y.as_mut_ptr().add(o), v);
             }
-            o += 8;
+            for o in vec_end..out {
+                y[o] += x[i] * kernel[i * out + o];
+            }
+            i += 1;
         }
-        for j in o..out {
-            let mut s = bias[j];
-            for (i, &xi) in x.iter().enumerate() {
-                s += xi * kernel[i * out + j];
+        if relu {
+            for v in y.iter_mut() {
+                *v = v.max(0.0);
             }
-            y[j] = if relu { s.max(0.0) } else { s };
         }
     }
 }

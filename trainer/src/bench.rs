@@ -1,0 +1,155 @@
+//! `ilq bench`: batch-1 and batch-256 actor inference of one exported policy in the runtime
+//! (ilq-core), ONNX Runtime (one thread) and libtorch, interleaved in rounds after a warm-up.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Context;
+use ilq_sim::backends::{self, OnnxPolicy, RuntimePolicy};
+use ilq_sim::latency::percentile_sorted;
+use ilq_sim::EnvKind;
+use serde::Serialize;
+use tch::Tensor;
+
+use crate::alloc_count;
+use crate::checkpoint::Tensors;
+
+/// One line of the report.
+#[derive(Clone, Debug, Serialize)]
+pub struct Row {
+    pub backend: &'static str,
+    pub batch: usize,
+    pub p50_us: f64,
+    pub p99_us: f64,
+    /// Rust-heap allocations per call (libtorch and ONNX Runtime allocate in C++, unseen here).
+    pub allocs_per_call: f64,
+    pub calls: usize,
+}
+
+/// The exported function in libtorch: `h = relu(h K + b)`, tanh, bounds.
+struct TchPolicy {
+    layers: Vec<(Tensor, Tensor)>,
+    mean: Tensor,
+    std: Tensor,
+    low: Tensor,
+    high: Tensor,
+}
+
+impl TchPolicy {
+    fn load(path: &Path) -> anyhow::Result<TchPolicy> {
+        let t = Tensors::load(path)?;
+        let n: usize = t.meta_parse("layers")?;
+        let get = |name: &str| t.tensors.get(name).map(|x| x.shallow_clone()).with_context(|| format!("{}: `{name}` is missing", path.display()));
+        let layers = (0..n).map(|i| Ok((get(&format!("layers.{i}.kernel"))?, get(&format!("layers.{i}.bias"))?))).collect::<anyhow::Result<_>>()?;
+        Ok(TchPolicy { layers, mean: get("obs_mean")?, std: get("obs_std")?, low: get("action_low")?, high: get("action_high")? })
+    }
+
+    fn forward(&self, obs: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let mut h = (obs - &self.mean) / &self.std;
+            let last = self.layers.len() - 1;
+            for (i, (k, b)) in self.layers.iter().enumerate() {
+                h = b.addmm(&h, k);
+                if i < last {
+                    h = h.relu();
+                }
+            }
+            &self.low + (h.tanh() + 1.0) * 0.5 * (&self.high - &self.low)
+        })
+    }
+}
+
+/// Everything the timed calls touch, allocated once.
+struct Bench {
+    runtime: RuntimePolicy,
+    onnx: OnnxPolicy,
+    torch: TchPolicy,
+    obs: Vec<f32>,
+    out: Vec<f32>,
+    obs_t1: Tensor,
+    obs_t256: Tensor,
+    o: usize,
+    a: usize,
+}
+
+const CASES: [(&str, usize); 6] = [("runtime", 1), ("onnx", 1), ("tch", 1), ("runtime", 256), ("onnx", 256), ("tch", 256)];
+
+impl Bench {
+    fn call(&mut self, backend: &str, batch: usize) -> anyhow::Result<()> {
+        let (o, a) = (self.o, self.a);
+        match (backend, batch) {
+            ("runtime", 1) => self.runtime.core().forward(&self.obs[..o], &mut self.out[..a])?,
+            ("runtime", _) => {
+                let core = self.runtime.core();
+                for (x, y) in self.obs.chunks_exact(o).zip(self.out.chunks_exact_mut(a)) {
+                    core.forward(x, y)?;
+                }
+            }
+            ("onnx", n) => self.onnx.run_batch(&self.obs[..n * o], &mut self.out[..n * a]).map_err(|e| anyhow::anyhow!("{e}"))?,
+            (_, n) => {
+                let y = self.torch.forward(if n == 1 { &self.obs_t1 } else { &self.obs_t256 });
+                let _ = y.double_value(&[0, 0]);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Times `rounds` x `per_round` calls of each backend and batch size, interleaved.
+pub fn run(prefix: &Path, env: EnvKind, rounds: usize, per_round: usize, warmup: usize) -> anyhow::Result<Vec<Row>> {
+    let st = backends::sibling(prefix, "safetensors");
+    let (o, a) = (env.obs_dim(), env.act_dim());
+    let obs: Vec<f32> = (0..256 * o).map(|i| ((i * 2654435761usize % 1000) as f32 / 250.0) - 2.0).collect();
+    let mut b = Bench {
+        runtime: RuntimePolicy::load(&st, env)?,
+        onnx: OnnxPolicy::load(&backends::sibling(prefix, "onnx"), env)?,
+        torch: TchPolicy::load(&st)?,
+        obs_t1: Tensor::from_slice(&obs[..o]).reshape([1, o as i64]),
+        obs_t256: Tensor::from_slice(&obs).reshape([256, o as i64]),
+        obs,
+        out: vec![0.0; 256 * a],
+        o,
+        a,
+    };
+    let mut samples: Vec<Vec<u64>> = vec![Vec::with_capacity(rounds * per_round); CASES.len()];
+    let mut allocs = [0usize; CASES.len()];
+    for (backend, batch) in CASES {
+        for _ in 0..warmup {
+            b.call(backend, batch)?;
+        }
+    }
+    for _ in 0..rounds {
+        for (i, (backend, batch)) in CASES.into_iter().enumerate() {
+            let n = if batch == 1 { per_round } else { (per_round / 16).max(10) };
+            for _ in 0..n {
+                let t0 = Instant::now();
+                let (r, k) = alloc_count::counted(|| b.call(backend, batch));
+                samples[i].push(t0.elapsed().as_nanos() as u64);
+                allocs[i] += k;
+                r?;
+            }
+        }
+    }
+    Ok(CASES
+        .iter()
+        .zip(samples.iter_mut())
+        .zip(allocs)
+        .map(|(((backend, batch), s), k)| {
+            s.sort_unstable();
+            let us = |q| percentile_sorted(s, q).unwrap_or(0) as f64 / 1e3;
+            Row { backend, batch: *batch, p50_us: us(0.5), p99_us: us(0.99), allocs_per_call: k as f64 / s.len() as f64, calls: s.len() }
+        })
+        .collect())
+}
+
+pub fn print(rows: &[Row]) {
+    println!("{:>8} {:>6} {:>10} {:>10} {:>8}", "backend", "batch", "p50 us", "p99 us", "allocs");
+    for r in rows {
+        println!("{:>8} {:>6} {:>10.2} {:>10.2} {:>8.1}", r.backend, r.batch, r.p50_us, r.p99_us, r.allocs_per_call);
+    }
+}
+
+pub fn to_json(rows: &[Row]) -> String {
+    serde_json::to_string(rows).expect("rows serialise")
+}
+
