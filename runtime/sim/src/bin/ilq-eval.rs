@@ -27,7 +27,8 @@ struct Args {
     env: String,
     #[arg(long, default_value_t = 10)]
     episodes: usize,
-    /// Seeds the initial states (and the random policy).
+    /// Seeds the initial states (and the random policy): episode i starts from the i-th reset
+    /// of this seed, as in the trainer's evaluations (behavior runs evaluate with seed + 1000003).
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Folder with hopper.xml, half_cheetah.xml and walker2d.xml (default: .deps/mjcf of this checkout).
@@ -61,6 +62,8 @@ fn run(args: Args) -> anyhow::Result<()> {
     let mjcf_dir = args.mjcf_dir.unwrap_or_else(ilq_sim::env::default_mjcf_dir);
     let (mut policy, backend) = policy_from_arg(&args.policy, &args.backend, kind, args.seed)?;
     let mut env = Env::new(kind, &mjcf_dir, args.seed)?;
+    // Episode i starts from the i-th reset draw of --seed, as the trainer's evaluations do.
+    env.reseed(args.seed);
     let report = evaluate(&mut env, policy.as_mut(), args.episodes).context("evaluation failed")?;
 
     let scores = report.scores();
