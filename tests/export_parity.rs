@@ -80,3 +80,22 @@ fn the_scalar_and_simd_kernels_agree() {
         assert!((a[j] - b[j]).abs() < 1e-5, "{:?} vs {:?}", a, b);
     }
 }
+
+#[test]
+fn an_exported_policy_scores_what_the_trainer_measured() {
+    let dir = std::env::temp_dir().join(format!("ilq-export-eval-test-{}", std::process::id()));
+    let mjcf = ilq_sim::env::default_mjcf_dir();
+    for env in EnvKind::ALL {
+        let actor = random_actor(env, &[64, 64], 11);
+        let (st, onnx) = ExportedPolicy::from_actor(&actor, None).write(&dir.join(env.name())).unwrap();
+        let mut torch = ilq_trainer::actor::TorchPolicy { actor: &actor.actor, device: Device::Cpu, name: "tch".into() };
+        let trainer = ilq_sim::eval::evaluate_seeded(env, &mjcf, 1_000_003, &mut torch, 3).unwrap();
+        for mut exported in [Box::new(RuntimePolicy::load(&st, env).unwrap()) as Box<dyn Policy>, Box::new(OnnxPolicy::load(&onnx, env).unwrap())] {
+            let r = ilq_sim::eval::evaluate_seeded(env, &mjcf, 1_000_003, exported.as_mut(), 3).unwrap();
+            assert_eq!(r.lengths, trainer.lengths, "{env} {}", exported.name());
+            for (a, b) in r.returns.iter().zip(&trainer.returns) {
+                assert!((a - b).abs() <= 1e-3 * b.abs().max(1.0), "{env} {}: {a} vs {b}", exported.name());
+            }
+        }
+    }
+}

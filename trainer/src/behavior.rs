@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use tch::Device;
 
 use crate::actor::{self, TorchPolicy};
-use crate::collect::{self, Sample};
+use crate::collect::{self, to_f32, Sample};
 use crate::checkpoint::Tensors;
 use crate::replay::Replay;
 use crate::rng::{RngState, TrainRng};
@@ -75,6 +75,11 @@ pub struct CheckpointInfo {
     pub wall_seconds: f64,
 }
 
+/// The seed of a run's evaluations (`ilq-eval --seed` reproduces them).
+pub fn eval_seed(cfg: &BehaviorConfig) -> u64 {
+    cfg.seed.wrapping_add(1_000_003)
+}
+
 pub fn actor_path(dir: &Path, step: usize) -> PathBuf {
     dir.join(format!("actor-{step:07}.safetensors"))
 }
@@ -106,10 +111,6 @@ pub fn read_config(dir: &Path) -> anyhow::Result<BehaviorConfig> {
 
 fn write_json(path: &Path, v: &impl Serialize) -> anyhow::Result<()> {
     crate::atomic::write(path, serde_json::to_string_pretty(v)?.as_bytes()).with_context(|| format!("{}", path.display()))
-}
-
-fn to_f32(x: &[f64]) -> Vec<f32> {
-    x.iter().map(|&v| v as f32).collect()
 }
 
 /// Replays the training-time interaction of `dir`'s run for steps `[0, upto)`: each interval
@@ -169,7 +170,6 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
     }
 
     let mut env = Env::new(cfg.env, mjcf_dir, cfg.seed ^ step as u64)?;
-    let mut eval_env = Env::new(cfg.env, mjcf_dir, 0)?;
     let mut obs = to_f32(env.obs());
     let (mut ep_return, mut recent_returns) = (0.0f64, Vec::<f64>::new());
     let bar = crate::progress::bar(cfg.total_steps as u64, progress);
@@ -188,9 +188,8 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
             let wall = wall_before + t0.elapsed().as_secs_f64();
             let path = actor_path(dir, step);
             actor::save(&path, &sac.actor_vs, cfg.env, &cfg.sac.hidden, &[("step", step.to_string()), ("algorithm", "sac-behavior".into())])?;
-            eval_env.reseed(cfg.seed.wrapping_add(1_000_003));
             let mut policy = TorchPolicy { actor: &sac.actor, device, name: format!("sac@{step}") };
-            let report = ilq_sim::evaluate(&mut eval_env, &mut policy, cfg.eval_episodes)?;
+            let report = ilq_sim::eval::evaluate_seeded(cfg.env, mjcf_dir, eval_seed(cfg), &mut policy, cfg.eval_episodes)?;
             let (rm, rs) = mean_std(&report.returns);
             let (sm, ss) = mean_std(&report.scores());
             let info = CheckpointInfo { step, eval_episodes: cfg.eval_episodes, eval_return_mean: rm, eval_return_std: rs, eval_score_mean: sm, eval_score_std: ss, wall_seconds: wall };

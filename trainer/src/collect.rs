@@ -91,7 +91,7 @@ pub fn act(actor: Option<&GaussianActor>, obs: &[f32], act_dim: usize, rng: &mut
     }
 }
 
-fn to_f32(x: &[f64]) -> Vec<f32> {
+pub(crate) fn to_f32(x: &[f64]) -> Vec<f32> {
     x.iter().map(|&v| v as f32).collect()
 }
 

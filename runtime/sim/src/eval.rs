@@ -60,6 +60,15 @@ impl EvalReport {
     }
 }
 
+/// The evaluation protocol every score here is measured with: a fresh env whose episode `i`
+/// starts from the `i`-th reset draw of `seed`. `ilq-eval --seed S` and the trainers'
+/// periodic evaluations both go through it, so their numbers are comparable.
+pub fn evaluate_seeded(kind: crate::EnvKind, mjcf_dir: &std::path::Path, seed: u64, policy: &mut dyn Policy, episodes: usize) -> Result<EvalReport, EvalError> {
+    let mut env = Env::new(kind, mjcf_dir, seed)?;
+    env.reseed(seed);
+    evaluate(&mut env, policy, episodes)
+}
+
 /// Runs `episodes` episodes from `env`'s seeded resets. The env's own seed decides the initial
 /// states, so two policies evaluated from envs with the same seed start from the same states.
 pub fn evaluate(env: &mut Env, policy: &mut dyn Policy, episodes: usize) -> Result<EvalReport, EvalError> {

@@ -8,7 +8,8 @@ use clap::Parser;
 use ilq_sim::eval::mean_std;
 use ilq_sim::backends::{self, OnnxPolicy, RuntimePolicy};
 use ilq_sim::policy::{UniformRandom, Zero};
-use ilq_sim::{evaluate, Env, EnvKind, Policy};
+use ilq_sim::eval::evaluate_seeded;
+use ilq_sim::{EnvKind, Policy};
 
 /// Runs deterministic episodes of a policy and reports returns, D4RL normalized scores, env
 /// throughput and the policy's per-step latency.
@@ -61,10 +62,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     let kind: EnvKind = args.env.parse()?;
     let mjcf_dir = args.mjcf_dir.unwrap_or_else(ilq_sim::env::default_mjcf_dir);
     let (mut policy, backend) = policy_from_arg(&args.policy, &args.backend, kind, args.seed)?;
-    let mut env = Env::new(kind, &mjcf_dir, args.seed)?;
-    // Episode i starts from the i-th reset draw of --seed, as the trainer's evaluations do.
-    env.reseed(args.seed);
-    let report = evaluate(&mut env, policy.as_mut(), args.episodes).context("evaluation failed")?;
+    let report = evaluate_seeded(kind, &mjcf_dir, args.seed, policy.as_mut(), args.episodes).context("evaluation failed")?;
 
     let scores = report.scores();
     for (i, (r, (s, len))) in report.returns.iter().zip(scores.iter().zip(&report.lengths)).enumerate() {
