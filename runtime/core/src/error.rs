@@ -40,6 +40,10 @@ pub enum Error {
     ObsLength { expected: usize, got: usize },
     ActionLength { expected: usize, got: usize },
     ObsNotFinite { index: usize },
+    /// `action_low[index] >= action_high[index]`, or their range overflows f32.
+    BadActionBounds { index: usize },
+    /// The network overflowed (huge weights): no action is written rather than a NaN or inf.
+    ActionNotFinite { index: usize },
 }
 
 impl fmt::Display for Error {
@@ -62,6 +66,8 @@ impl fmt::Display for Error {
             Error::ObsLength { expected, got } => write!(f, "observation has {got} values, the policy expects {expected}"),
             Error::ActionLength { expected, got } => write!(f, "action buffer has {got} values, the policy writes {expected}"),
             Error::ObsNotFinite { index } => write!(f, "observation element {index} is not finite"),
+            Error::BadActionBounds { index } => write!(f, "action bound {index}: expected action_low < action_high with a finite range"),
+            Error::ActionNotFinite { index } => write!(f, "action element {index} overflowed to a non-finite value; nothing was written"),
         }
     }
 }

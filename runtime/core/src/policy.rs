@@ -107,12 +107,16 @@ impl<'a, const W: usize> Policy<'a, W> {
         if let Some(index) = obs_std.iter().position(|&s| s <= 0.0) {
             return Err(Error::NotFinite { tensor: name("obs_std"), index });
         }
+        let (action_low, action_high) = (vector(st, "action_low", act_dim)?, vector(st, "action_high", act_dim)?);
+        if let Some(index) = action_low.iter().zip(action_high).position(|(l, h)| !(l < h && (h - l).is_finite())) {
+            return Err(Error::BadActionBounds { index });
+        }
         Ok(Policy {
             layers,
             obs_mean: vector(st, "obs_mean", obs_dim)?,
             obs_std,
-            action_low: vector(st, "action_low", act_dim)?,
-            action_high: vector(st, "action_high", act_dim)?,
+            action_low,
+            action_high,
             kernel: Kernel::detect(),
             env,
         })
@@ -143,7 +147,7 @@ impl<'a, const W: usize> Policy<'a, W> {
         self.env
     }
 
-    /// The deterministic action for `obs`, written into `action`.
+    /// The deterministic action for `obs`, written into `action` (left unchanged on an error).
     pub fn forward(&self, obs: &[f32], action: &mut [f32]) -> Result<(), Error> {
         if obs.len() != self.obs_dim() {
             return Err(Error::ObsLength { expected: self.obs_dim(), got: obs.len() });
@@ -165,9 +169,13 @@ impl<'a, const W: usize> Policy<'a, W> {
             width = l.bias.len();
             core::mem::swap(&mut a, &mut b);
         }
-        for (((y, h), lo), hi) in action.iter_mut().zip(&a[..width]).zip(self.action_low).zip(self.action_high) {
-            *y = lo + (libm::tanhf(*h) + 1.0) * 0.5 * (hi - lo);
+        for ((h, lo), hi) in a[..width].iter_mut().zip(self.action_low).zip(self.action_high) {
+            *h = lo + (libm::tanhf(*h) + 1.0) * 0.5 * (hi - lo);
         }
+        if let Some(index) = a[..width].iter().position(|v| !v.is_finite()) {
+            return Err(Error::ActionNotFinite { index });
+        }
+        action.copy_from_slice(&a[..width]);
         Ok(())
     }
 }

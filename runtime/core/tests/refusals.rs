@@ -62,6 +62,38 @@ fn non_finite_weights() {
     assert_eq!(e.to_string(), "tensor `layers.0.bias` element 3 is not finite");
 }
 
+/// Found by the fuzzer (fuzz/corpus/parse_policy): finite weights can still overflow, and a
+/// NaN survived to the action. Now the call fails and leaves the action buffer as it was.
+#[test]
+fn overflowing_weights_give_an_error_not_a_nan_action() {
+    let p = load(&small(|t, _| {
+        let mut set = |name: &str, cols: usize, cells: &[(usize, usize, f32)]| {
+            let k = &mut t.iter_mut().find(|(n, _, _)| n == name).unwrap().2;
+            for &(r, c, v) in cells {
+                k[r * cols + c] = v;
+            }
+        };
+        // Hidden unit 0 overflows to +inf, then units 0 and 1 of the next layer; the output
+        // takes their difference: inf - inf = NaN.
+        set("layers.0.kernel", 8, &(0..5).map(|r| (r, 0, 3e38)).collect::<Vec<_>>());
+        set("layers.1.kernel", 8, &[(0, 0, 3e38), (0, 1, 3e38)]);
+        set("layers.2.kernel", 2, &(0..8).map(|r| (r, 0, [1.0, -1.0][r.min(1)] * (r < 2) as u8 as f32)).collect::<Vec<_>>());
+    }))
+    .unwrap();
+    let mut a = [7.0f32; 2];
+    assert_eq!(p.forward(&[1.0; 5], &mut a), Err(Error::ActionNotFinite { index: 0 }));
+    assert_eq!(a, [7.0, 7.0]);
+    // Bounds whose range overflows (the fuzzer's input) or that are not ordered are refused at load.
+    let e = load(&small(|t, _| {
+        t.iter_mut().find(|(n, _, _)| n == "action_low").unwrap().2[0] = -3e38;
+        t.iter_mut().find(|(n, _, _)| n == "action_high").unwrap().2[0] = 3e38;
+    }))
+    .unwrap_err();
+    assert_eq!(e, Error::BadActionBounds { index: 0 });
+    let e = load(&small(|t, _| t.iter_mut().find(|(n, _, _)| n == "action_low").unwrap().2[1] = 2.0)).unwrap_err();
+    assert_eq!(e, Error::BadActionBounds { index: 1 });
+}
+
 #[test]
 fn misaligned_buffers() {
     let f = small(|_, _| {});

@@ -1,5 +1,5 @@
-//! Any bytes: parsing and loading must return a typed error or a policy that runs, never panic
-//! or read out of bounds.
+//! Any bytes: parsing and loading must return a typed error or a policy that runs, never panic,
+//! read out of bounds or hand back a non-finite action.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
@@ -20,7 +20,10 @@ fuzz_target!(|data: &[u8]| {
     if let Ok(p) = ilq_core::Policy::<64>::load(bytes) {
         let obs = vec![0.5f32; p.obs_dim()];
         let mut act = vec![0.0f32; p.act_dim()];
-        p.forward(&obs, &mut act).expect("a loaded policy runs on a finite observation");
-        assert!(act.iter().all(|a| a.is_finite()));
+        // Huge (finite) weights may overflow: that must be a typed error, never a NaN action.
+        match p.forward(&obs, &mut act) {
+            Ok(()) => assert!(act.iter().all(|a| a.is_finite())),
+            Err(e) => assert!(matches!(e, ilq_core::Error::ActionNotFinite { .. }), "{e}"),
+        }
     }
 });
