@@ -8,8 +8,8 @@ use tch::{Device, Kind, Tensor};
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
-    #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {error}")]
+    Io { path: PathBuf, error: std::io::Error },
     #[error("{path}: not a safetensors file: {reason}")]
     Format { path: PathBuf, reason: String },
     #[error("{path}: tensor `{name}` is missing")]
@@ -26,7 +26,7 @@ pub enum CheckpointError {
 
 /// Writes `tensors` (moved to the CPU as f32) and `metadata` to `path` atomically.
 pub fn save(path: &Path, tensors: &[(String, Tensor)], metadata: &HashMap<String, String>) -> Result<(), CheckpointError> {
-    let io = |source| CheckpointError::Io { path: path.to_path_buf(), source };
+    let io = |error| CheckpointError::Io { path: path.to_path_buf(), error };
     let data: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
         .iter()
         .map(|(name, t)| {
@@ -55,7 +55,7 @@ pub struct Tensors {
 
 impl Tensors {
     pub fn load(path: &Path) -> Result<Tensors, CheckpointError> {
-        let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })?;
+        let bytes = std::fs::read(path).map_err(|error| CheckpointError::Io { path: path.to_path_buf(), error })?;
         let format = |reason: String| CheckpointError::Format { path: path.to_path_buf(), reason };
         let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| format(e.to_string()))?;
         let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format(e.to_string()))?;

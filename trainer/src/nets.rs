@@ -161,8 +161,9 @@ mod tests {
         let std = log_std.exp();
         let u = &mean + &std * &noise;
         // N(u; mean, std) density, then divide by |d tanh/du| = 1 - tanh(u)^2.
-        let normal = (-(&u - &mean).square() / (2.0 * std.square())).exp() / (&std * (2.0 * std::f64::consts::PI).sqrt());
-        let expect = (normal.log() - (1.0 - u.tanh().square()).log()).sum_dim_intlist(-1, false, Kind::Float);
+        let normal: Tensor = (-(&u - &mean).square() / (std.square() * 2.0)).exp() / (&std * (2.0 * std::f64::consts::PI).sqrt());
+        let jacobian: Tensor = 1.0 - u.tanh().square();
+        let expect = (normal.log() - jacobian.log()).sum_dim_intlist(-1, false, Kind::Float);
         assert!((logp - expect).abs().max().double_value(&[]) < 1e-4);
         assert!(a.abs().max().double_value(&[]) < 1.0);
     }

@@ -15,10 +15,10 @@ pub const MAX_WIDTH: usize = 512;
 
 #[derive(Debug, thiserror::Error)]
 pub enum BackendError {
-    #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
-    #[error("{path}: {source}")]
-    Core { path: PathBuf, source: ilq_core::Error },
+    #[error("{path}: {error}")]
+    Io { path: PathBuf, error: std::io::Error },
+    #[error("{path}: {error}")]
+    Core { path: PathBuf, error: ilq_core::Error },
     #[error("{path}: the policy maps {obs} observations to {act} actions, {env} has {env_obs} and {env_act}")]
     EnvMismatch { path: PathBuf, obs: usize, act: usize, env: EnvKind, env_obs: usize, env_act: usize },
     #[error("ONNX Runtime ({lib}): {reason}")]
@@ -53,14 +53,14 @@ pub struct RuntimePolicy {
 
 impl RuntimePolicy {
     pub fn load(path: &Path, env: EnvKind) -> Result<RuntimePolicy, BackendError> {
-        let data = std::fs::read(path).map_err(|source| BackendError::Io { path: path.into(), source })?;
+        let data = std::fs::read(path).map_err(|error| BackendError::Io { path: path.into(), error })?;
         let mut words = vec![0u64; data.len().div_ceil(8)];
         // SAFETY: the u64 buffer holds at least data.len() bytes; any bytes are valid u64 bits.
         unsafe { std::ptr::copy_nonoverlapping(data.as_ptr(), words.as_mut_ptr().cast::<u8>(), data.len()) };
         // SAFETY: the heap buffer of `words` never moves or changes while `self` lives, and the
         // policy borrowing it is dropped before it (field order), so 'static is never observed.
         let view: &'static [u8] = unsafe { std::slice::from_raw_parts(words.as_ptr().cast::<u8>(), data.len()) };
-        let policy = ilq_core::Policy::<MAX_WIDTH>::load(view).map_err(|source| BackendError::Core { path: path.into(), source })?;
+        let policy = ilq_core::Policy::<MAX_WIDTH>::load(view).map_err(|error| BackendError::Core { path: path.into(), error })?;
         check_env(path, policy.obs_dim(), policy.act_dim(), env)?;
         let name = format!("{} (ilq-core, {:?} kernel)", path.display(), policy.kernel());
         Ok(RuntimePolicy { obs: vec![0.0; policy.obs_dim()], act: vec![0.0; policy.act_dim()], policy, _words: words, name })
@@ -127,7 +127,7 @@ impl OnnxPolicy {
     pub fn load(path: &Path, env: EnvKind) -> Result<OnnxPolicy, BackendError> {
         let bad = |e: ort::Error| BackendError::OrtModel { path: path.into(), reason: e.to_string() };
         let environment = ort_environment()?;
-        let bytes = std::fs::read(path).map_err(|source| BackendError::Io { path: path.into(), source })?;
+        let bytes = std::fs::read(path).map_err(|error| BackendError::Io { path: path.into(), error })?;
         let session = Session::builder(environment)
             .map_err(bad)?
             .with_intra_threads(1)

@@ -13,8 +13,8 @@ use crate::SimError;
 pub enum EvalError {
     #[error(transparent)]
     Sim(#[from] SimError),
-    #[error("policy `{policy}` failed at step {step} of episode {episode}: {source}")]
-    Policy { policy: String, episode: usize, step: usize, source: PolicyError },
+    #[error("policy `{policy}` failed at step {step} of episode {episode}: {error}")]
+    Policy { policy: String, episode: usize, step: usize, error: PolicyError },
     #[error("policy `{policy}` returned a non-finite action {action:?} at step {step} of episode {episode}")]
     NonFiniteAction { policy: String, episode: usize, step: usize, action: Vec<f64> },
 }
@@ -90,7 +90,7 @@ pub fn evaluate(env: &mut Env, policy: &mut dyn Policy, episodes: usize) -> Resu
             let t0 = Instant::now();
             let acted = policy.act(&obs, &mut action);
             report.act_nanos.push(t0.elapsed().as_nanos() as u64);
-            acted.map_err(|source| EvalError::Policy { policy: name.clone(), episode, step: len, source })?;
+            acted.map_err(|error| EvalError::Policy { policy: name.clone(), episode, step: len, error })?;
             if action.iter().any(|a| !a.is_finite()) {
                 return Err(EvalError::NonFiniteAction { policy: name, episode, step: len, action });
             }

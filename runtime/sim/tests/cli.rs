@@ -41,7 +41,8 @@ fn assert_refused(args: &[&str], expected: &str) {
 #[test]
 fn bad_arguments_are_refused_clearly() {
     assert_refused(&["--policy", "random", "--env", "ant"], "unknown environment `ant`");
-    assert_refused(&["--policy", "greedy", "--env", "hopper"], "--policy `greedy`: expected `random` or `zero`");
+    assert_refused(&["--policy", "greedy", "--env", "hopper"], "--policy `greedy`: expected `random`, `zero` or an exported policy");
+    assert_refused(&["--policy", "x", "--env", "hopper", "--backend", "gpu"], "--backend `gpu`: expected `runtime` or `onnx`");
     assert_refused(&["--policy", "zero", "--env", "hopper", "--episodes", "0"], "--episodes must be at least 1");
     assert_refused(
         &["--policy", "zero", "--env", "walker2d", "--mjcf-dir", "/nonexistent"],

@@ -47,12 +47,20 @@ fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow
         "zero" => return Ok((Box::new(Zero), "builtin")),
         _ => {}
     }
-    let path = PathBuf::from(spec);
-    match backend {
-        "runtime" => Ok((Box::new(RuntimePolicy::load(&backends::sibling(&path, "safetensors"), env)?), "runtime")),
-        "onnx" => Ok((Box::new(OnnxPolicy::load(&backends::sibling(&path, "onnx"), env)?), "onnx")),
+    let ext = match backend {
+        "runtime" => "safetensors",
+        "onnx" => "onnx",
         other => bail!("--backend `{other}`: expected `runtime` or `onnx`"),
+    };
+    let file = backends::sibling(&PathBuf::from(spec), ext);
+    if !file.exists() {
+        bail!("--policy `{spec}`: expected `random`, `zero` or an exported policy (PREFIX, PREFIX.safetensors or PREFIX.onnx), and {} does not exist", file.display());
     }
+    Ok(if backend == "onnx" {
+        (Box::new(OnnxPolicy::load(&file, env)?), "onnx")
+    } else {
+        (Box::new(RuntimePolicy::load(&file, env)?), "runtime")
+    })
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
