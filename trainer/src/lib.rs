@@ -8,6 +8,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod collect;
 pub mod dataset;
+pub mod diffusion;
 pub mod export;
 pub mod malloc;
 pub mod nets;
