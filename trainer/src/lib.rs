@@ -9,6 +9,7 @@ pub mod checkpoint;
 pub mod collect;
 pub mod dataset;
 pub mod diffusion;
+pub mod dynamics;
 pub mod export;
 pub mod malloc;
 pub mod nets;

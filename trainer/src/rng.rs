@@ -66,6 +66,15 @@ impl TrainRng {
         Tensor::from_slice(&idx).to_device(device)
     }
 
+    /// A uniformly random permutation of `0..n` (Fisher-Yates), as an i64 tensor.
+    pub fn permutation(&mut self, n: usize, device: Device) -> Tensor {
+        let mut p: Vec<i64> = (0..n as i64).collect();
+        for i in (1..n).rev() {
+            p.swap(i, self.rng.random_range(0..=i));
+        }
+        Tensor::from_slice(&p).to_device(device)
+    }
+
     /// A uniform integer in `0..n`.
     pub fn below(&mut self, n: u64) -> u64 {
         self.rng.random_range(0..n)
