@@ -11,6 +11,7 @@ pub mod dataset;
 pub mod diffusion;
 pub mod dynamics;
 pub mod export;
+pub mod ilq;
 pub mod malloc;
 pub mod nets;
 pub mod optim;

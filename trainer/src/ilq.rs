@@ -1,0 +1,459 @@
+//! Imagination-Limited Q-learning (Liu et al., IJCAI 2025), Algorithm 1.
+//!
+//! Critics learn in-sample transitions with the Bellman target (Eq. 12) and out-of-sample
+//! actions `a_oos ~ pi(.|s)` with `min(y_img, y_lmt) + delta` (Eq. 13): the value imagined
+//! through the dynamics model (Eq. 14), limited by the best value of behavior actions sampled
+//! from the diffusion model (Eq. 15). The two parts are weighted by eta (Eq. 11). The actor is
+//! SAC's (Eq. 16).
+
+use serde::{Deserialize, Serialize};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+use crate::checkpoint::{self, CheckpointError, Tensors};
+use crate::diffusion::DiffusionConfig;
+use crate::dynamics::{Dynamics, DynamicsConfig};
+use crate::nets::{Activation, GaussianActor, Mlp};
+use crate::optim::Adam;
+use crate::rng::TrainRng;
+use crate::sac::Batch;
+
+/// Which parts of the OOD target are used (the paper's ablations, Sec. 5.4).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OodTarget {
+    /// min(y_img, y_lmt) + delta (ILQ).
+    ImaginationLimited,
+    /// Without imagination: y_lmt + delta.
+    LimitationOnly,
+    /// Without limitation: y_img + delta.
+    ImaginationOnly,
+}
+
+/// Every ILQ hyperparameter, with the paper's defaults (Table 5); per-task values (eta, delta,
+/// learning rates, reward penalty) live in `trainer/configs/<task>.toml` (Tables 6-8).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IlqConfig {
+    /// Trade-off factor eta between in-sample and OOD losses (Eq. 11), in [0, 1].
+    pub eta: f64,
+    /// Offset delta added to the OOD target (Eq. 13).
+    pub delta: f64,
+    /// Behavior actions sampled per state for the limitation value, M (10).
+    pub m_samples: usize,
+    /// Hidden widths of the actor and of each critic (256, 256, 256).
+    pub hidden: Vec<i64>,
+    /// Critic learning rate (5e-4; 3e-4 for hopper-r, hopper-mr, walker2d-mr).
+    pub critic_lr: f64,
+    /// Actor learning rate (3e-4; 1e-4 for hopper-r, hopper-mr, walker2d-mr).
+    pub actor_lr: f64,
+    /// Entropy term of the SAC actor and targets (true for the MuJoCo tasks).
+    pub entropy: bool,
+    /// Learning rate of the entropy temperature (3e-4, SAC).
+    pub alpha_lr: f64,
+    /// Entropy target; `None` means -act_dim (SAC).
+    pub target_entropy: Option<f64>,
+    /// Discount gamma (0.99) and target update rate tau (0.005).
+    pub gamma: f64,
+    pub tau: f64,
+    /// Minibatch size (256).
+    pub batch_size: usize,
+    /// MOPO reward penalty lambda on imagined rewards (2 for hopper-m, walker2d-mr; 1 for
+    /// hopper-r, hopper-mr, walker2d-m; 0 elsewhere).
+    pub reward_penalty: f64,
+    /// The OOD target (ablations).
+    pub ood_target: OodTarget,
+    /// Cosine learning-rate schedule (the paper: Adroit only).
+    pub cosine_schedule: bool,
+    /// Gradient steps (1e6).
+    pub steps: usize,
+    /// Closed-loop evaluation every this many steps, with this many episodes (5000, 10).
+    pub eval_every: usize,
+    pub eval_episodes: usize,
+    pub dynamics: DynamicsConfig,
+    pub diffusion: DiffusionConfig,
+}
+
+impl Default for IlqConfig {
+    fn default() -> Self {
+        IlqConfig {
+            eta: 0.9,
+            delta: 0.0,
+            m_samples: 10,
+            hidden: vec![256, 256, 256],
+            critic_lr: 5e-4,
+            actor_lr: 3e-4,
+            entropy: true,
+            alpha_lr: 3e-4,
+            target_entropy: None,
+            gamma: 0.99,
+            tau: 0.005,
+            batch_size: 256,
+            reward_penalty: 0.0,
+            ood_target: OodTarget::ImaginationLimited,
+            cosine_schedule: false,
+            steps: 1_000_000,
+            eval_every: 5000,
+            eval_episodes: 10,
+            dynamics: DynamicsConfig::default(),
+            diffusion: DiffusionConfig::default(),
+        }
+    }
+}
+
+impl IlqConfig {
+    /// Parses a TOML config (unknown keys are errors) and checks every value's range.
+    pub fn from_toml(text: &str) -> Result<IlqConfig, String> {
+        let cfg: IlqConfig = toml::from_str(text).map_err(|e| e.to_string())?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let checks: [(bool, String); 9] = [
+            ((0.0..=1.0).contains(&self.eta), format!("eta = {}: expected a value in [0, 1]", self.eta)),
+            (self.delta.is_finite(), format!("delta = {}: expected a finite number", self.delta)),
+            (self.m_samples >= 1, "m_samples = 0: expected at least 1 sampled behavior action".into()),
+            (!self.hidden.is_empty() && self.hidden.iter().all(|&h| h > 0), format!("hidden = {:?}: expected positive widths", self.hidden)),
+            (self.critic_lr > 0.0 && self.actor_lr > 0.0 && self.alpha_lr > 0.0, "learning rates must be positive".into()),
+            ((0.0..1.0).contains(&self.gamma), format!("gamma = {}: expected a value in [0, 1)", self.gamma)),
+            (self.tau > 0.0 && self.tau <= 1.0, format!("tau = {}: expected a value in (0, 1]", self.tau)),
+            (self.batch_size >= 1 && self.eval_every >= 1, "batch_size and eval_every must be at least 1".into()),
+            (self.reward_penalty >= 0.0, format!("reward_penalty = {}: expected a value >= 0", self.reward_penalty)),
+        ];
+        match checks.into_iter().find(|(ok, _)| !ok) {
+            Some((_, msg)) => Err(msg),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Eq. 12: r + gamma (1 - d) (min_j Q_j^-(s', a') - alpha log pi(a'|s')), a' ~ pi(s').
+pub fn in_sample_target(reward: &Tensor, done: &Tensor, q_next_min: &Tensor, logp_next: &Tensor, alpha: f64, gamma: f64) -> Tensor {
+    reward + (1.0 - done) * (q_next_min - logp_next * alpha) * gamma
+}
+
+/// Eq. 15: min_j max_m Q_j^-(s, a_m) over behavior samples, from Q-values `[2, B, M]`.
+pub fn limitation_value(q_behavior: &Tensor) -> Tensor {
+    q_behavior.amax(&[-1i64][..], false).amin(&[0i64][..], false)
+}
+
+/// Eq. 13 and the ablations.
+pub fn ood_target(y_img: &Tensor, y_lmt: &Tensor, delta: f64, which: OodTarget) -> Tensor {
+    match which {
+        OodTarget::ImaginationLimited => y_img.minimum(y_lmt) + delta,
+        OodTarget::LimitationOnly => y_lmt + delta,
+        OodTarget::ImaginationOnly => y_img + delta,
+    }
+}
+
+/// Eq. 11 for each of the twin critics, summed: eta E[(Q(s,a) - y_in)^2] + (1 - eta) E[(Q(s,a_oos) - y_ood)^2].
+pub fn critic_loss(q_in: &Tensor, y_in: &Tensor, q_ood: &Tensor, y_ood: &Tensor, eta: f64) -> Tensor {
+    let mse = |q: &Tensor, y: &Tensor| (q - y.unsqueeze(0)).square().mean_dim(1, false, Kind::Float).sum(Kind::Float);
+    mse(q_in, y_in) * eta + mse(q_ood, y_ood) * (1.0 - eta)
+}
+
+/// What one gradient step measured (left on the device until logged).
+pub struct IlqStats {
+    pub critic_loss: Tensor,
+    pub actor_loss: Tensor,
+    pub alpha: Tensor,
+    /// Mean Q of in-sample and of OOD actions.
+    pub q_in: Tensor,
+    pub q_ood: Tensor,
+    pub y_img: Tensor,
+    pub y_lmt: Tensor,
+    /// min and max of y_img - y_lmt over the batch (the paper's appendix figure).
+    pub gap_min: Tensor,
+    pub gap_max: Tensor,
+}
+
+pub struct Ilq {
+    pub cfg: IlqConfig,
+    pub device: Device,
+    act_dim: i64,
+    pub actor_vs: VarStore,
+    pub actor: GaussianActor,
+    critic_vs: VarStore,
+    critic: Mlp,
+    target_vs: VarStore,
+    target: Mlp,
+    alpha_vs: VarStore,
+    log_alpha: Tensor,
+    target_pairs: Vec<(Tensor, Tensor)>,
+    critic_params: Vec<Tensor>,
+    actor_opt: Adam,
+    critic_opt: Adam,
+    alpha_opt: Adam,
+}
+
+fn twin_critic(vs: &VarStore, obs_dim: i64, act_dim: i64, hidden: &[i64]) -> Mlp {
+    let mut sizes = vec![obs_dim + act_dim];
+    sizes.extend_from_slice(hidden);
+    sizes.push(1);
+    Mlp::new(&vs.root(), &sizes, Activation::Relu, Some(2))
+}
+
+/// Q-values `[2, ...]` of the twin critics for observations and actions with matching leading dims.
+fn q(net: &Mlp, obs: &Tensor, act: &Tensor) -> Tensor {
+    let x = Tensor::cat(&[obs, act], -1);
+    let lead = x.size()[..x.dim() - 1].to_vec();
+    let flat = x.reshape([-1, *x.size().last().expect("rank >= 1")]);
+    let mut out = vec![2];
+    out.extend(lead);
+    net.forward(&flat).reshape(out)
+}
+
+impl Ilq {
+    pub fn new(cfg: IlqConfig, obs_dim: i64, act_dim: i64, device: Device) -> Ilq {
+        let actor_vs = VarStore::new(device);
+        let actor = GaussianActor::new(&actor_vs.root(), obs_dim, &cfg.hidden, act_dim);
+        let critic_vs = VarStore::new(device);
+        let critic = twin_critic(&critic_vs, obs_dim, act_dim, &cfg.hidden);
+        let mut target_vs = VarStore::new(device);
+        let target = twin_critic(&target_vs, obs_dim, act_dim, &cfg.hidden);
+        target_vs.copy(&critic_vs).expect("same variables");
+        target_vs.freeze();
+        let alpha_vs = VarStore::new(device);
+        let log_alpha = alpha_vs.root().var("log_alpha", &[1], tch::nn::Init::Const(0.0));
+        let target_pairs = checkpoint::named(&target_vs, "").into_iter().zip(checkpoint::named(&critic_vs, "")).map(|((_, t), (_, s))| (t, s)).collect();
+        let critic_params = checkpoint::named(&critic_vs, "").into_iter().map(|(_, t)| t).collect();
+        Ilq {
+            actor_opt: Adam::for_vars(&actor_vs, cfg.actor_lr),
+            critic_opt: Adam::for_vars(&critic_vs, cfg.critic_lr),
+            alpha_opt: Adam::for_vars(&alpha_vs, cfg.alpha_lr),
+            cfg,
+            device,
+            act_dim,
+            actor_vs,
+            actor,
+            critic_vs,
+            critic,
+            target_vs,
+            target,
+            alpha_vs,
+            log_alpha,
+            target_pairs,
+            critic_params,
+        }
+    }
+
+    fn alpha(&self) -> Tensor {
+        if self.cfg.entropy { self.log_alpha.exp().detach() } else { Tensor::zeros([1], (Kind::Float, self.device)) }
+    }
+
+    /// Sets the learning rates for step `step` of `cfg.steps` (cosine decay when enabled).
+    fn schedule(&mut self, step: usize) {
+        if self.cfg.cosine_schedule {
+            let f = 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / self.cfg.steps.max(1) as f64).cos());
+            self.actor_opt.lr = self.cfg.actor_lr * f;
+            self.critic_opt.lr = self.cfg.critic_lr * f;
+        }
+    }
+
+    /// One iteration of Algorithm 1 (lines 7-12) on a minibatch, with `behavior` `[B, M, act]`
+    /// holding the diffusion model's samples for the batch states (precomputed: the model is
+    /// frozen after pre-training).
+    pub fn update(&mut self, step: usize, b: &Batch, behavior: &Tensor, dynamics: &Dynamics, rng: &mut TrainRng) -> IlqStats {
+        self.schedule(step);
+        let n = b.obs.size()[0];
+        let (a, dev) = (self.act_dim, self.device);
+        let alpha = self.alpha();
+        let alpha_v = alpha.double_value(&[0]);
+        let (cfg, actor, target) = (&self.cfg, &self.actor, &self.target);
+        let (y_in, a_oos, y_img, y_lmt, y_ood) = tch::no_grad(|| {
+            // Eq. 12.
+            let (a2, logp2) = actor.sample(&b.next_obs, &rng.normal(&[n, a], dev));
+            let q2 = q(target, &b.next_obs, &a2).amin(&[0i64][..], false);
+            let y_in = in_sample_target(&b.rew, &b.done, &q2, &logp2, alpha_v, cfg.gamma);
+            // OOD actions from the current policy.
+            let (a_oos, _) = actor.sample(&b.obs, &rng.normal(&[n, a], dev));
+            // Eq. 14: one imagined step through the dynamics model, reward penalised as MOPO.
+            let img = dynamics.step(&b.obs, &a_oos, rng);
+            let r_hat = img.reward - img.uncertainty * cfg.reward_penalty;
+            let (a3, logp3) = actor.sample(&img.next_obs, &rng.normal(&[n, a], dev));
+            let q3 = q(target, &img.next_obs, &a3).amin(&[0i64][..], false);
+            let y_img = r_hat + (q3 - logp3 * alpha_v) * cfg.gamma;
+            // Eq. 15 over the M behavior samples of each state.
+            let m = behavior.size()[1];
+            let obs_m = b.obs.unsqueeze(1).expand([n, m, -1], false);
+            let y_lmt = limitation_value(&q(target, &obs_m, behavior));
+            let y_ood = ood_target(&y_img, &y_lmt, cfg.delta, cfg.ood_target);
+            (y_in, a_oos, y_img, y_lmt, y_ood)
+        });
+        // Eq. 11.
+        let q_in = q(&self.critic, &b.obs, &b.act);
+        let q_ood = q(&self.critic, &b.obs, &a_oos);
+        let critic_loss = critic_loss(&q_in, &y_in, &q_ood, &y_ood, self.cfg.eta);
+        self.critic_opt.backward_step(&critic_loss);
+
+        // Eq. 16, with the critics' own gradients switched off.
+        for p in &mut self.critic_params {
+            let _ = p.set_requires_grad(false);
+        }
+        let (a_pi, logp) = self.actor.sample(&b.obs, &rng.normal(&[n, a], dev));
+        let q_pi = q(&self.critic, &b.obs, &a_pi).amin(&[0i64][..], false);
+        let actor_loss = (&alpha * &logp - q_pi).mean(Kind::Float);
+        self.actor_opt.backward_step(&actor_loss);
+        for p in &mut self.critic_params {
+            let _ = p.set_requires_grad(true);
+        }
+        if self.cfg.entropy {
+            let target_entropy = self.cfg.target_entropy.unwrap_or(-(a as f64));
+            let alpha_loss = -(&self.log_alpha * (logp.detach() + target_entropy)).mean(Kind::Float);
+            self.alpha_opt.backward_step(&alpha_loss);
+        }
+        tch::no_grad(|| {
+            for (t, s) in &mut self.target_pairs {
+                let _ = t.lerp_(s, self.cfg.tau);
+            }
+        });
+        let gap = &y_img - &y_lmt;
+        IlqStats {
+            critic_loss: critic_loss.detach(),
+            actor_loss: actor_loss.detach(),
+            alpha,
+            q_in: q_in.detach().mean(Kind::Float),
+            q_ood: q_ood.detach().mean(Kind::Float),
+            y_img: y_img.mean(Kind::Float),
+            y_lmt: y_lmt.mean(Kind::Float),
+            gap_min: gap.min(),
+            gap_max: gap.max(),
+        }
+    }
+
+    /// Every tensor of the learner state, optimizer moments included.
+    pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut out = checkpoint::named(&self.actor_vs, "actor.");
+        out.extend(checkpoint::named(&self.critic_vs, "critic."));
+        out.extend(checkpoint::named(&self.target_vs, "target."));
+        out.extend(checkpoint::named(&self.alpha_vs, "alpha."));
+        out.extend(self.actor_opt.state("adam_actor"));
+        out.extend(self.critic_opt.state("adam_critic"));
+        out.extend(self.alpha_opt.state("adam_alpha"));
+        out
+    }
+
+    pub fn optimizer_steps(&self) -> [i64; 3] {
+        [self.actor_opt.steps_taken(), self.critic_opt.steps_taken(), self.alpha_opt.steps_taken()]
+    }
+
+    pub fn load_state(&mut self, t: &Tensors, optimizer_steps: [i64; 3]) -> Result<(), CheckpointError> {
+        t.load_into(&self.actor_vs, "actor.")?;
+        t.load_into(&self.critic_vs, "critic.")?;
+        t.load_into(&self.target_vs, "target.")?;
+        t.load_into(&self.alpha_vs, "alpha.")?;
+        self.actor_opt.load_state("adam_actor", t, optimizer_steps[0])?;
+        self.critic_opt.load_state("adam_critic", t, optimizer_steps[1])?;
+        self.alpha_opt.load_state("adam_alpha", t, optimizer_steps[2])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t(v: &[f32]) -> Tensor {
+        Tensor::from_slice(v)
+    }
+
+    fn close(a: &Tensor, b: &[f32]) {
+        let a = Vec::<f32>::try_from(a.reshape([-1])).unwrap();
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
+        }
+    }
+
+    #[test]
+    fn in_sample_target_by_hand() {
+        // r + 0.99 (1 - d) (q - 0.2 logp): [1 + 0.99 (5 - 0.2 * -1), 2 + 0, -1 + 0.99 (0.5 - 0.2 * 0.5)]
+        let y = in_sample_target(&t(&[1.0, 2.0, -1.0]), &t(&[0.0, 1.0, 0.0]), &t(&[5.0, 7.0, 0.5]), &t(&[-1.0, 3.0, 0.5]), 0.2, 0.99);
+        close(&y, &[1.0 + 0.99 * 5.2, 2.0, -1.0 + 0.99 * 0.4]);
+    }
+
+    #[test]
+    fn limitation_is_the_smaller_critics_best_behavior_action() {
+        // [2 critics, 2 states, 3 samples]
+        let qb = t(&[1.0, 4.0, 2.0, -1.0, -3.0, 0.0, 3.0, 2.0, 5.0, -2.0, 1.0, -5.0]).reshape([2, 2, 3]);
+        // max over samples: critic 0 [4, 0], critic 1 [5, 1]; min over critics: [4, 0]
+        close(&limitation_value(&qb), &[4.0, 0.0]);
+    }
+
+    #[test]
+    fn ood_target_and_its_ablations_change_exactly_the_ood_target() {
+        let (img, lmt) = (t(&[3.0, -1.0, 2.0]), t(&[1.0, 0.5, 2.0]));
+        close(&ood_target(&img, &lmt, 0.5, OodTarget::ImaginationLimited), &[1.5, -0.5, 2.5]);
+        close(&ood_target(&img, &lmt, 0.5, OodTarget::LimitationOnly), &[1.5, 1.0, 2.5]);
+        close(&ood_target(&img, &lmt, 0.5, OodTarget::ImaginationOnly), &[3.5, -0.5, 2.5]);
+        close(&ood_target(&img, &lmt, -2.0, OodTarget::ImaginationLimited), &[-1.0, -3.0, 0.0]);
+    }
+
+    #[test]
+    fn eta_weights_the_two_squared_errors() {
+        // Critic j, state i: in-sample error e_in, OOD error e_ood.
+        let q_in = t(&[1.0, 2.0, 3.0, 4.0]).reshape([2, 2]);
+        let y_in = t(&[0.0, 0.0]);
+        let q_ood = t(&[0.0, 1.0, 1.0, 0.0]).reshape([2, 2]);
+        let y_ood = t(&[1.0, 1.0]);
+        // critic 0: in (1 + 4) / 2 = 2.5, ood (1 + 0) / 2 = 0.5; critic 1: in (9 + 16) / 2 = 12.5, ood 0.5
+        let l = critic_loss(&q_in, &y_in, &q_ood, &y_ood, 0.8);
+        close(&l, &[0.8 * (2.5 + 12.5) + 0.2 * (0.5 + 0.5)]);
+        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, 1.0), &[15.0]);
+    }
+
+    #[test]
+    fn bad_config_values_are_refused() {
+        let e = IlqConfig::from_toml("eta = 1.5").unwrap_err();
+        assert!(e.contains("eta = 1.5: expected a value in [0, 1]"), "{e}");
+        let e = IlqConfig::from_toml("m_samples = 0").unwrap_err();
+        assert!(e.contains("m_samples = 0"), "{e}");
+        let e = IlqConfig::from_toml("etaa = 0.5").unwrap_err();
+        assert!(e.contains("unknown field `etaa`"), "{e}");
+        let c = IlqConfig::from_toml("eta = 0.95\ndelta = -2\nreward_penalty = 2.0\n[dynamics]\nmax_epochs = 40").unwrap();
+        assert_eq!((c.eta, c.delta, c.reward_penalty, c.m_samples), (0.95, -2.0, 2.0, 10));
+    }
+
+    #[test]
+    fn every_paper_config_parses() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let cfg = IlqConfig::from_toml(&std::fs::read_to_string(&path).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            let task = path.file_stem().unwrap().to_str().unwrap();
+            assert!(ilq_sim::score::ref_returns(task).is_ok(), "{task} is a D4RL task");
+            assert!(cfg.eta > 0.0);
+            n += 1;
+        }
+        assert_eq!(n, 12, "the paper's 12 MuJoCo tasks");
+    }
+
+    #[test]
+    fn updates_run_on_a_tiny_batch() {
+        tch::manual_seed(0);
+        tch::set_num_threads(1);
+        let (o, a, n, m) = (3, 2, 32, 4);
+        let cfg = IlqConfig { hidden: vec![16, 16], m_samples: m, ..Default::default() };
+        let mut ilq = Ilq::new(cfg, o, a, Device::Cpu);
+        let dynamics = Dynamics::new(DynamicsConfig { members: 3, elites: 2, hidden: 8, hidden_layers: 1, ..Default::default() }, o, a, Device::Cpu);
+        let mut rng = TrainRng::new(0);
+        let b = Batch {
+            obs: rng.normal(&[n, o], Device::Cpu),
+            act: rng.uniform(&[n, a], -1.0, 1.0, Device::Cpu),
+            rew: rng.normal(&[n], Device::Cpu),
+            next_obs: rng.normal(&[n, o], Device::Cpu),
+            done: Tensor::zeros([n], (Kind::Float, Device::Cpu)),
+        };
+        let behavior = rng.uniform(&[n, m as i64, a], -1.0, 1.0, Device::Cpu);
+        let before = checkpoint::named(&ilq.critic_vs, "")[0].1.copy();
+        for step in 0..5 {
+            let s = ilq.update(step, &b, &behavior, &dynamics, &mut rng);
+            assert!(s.critic_loss.double_value(&[]).is_finite() && s.actor_loss.double_value(&[]).is_finite());
+            assert!(s.gap_min.double_value(&[]) <= s.gap_max.double_value(&[]));
+        }
+        let after = &checkpoint::named(&ilq.critic_vs, "")[0].1;
+        assert!((after - before).abs().max().double_value(&[]) > 0.0, "the critics learn");
+        assert_eq!(ilq.optimizer_steps(), [5, 5, 5]);
+    }
+}
