@@ -20,3 +20,4 @@ pub mod replay;
 pub mod rng;
 pub mod sac;
 pub mod system;
+pub mod train;

@@ -12,6 +12,8 @@ use ilq_trainer::behavior::{self, BehaviorConfig};
 use ilq_trainer::collect::{self, CollectRequest, Level};
 use ilq_trainer::dataset::D4rlData;
 use ilq_trainer::export::ExportedPolicy;
+use ilq_trainer::ilq::IlqConfig;
+use ilq_trainer::train::TrainRequest;
 use ilq_trainer::{malloc, system};
 use tch::{Kind, Tensor};
 
@@ -50,6 +52,26 @@ enum Command {
         /// Behavior run folder (default models/behavior/<env>).
         #[arg(long)]
         behavior: Option<PathBuf>,
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Train ILQ offline on a D4RL-format dataset (resumes when OUT holds a run).
+    Train {
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long)]
+        env: String,
+        /// A TOML file of IlqConfig fields (e.g. trainer/configs/hopper-medium.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Gradient steps (default: the config's, 1e6).
+        #[arg(long)]
+        steps: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Run folder: config.toml, metrics.csv, state.*, pretrained/, policy.{safetensors,onnx}.
+        #[arg(long)]
+        out: PathBuf,
         #[arg(long)]
         quiet: bool,
     },
@@ -191,6 +213,22 @@ fn collect_cmd(env: String, level: String, out: PathBuf, transitions: Option<usi
     Ok(())
 }
 
+fn train_cmd(dataset: PathBuf, env: &str, config: Option<PathBuf>, steps: Option<usize>, seed: u64, out: PathBuf, quiet: bool) -> anyhow::Result<()> {
+    let env: EnvKind = env.parse()?;
+    let mut cfg = match &config {
+        Some(p) => IlqConfig::from_toml(&std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
+        None => IlqConfig::default(),
+    };
+    if let Some(n) = steps {
+        cfg.steps = n;
+    }
+    let req = TrainRequest { dataset, env, config: cfg, seed, out, mjcf_dir: ilq_sim::env::default_mjcf_dir(), device: system::default_device(), progress: !quiet };
+    let score = ilq_trainer::train::train(&req).with_context(|| format!("training in {}", req.out.display()))?;
+    println!("{}: final D4RL score (mean of the last 10 evaluations) {score:.1}", req.out.display());
+    Ok(())
+}
+
 fn export_cmd(checkpoint: &std::path::Path, out: &std::path::Path) -> anyhow::Result<()> {
     let actor = ilq_trainer::actor::load(checkpoint, tch::Device::Cpu)?;
     let policy = ExportedPolicy::from_actor(&actor, None);
@@ -282,6 +320,7 @@ fn main() -> ExitCode {
         Command::Collect { env, level, out, transitions, seed, behavior, quiet } => collect_cmd(env, level, out, transitions, seed, behavior, quiet),
         Command::Dataset { command } => dataset_cmd(command),
         Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
+        Command::Train { dataset, env, config, steps, seed, out, quiet } => train_cmd(dataset, &env, config, steps, seed, out, quiet),
         Command::Bench { policy, env, rounds, calls, json } => bench_cmd(&policy, env, rounds, calls, json),
     };
     match result {
