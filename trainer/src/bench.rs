@@ -153,3 +153,65 @@ pub fn to_json(rows: &[Row]) -> String {
     serde_json::to_string(rows).expect("rows serialise")
 }
 
+
+/// One line of `ilq bench --updates`.
+#[derive(Clone, Debug, Serialize)]
+pub struct UpdateRow {
+    pub algorithm: &'static str,
+    pub threads: usize,
+    pub p50_ms: f64,
+    pub p90_ms: f64,
+    pub steps: usize,
+}
+
+/// ms per gradient step of ILQ (batch 256, M samples, 7-member dynamics, 3x256 twin critics and
+/// actor) and of SAC with the same network sizes, interleaved in rounds, on random data of the
+/// halfcheetah/walker2d sizes (17 observations, 6 actions).
+pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: usize) -> Vec<UpdateRow> {
+    use crate::dynamics::{Dynamics, DynamicsConfig};
+    use crate::ilq::{Ilq, IlqConfig};
+    use crate::rng::TrainRng;
+    use crate::sac::{Batch, Sac, SacConfig};
+    let (o, a, n) = (17i64, 6i64, 256i64);
+    let mut rng = TrainRng::new(0);
+    let batch = |rng: &mut TrainRng| Batch {
+        obs: rng.normal(&[n, o], device),
+        act: rng.uniform(&[n, a], -1.0, 1.0, device),
+        rew: rng.normal(&[n], device),
+        next_obs: rng.normal(&[n, o], device),
+        done: tch::Tensor::zeros([n], (tch::Kind::Float, device)),
+    };
+    let b = batch(&mut rng);
+    let behavior = rng.uniform(&[n, m_samples as i64, a], -1.0, 1.0, device);
+    let cfg = IlqConfig { m_samples, ..IlqConfig::default() };
+    let mut ilq = Ilq::new(cfg.clone(), o, a, device);
+    let dynamics = Dynamics::new(DynamicsConfig::default(), o, a, device);
+    let mut sac = Sac::new(SacConfig { hidden: cfg.hidden.clone(), ..SacConfig::default() }, o, a, device);
+    let sync = |t: &tch::Tensor| t.double_value(&[]);
+    for i in 0..5 {
+        sync(&ilq.update(i, &b, &behavior, &dynamics, &mut rng).critic_loss);
+        sync(&sac.update(&b, &mut rng).critic_loss);
+    }
+    let (mut ti, mut ts) = (Vec::new(), Vec::new());
+    for _ in 0..rounds {
+        for _ in 0..per_round {
+            let t0 = Instant::now();
+            sync(&ilq.update(0, &b, &behavior, &dynamics, &mut rng).critic_loss);
+            ti.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+        for _ in 0..per_round {
+            let t0 = Instant::now();
+            sync(&sac.update(&b, &mut rng).critic_loss);
+            ts.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let threads = tch::get_num_threads() as usize;
+    [("ilq", ti), ("sac", ts)]
+        .into_iter()
+        .map(|(algorithm, mut v)| {
+            v.sort_by(f64::total_cmp);
+            let at = |q: f64| v[((q * v.len() as f64) as usize).min(v.len() - 1)];
+            UpdateRow { algorithm, threads, p50_ms: at(0.5), p90_ms: at(0.9), steps: v.len() }
+        })
+        .collect()
+}

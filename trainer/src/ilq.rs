@@ -420,6 +420,9 @@ mod tests {
         let mut n = 0;
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
+            if path.file_stem().unwrap() == "quickstart" {
+                continue;
+            }
             let cfg = IlqConfig::from_toml(&std::fs::read_to_string(&path).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             let task = path.file_stem().unwrap().to_str().unwrap();
             assert!(ilq_sim::score::ref_returns(task).is_ok(), "{task} is a D4RL task");

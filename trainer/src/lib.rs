@@ -15,6 +15,7 @@ pub mod ilq;
 pub mod malloc;
 pub mod nets;
 pub mod optim;
+pub mod plots;
 pub mod progress;
 pub mod replay;
 pub mod rng;

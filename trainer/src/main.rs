@@ -86,8 +86,11 @@ enum Command {
     /// Batch-1 and batch-256 latency of an exported policy in the runtime, ONNX Runtime and libtorch.
     Bench {
         /// The export prefix (PREFIX.safetensors and PREFIX.onnx).
+        #[arg(long, required_unless_present = "updates")]
+        policy: Option<PathBuf>,
+        /// Time gradient steps instead: ILQ against SAC of the same network sizes.
         #[arg(long)]
-        policy: PathBuf,
+        updates: bool,
         /// The env the policy is for (default: the policy's metadata).
         #[arg(long)]
         env: Option<String>,
@@ -237,6 +240,18 @@ fn export_cmd(checkpoint: &std::path::Path, out: &std::path::Path) -> anyhow::Re
     Ok(())
 }
 
+fn updates_cmd(rounds: usize, calls: usize, json: bool) -> anyhow::Result<()> {
+    let rows = ilq_trainer::bench::updates(system::default_device(), rounds.max(1), calls.clamp(1, 50), 10);
+    for r in &rows {
+        println!("{:>4}: p50 {:.2} ms/step, p90 {:.2} ms ({} threads, {} steps)", r.algorithm, r.p50_ms, r.p90_ms, r.threads, r.steps);
+    }
+    println!("ilq / sac: {:.2}", rows[0].p50_ms / rows[1].p50_ms);
+    if json {
+        println!("{}", serde_json::to_string(&rows)?);
+    }
+    Ok(())
+}
+
 fn bench_cmd(prefix: &std::path::Path, env: Option<String>, rounds: usize, calls: usize, json: bool) -> anyhow::Result<()> {
     let st = ilq_sim::backends::sibling(prefix, "safetensors");
     let env: EnvKind = match env {
@@ -321,7 +336,8 @@ fn main() -> ExitCode {
         Command::Dataset { command } => dataset_cmd(command),
         Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
         Command::Train { dataset, env, config, steps, seed, out, quiet } => train_cmd(dataset, &env, config, steps, seed, out, quiet),
-        Command::Bench { policy, env, rounds, calls, json } => bench_cmd(&policy, env, rounds, calls, json),
+        Command::Bench { updates: true, rounds, calls, json, .. } => updates_cmd(rounds, calls, json),
+        Command::Bench { policy, env, rounds, calls, json, .. } => bench_cmd(&policy.expect("clap requires --policy"), env, rounds, calls, json),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -245,6 +245,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     crate::actor::save(&actor_path, &ilq.actor_vs, req.env, &cfg.hidden, &[("algorithm", "ilq".into()), ("step", step.to_string()), ("dataset", req.dataset.display().to_string())])?;
     let actor = crate::actor::load(&actor_path, Device::Cpu)?;
     ExportedPolicy::from_actor(&actor, None).write(&req.out.join("policy"))?;
+    crate::plots::plot_run(&req.out, &format!("ILQ {}", req.dataset.file_stem().and_then(|s| s.to_str()).unwrap_or("")))?;
     let final_score = final_score(&scores);
     write_json(&req.out.join("summary.json"), &serde_json::json!({
         "env": req.env.name(), "dataset": req.dataset.display().to_string(), "steps": step, "seed": req.seed,

@@ -1,0 +1,76 @@
+//! SVG plots of a run's `metrics.csv`: the evaluation score curve and the Q-value curves
+//! (in-sample and OOD Q, y_img, y_lmt and the range of y_img - y_lmt, the paper's appendix figure).
+//! SVG needs no font files, so nothing beyond plotters is required.
+
+use std::path::Path;
+
+use anyhow::Context;
+use plotters::prelude::*;
+
+/// Columns of metrics.csv by name, parsed as floats (empty cells are NaN).
+fn columns(csv: &str) -> anyhow::Result<(Vec<String>, Vec<Vec<f64>>)> {
+    let mut lines = csv.lines();
+    let header: Vec<String> = lines.next().context("metrics.csv is empty")?.split(',').map(String::from).collect();
+    let rows = lines.map(|l| l.split(',').map(|v| v.parse().unwrap_or(f64::NAN)).collect()).collect();
+    Ok((header, rows))
+}
+
+fn series(header: &[String], rows: &[Vec<f64>], name: &str) -> Vec<(f64, f64)> {
+    let (Some(x), Some(y)) = (header.iter().position(|h| h == "step"), header.iter().position(|h| h == name)) else { return vec![] };
+    rows.iter().filter_map(|r| Some((*r.get(x)?, *r.get(y)?))).filter(|(_, v)| v.is_finite()).collect()
+}
+
+fn chart(path: &Path, title: &str, y_label: &str, lines: &[(&str, Vec<(f64, f64)>)]) -> anyhow::Result<()> {
+    let points: Vec<&(f64, f64)> = lines.iter().flat_map(|(_, s)| s).collect();
+    if points.is_empty() {
+        return Ok(());
+    }
+    let (x0, x1) = points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));
+    let (y0, y1) = points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    let pad = ((y1 - y0) * 0.05).max(1e-6);
+    let tmp = crate::atomic::temp_path(path)?;
+    {
+        let root = SVGBackend::new(&tmp, (800, 480)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let mut c = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))?;
+        c.configure_mesh().x_desc("gradient step").y_desc(y_label).draw()?;
+        for (i, (name, s)) in lines.iter().enumerate() {
+            let color = Palette99::pick(i).to_rgba();
+            c.draw_series(LineSeries::new(s.iter().copied(), color.stroke_width(2)))?
+                .label(*name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+        }
+        c.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
+        root.present()?;
+    }
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
+/// Writes `score.svg` and `q_values.svg` next to `metrics.csv` in `run_dir`.
+pub fn plot_run(run_dir: &Path, title: &str) -> anyhow::Result<()> {
+    let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).with_context(|| format!("{}", run_dir.display()))?;
+    let (h, rows) = columns(&csv)?;
+    chart(&run_dir.join("score.svg"), &format!("{title}: D4RL normalized score"), "score", &[("eval score", series(&h, &rows, "eval_score"))])?;
+    let q: Vec<(&str, Vec<(f64, f64)>)> = ["q_in", "q_ood", "y_img", "y_lmt", "gap_min", "gap_max"].iter().map(|n| (*n, series(&h, &rows, n))).collect();
+    chart(&run_dir.join("q_values.svg"), &format!("{title}: Q-values and targets"), "value", &q)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn plots_a_metrics_file() {
+        let dir = std::env::temp_dir().join(format!("ilq-plots-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("metrics.csv"), "step,q_in,q_ood,y_img,y_lmt,gap_min,gap_max,eval_score\n100,1,2,3,4,-1,2,5.5\n200,2,3,4,5,-2,3,\n300,3,4,5,6,-1,1,9\n").unwrap();
+        super::plot_run(&dir, "test").unwrap();
+        let svg = std::fs::read_to_string(dir.join("score.svg")).unwrap();
+        assert!(svg.contains("<svg") && svg.contains("eval score"));
+        assert!(std::fs::read_to_string(dir.join("q_values.svg")).unwrap().contains("y_lmt"));
+    }
+}
