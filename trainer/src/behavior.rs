@@ -155,7 +155,7 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
     let mut replay = Replay::new(cfg.replay_capacity, obs_dim, act_dim);
     if resuming {
         let st: RunState = serde_json::from_str(&std::fs::read_to_string(&state_json)?).with_context(|| format!("{}", state_json.display()))?;
-        sac.load_state(&Tensors::load(&dir.join("state.safetensors"))?, st.optimizer_steps)?;
+        sac.ac.load_state(&Tensors::load(&dir.join("state.safetensors"))?, st.optimizer_steps)?;
         rng = TrainRng::from_state(&st.rng).context("state.json: bad rng word_pos")?;
         (step, train_episodes, wall_before) = (st.step, st.train_episodes, st.wall_seconds);
         let replay_file = dir.join("replay.safetensors");
@@ -187,16 +187,16 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
         if due && resumed_at != Some(step) {
             let wall = wall_before + t0.elapsed().as_secs_f64();
             let path = actor_path(dir, step);
-            actor::save(&path, &sac.actor_vs, cfg.env, &cfg.sac.hidden, &[("step", step.to_string()), ("algorithm", "sac-behavior".into())])?;
-            let mut policy = TorchPolicy { actor: &sac.actor, device, name: format!("sac@{step}") };
+            actor::save(&path, &sac.ac.actor_vs, cfg.env, &cfg.sac.hidden, &[("step", step.to_string()), ("algorithm", "sac-behavior".into())])?;
+            let mut policy = TorchPolicy { actor: &sac.ac.actor, device, name: format!("sac@{step}") };
             let report = ilq_sim::eval::evaluate_seeded(cfg.env, mjcf_dir, eval_seed(cfg), &mut policy, cfg.eval_episodes)?;
             let (rm, rs) = mean_std(&report.returns);
             let (sm, ss) = mean_std(&report.scores());
             let info = CheckpointInfo { step, eval_episodes: cfg.eval_episodes, eval_return_mean: rm, eval_return_std: rs, eval_score_mean: sm, eval_score_std: ss, wall_seconds: wall };
             write_json(&info_path(dir, step), &info)?;
-            crate::checkpoint::save(&dir.join("state.safetensors"), &sac.state_tensors(), &Default::default())?;
+            crate::checkpoint::save(&dir.join("state.safetensors"), &sac.ac.state_tensors(), &Default::default())?;
             replay.save(&dir.join("replay.safetensors"), step)?;
-            write_json(&state_json, &RunState { step, rng: rng.state(), optimizer_steps: sac.optimizer_steps(), train_episodes, wall_seconds: wall })?;
+            write_json(&state_json, &RunState { step, rng: rng.state(), optimizer_steps: sac.ac.optimizer_steps(), train_episodes, wall_seconds: wall })?;
             let sps = (step - interval_start.1) as f64 / interval_start.0.elapsed().as_secs_f64().max(1e-9);
             let recent = if recent_returns.is_empty() { f64::NAN } else { mean_std(&recent_returns).0 };
             let (cl, al, alpha, q) = last_stats.as_ref().map_or((f64::NAN, f64::NAN, f64::NAN, f64::NAN), |s: &crate::sac::SacStats| {
@@ -209,7 +209,7 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
         if step >= cfg.total_steps {
             break;
         }
-        let (act, _) = collect::act((step >= cfg.learning_starts).then_some(&sac.actor), &obs, act_dim, &mut rng);
+        let (act, _) = collect::act((step >= cfg.learning_starts).then_some(&sac.ac.actor), &obs, act_dim, &mut rng);
         let s = env.step(&act.iter().map(|&a| a as f64).collect::<Vec<_>>())?;
         let next = to_f32(env.obs());
         replay.push(&obs, &act, s.reward as f32, &next, s.terminated);

@@ -7,14 +7,11 @@
 //! SAC's (Eq. 16).
 
 use serde::{Deserialize, Serialize};
-use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::checkpoint::{self, CheckpointError, Tensors};
+use crate::actor_critic::{q, ActorCritic};
 use crate::diffusion::DiffusionConfig;
 use crate::dynamics::{Dynamics, DynamicsConfig};
-use crate::nets::{Activation, GaussianActor, Mlp};
-use crate::optim::Adam;
 use crate::rng::TrainRng;
 use crate::sac::Batch;
 
@@ -170,84 +167,26 @@ pub struct IlqStats {
 
 pub struct Ilq {
     pub cfg: IlqConfig,
-    pub device: Device,
-    act_dim: i64,
-    pub actor_vs: VarStore,
-    pub actor: GaussianActor,
-    critic_vs: VarStore,
-    critic: Mlp,
-    target_vs: VarStore,
-    target: Mlp,
-    alpha_vs: VarStore,
-    log_alpha: Tensor,
-    target_pairs: Vec<(Tensor, Tensor)>,
-    critic_params: Vec<Tensor>,
-    actor_opt: Adam,
-    critic_opt: Adam,
-    alpha_opt: Adam,
-}
-
-fn twin_critic(vs: &VarStore, obs_dim: i64, act_dim: i64, hidden: &[i64]) -> Mlp {
-    let mut sizes = vec![obs_dim + act_dim];
-    sizes.extend_from_slice(hidden);
-    sizes.push(1);
-    Mlp::new(&vs.root(), &sizes, Activation::Relu, Some(2))
-}
-
-/// Q-values `[2, ...]` of the twin critics for observations and actions with matching leading dims.
-fn q(net: &Mlp, obs: &Tensor, act: &Tensor) -> Tensor {
-    let x = Tensor::cat(&[obs, act], -1);
-    let lead = x.size()[..x.dim() - 1].to_vec();
-    let flat = x.reshape([-1, *x.size().last().expect("rank >= 1")]);
-    let mut out = vec![2];
-    out.extend(lead);
-    net.forward(&flat).reshape(out)
+    pub ac: ActorCritic,
 }
 
 impl Ilq {
     pub fn new(cfg: IlqConfig, obs_dim: i64, act_dim: i64, device: Device) -> Ilq {
-        let actor_vs = VarStore::new(device);
-        let actor = GaussianActor::new(&actor_vs.root(), obs_dim, &cfg.hidden, act_dim);
-        let critic_vs = VarStore::new(device);
-        let critic = twin_critic(&critic_vs, obs_dim, act_dim, &cfg.hidden);
-        let mut target_vs = VarStore::new(device);
-        let target = twin_critic(&target_vs, obs_dim, act_dim, &cfg.hidden);
-        target_vs.copy(&critic_vs).expect("same variables");
-        target_vs.freeze();
-        let alpha_vs = VarStore::new(device);
-        let log_alpha = alpha_vs.root().var("log_alpha", &[1], tch::nn::Init::Const(0.0));
-        let target_pairs = checkpoint::named(&target_vs, "").into_iter().zip(checkpoint::named(&critic_vs, "")).map(|((_, t), (_, s))| (t, s)).collect();
-        let critic_params = checkpoint::named(&critic_vs, "").into_iter().map(|(_, t)| t).collect();
-        Ilq {
-            actor_opt: Adam::for_vars(&actor_vs, cfg.actor_lr),
-            critic_opt: Adam::for_vars(&critic_vs, cfg.critic_lr),
-            alpha_opt: Adam::for_vars(&alpha_vs, cfg.alpha_lr),
-            cfg,
-            device,
-            act_dim,
-            actor_vs,
-            actor,
-            critic_vs,
-            critic,
-            target_vs,
-            target,
-            alpha_vs,
-            log_alpha,
-            target_pairs,
-            critic_params,
-        }
+        let ac = ActorCritic::new(obs_dim, act_dim, &cfg.hidden, (cfg.actor_lr, cfg.critic_lr, cfg.alpha_lr), device);
+        Ilq { cfg, ac }
     }
 
+    /// The temperature, or 0 without the entropy term.
     fn alpha(&self) -> Tensor {
-        if self.cfg.entropy { self.log_alpha.exp().detach() } else { Tensor::zeros([1], (Kind::Float, self.device)) }
+        if self.cfg.entropy { self.ac.alpha() } else { Tensor::zeros([1], (Kind::Float, self.ac.device)) }
     }
 
     /// Sets the learning rates for step `step` of `cfg.steps` (cosine decay when enabled).
     fn schedule(&mut self, step: usize) {
         if self.cfg.cosine_schedule {
             let f = 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / self.cfg.steps.max(1) as f64).cos());
-            self.actor_opt.lr = self.cfg.actor_lr * f;
-            self.critic_opt.lr = self.cfg.critic_lr * f;
+            self.ac.actor_opt.lr = self.cfg.actor_lr * f;
+            self.ac.critic_opt.lr = self.cfg.critic_lr * f;
         }
     }
 
@@ -257,61 +196,44 @@ impl Ilq {
     pub fn update(&mut self, step: usize, b: &Batch, behavior: &Tensor, dynamics: &Dynamics, rng: &mut TrainRng) -> IlqStats {
         self.schedule(step);
         let n = b.obs.size()[0];
-        let (a, dev) = (self.act_dim, self.device);
         let alpha = self.alpha();
         let alpha_v = alpha.double_value(&[0]);
-        let (cfg, actor, target) = (&self.cfg, &self.actor, &self.target);
+        let (cfg, ac) = (&self.cfg, &mut self.ac);
         let (y_in, a_oos, y_img, y_lmt, y_ood) = tch::no_grad(|| {
             // Eq. 12.
-            let (a2, logp2) = actor.sample(&b.next_obs, &rng.normal(&[n, a], dev));
-            let q2 = q(target, &b.next_obs, &a2).amin(&[0i64][..], false);
+            let (a2, logp2) = ac.actor.sample(&b.next_obs, &ac.noise(n, rng));
+            let q2 = q(&ac.target, &b.next_obs, &a2).amin(&[0i64][..], false);
             let y_in = in_sample_target(&b.rew, &b.done, &q2, &logp2, alpha_v, cfg.gamma);
             // OOD actions from the current policy.
-            let (a_oos, _) = actor.sample(&b.obs, &rng.normal(&[n, a], dev));
+            let (a_oos, _) = ac.actor.sample(&b.obs, &ac.noise(n, rng));
             // Eq. 14: one imagined step through the dynamics model, reward penalised as MOPO.
             let img = dynamics.step(&b.obs, &a_oos, rng);
             let r_hat = img.reward - img.uncertainty * cfg.reward_penalty;
-            let (a3, logp3) = actor.sample(&img.next_obs, &rng.normal(&[n, a], dev));
-            let q3 = q(target, &img.next_obs, &a3).amin(&[0i64][..], false);
+            let (a3, logp3) = ac.actor.sample(&img.next_obs, &ac.noise(n, rng));
+            let q3 = q(&ac.target, &img.next_obs, &a3).amin(&[0i64][..], false);
             let y_img = r_hat + (q3 - logp3 * alpha_v) * cfg.gamma;
             // Eq. 15 over the M behavior samples of each state.
             let m = behavior.size()[1];
             let obs_m = b.obs.unsqueeze(1).expand([n, m, -1], false);
-            let y_lmt = limitation_value(&q(target, &obs_m, behavior));
+            let y_lmt = limitation_value(&q(&ac.target, &obs_m, behavior));
             let y_ood = ood_target(&y_img, &y_lmt, cfg.delta, cfg.ood_target);
             (y_in, a_oos, y_img, y_lmt, y_ood)
         });
         // Eq. 11.
-        let q_in = q(&self.critic, &b.obs, &b.act);
-        let q_ood = q(&self.critic, &b.obs, &a_oos);
-        let critic_loss = critic_loss(&q_in, &y_in, &q_ood, &y_ood, self.cfg.eta);
-        self.critic_opt.backward_step(&critic_loss);
-
-        // Eq. 16, with the critics' own gradients switched off.
-        for p in &mut self.critic_params {
-            let _ = p.set_requires_grad(false);
+        let q_in = q(&ac.critic, &b.obs, &b.act);
+        let q_ood = q(&ac.critic, &b.obs, &a_oos);
+        let critic_loss = critic_loss(&q_in, &y_in, &q_ood, &y_ood, cfg.eta);
+        ac.critic_opt.backward_step(&critic_loss);
+        // Eq. 16.
+        let (actor_loss, logp) = ac.actor_step(&b.obs, &alpha, rng);
+        if cfg.entropy {
+            ac.alpha_step(&logp, cfg.target_entropy.unwrap_or(-(ac.act_dim as f64)));
         }
-        let (a_pi, logp) = self.actor.sample(&b.obs, &rng.normal(&[n, a], dev));
-        let q_pi = q(&self.critic, &b.obs, &a_pi).amin(&[0i64][..], false);
-        let actor_loss = (&alpha * &logp - q_pi).mean(Kind::Float);
-        self.actor_opt.backward_step(&actor_loss);
-        for p in &mut self.critic_params {
-            let _ = p.set_requires_grad(true);
-        }
-        if self.cfg.entropy {
-            let target_entropy = self.cfg.target_entropy.unwrap_or(-(a as f64));
-            let alpha_loss = -(&self.log_alpha * (logp.detach() + target_entropy)).mean(Kind::Float);
-            self.alpha_opt.backward_step(&alpha_loss);
-        }
-        tch::no_grad(|| {
-            for (t, s) in &mut self.target_pairs {
-                let _ = t.lerp_(s, self.cfg.tau);
-            }
-        });
+        ac.soft_update(cfg.tau);
         let gap = &y_img - &y_lmt;
         IlqStats {
             critic_loss: critic_loss.detach(),
-            actor_loss: actor_loss.detach(),
+            actor_loss,
             alpha,
             q_in: q_in.detach().mean(Kind::Float),
             q_ood: q_ood.detach().mean(Kind::Float),
@@ -320,32 +242,6 @@ impl Ilq {
             gap_min: gap.min(),
             gap_max: gap.max(),
         }
-    }
-
-    /// Every tensor of the learner state, optimizer moments included.
-    pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
-        let mut out = checkpoint::named(&self.actor_vs, "actor.");
-        out.extend(checkpoint::named(&self.critic_vs, "critic."));
-        out.extend(checkpoint::named(&self.target_vs, "target."));
-        out.extend(checkpoint::named(&self.alpha_vs, "alpha."));
-        out.extend(self.actor_opt.state("adam_actor"));
-        out.extend(self.critic_opt.state("adam_critic"));
-        out.extend(self.alpha_opt.state("adam_alpha"));
-        out
-    }
-
-    pub fn optimizer_steps(&self) -> [i64; 3] {
-        [self.actor_opt.steps_taken(), self.critic_opt.steps_taken(), self.alpha_opt.steps_taken()]
-    }
-
-    pub fn load_state(&mut self, t: &Tensors, optimizer_steps: [i64; 3]) -> Result<(), CheckpointError> {
-        t.load_into(&self.actor_vs, "actor.")?;
-        t.load_into(&self.critic_vs, "critic.")?;
-        t.load_into(&self.target_vs, "target.")?;
-        t.load_into(&self.alpha_vs, "alpha.")?;
-        self.actor_opt.load_state("adam_actor", t, optimizer_steps[0])?;
-        self.critic_opt.load_state("adam_critic", t, optimizer_steps[1])?;
-        self.alpha_opt.load_state("adam_alpha", t, optimizer_steps[2])
     }
 }
 
@@ -449,14 +345,14 @@ mod tests {
             done: Tensor::zeros([n], (Kind::Float, Device::Cpu)),
         };
         let behavior = rng.uniform(&[n, m as i64, a], -1.0, 1.0, Device::Cpu);
-        let before = checkpoint::named(&ilq.critic_vs, "")[0].1.copy();
+        let before = ilq.ac.critic_vars()[0].1.copy();
         for step in 0..5 {
             let s = ilq.update(step, &b, &behavior, &dynamics, &mut rng);
             assert!(s.critic_loss.double_value(&[]).is_finite() && s.actor_loss.double_value(&[]).is_finite());
             assert!(s.gap_min.double_value(&[]) <= s.gap_max.double_value(&[]));
         }
-        let after = &checkpoint::named(&ilq.critic_vs, "")[0].1;
+        let after = &ilq.ac.critic_vars()[0].1;
         assert!((after - before).abs().max().double_value(&[]) > 0.0, "the critics learn");
-        assert_eq!(ilq.optimizer_steps(), [5, 5, 5]);
+        assert_eq!(ilq.ac.optimizer_steps(), [5, 5, 5]);
     }
 }

@@ -1,6 +1,7 @@
 //! The trainer: everything that needs libtorch.
 
 pub mod actor;
+pub mod actor_critic;
 pub mod alloc_count;
 pub mod atomic;
 pub mod behavior;

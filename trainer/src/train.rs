@@ -206,7 +206,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     let (mut step, mut wall_before, mut scores) = (0usize, 0.0, Vec::new());
     if resuming {
         let st: RunState = serde_json::from_str(&std::fs::read_to_string(&state_path)?).with_context(|| format!("{}", state_path.display()))?;
-        ilq.load_state(&Tensors::load(&req.out.join("state.safetensors"))?, st.optimizer_steps)?;
+        ilq.ac.load_state(&Tensors::load(&req.out.join("state.safetensors"))?, st.optimizer_steps)?;
         rng = TrainRng::from_state(&st.rng).context("state.json: bad rng word_pos")?;
         (step, wall_before, scores) = (st.step, st.wall_seconds, st.eval_scores);
         eprintln!("resuming {} at step {step}", req.out.display());
@@ -226,7 +226,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
         step += 1;
         bar.inc(1);
         if step % cfg.eval_every == 0 || step == cfg.steps {
-            let mut policy = TorchPolicy { actor: &ilq.actor, device: req.device, name: format!("ilq@{step}") };
+            let mut policy = TorchPolicy { actor: &ilq.ac.actor, device: req.device, name: format!("ilq@{step}") };
             let report = ilq_sim::eval::evaluate_seeded(req.env, &req.mjcf_dir, req.seed.wrapping_add(1_000_003), &mut policy, cfg.eval_episodes)?;
             let (ret, _) = mean_std(&report.returns);
             let (score, _) = mean_std(&report.scores());
@@ -234,15 +234,15 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
             let sps = (step - interval.1) as f64 / interval.0.elapsed().as_secs_f64().max(1e-9);
             writeln!(metrics, "{}", row(step, &stats, sps, Some((ret, score))))?;
             let wall = wall_before + t0.elapsed().as_secs_f64();
-            checkpoint::save(&req.out.join("state.safetensors"), &ilq.state_tensors(), &Default::default())?;
-            write_json(&state_path, &RunState { step, rng: rng.state(), optimizer_steps: ilq.optimizer_steps(), wall_seconds: wall, eval_scores: scores.clone() })?;
+            checkpoint::save(&req.out.join("state.safetensors"), &ilq.ac.state_tensors(), &Default::default())?;
+            write_json(&state_path, &RunState { step, rng: rng.state(), optimizer_steps: ilq.ac.optimizer_steps(), wall_seconds: wall, eval_scores: scores.clone() })?;
             bar.set_message(format!("score {score:.1}"));
             interval = (Instant::now(), step);
         }
     }
     bar.finish();
     let actor_path = req.out.join("actor.safetensors");
-    crate::actor::save(&actor_path, &ilq.actor_vs, req.env, &cfg.hidden, &[("algorithm", "ilq".into()), ("step", step.to_string()), ("dataset", req.dataset.display().to_string())])?;
+    crate::actor::save(&actor_path, &ilq.ac.actor_vs, req.env, &cfg.hidden, &[("algorithm", "ilq".into()), ("step", step.to_string()), ("dataset", req.dataset.display().to_string())])?;
     let actor = crate::actor::load(&actor_path, Device::Cpu)?;
     ExportedPolicy::from_actor(&actor, None).write(&req.out.join("policy"))?;
     crate::plots::plot_run(&req.out, &format!("ILQ {}", req.dataset.file_stem().and_then(|s| s.to_str()).unwrap_or("")))?;
