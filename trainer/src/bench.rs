@@ -165,8 +165,8 @@ pub struct UpdateRow {
 }
 
 /// ms per gradient step of ILQ (batch 256, M samples, 7-member dynamics, 3x256 twin critics and
-/// actor) and of SAC with the same network sizes, interleaved in rounds, on random data of the
-/// halfcheetah/walker2d sizes (17 observations, 6 actions).
+/// actor), of SAC with the same network sizes, and of the behavior-policy SAC (2x256, rlkit's),
+/// interleaved in rounds, on random data of the halfcheetah/walker2d sizes (17 observations, 6 actions).
 pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: usize) -> Vec<UpdateRow> {
     use crate::dynamics::{Dynamics, DynamicsConfig};
     use crate::ilq::{Ilq, IlqConfig};
@@ -187,12 +187,14 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
     let mut ilq = Ilq::new(cfg.clone(), o, a, device);
     let dynamics = Dynamics::new(DynamicsConfig::default(), o, a, device);
     let mut sac = Sac::new(SacConfig { hidden: cfg.hidden.clone(), ..SacConfig::default() }, o, a, device);
+    let mut behavior_sac = Sac::new(SacConfig::default(), o, a, device);
     let sync = |t: &tch::Tensor| t.double_value(&[]);
     for i in 0..5 {
         sync(&ilq.update(i, &b, &behavior, &dynamics, &mut rng).critic_loss);
         sync(&sac.update(&b, &mut rng).critic_loss);
+        sync(&behavior_sac.update(&b, &mut rng).critic_loss);
     }
-    let (mut ti, mut ts) = (Vec::new(), Vec::new());
+    let (mut ti, mut ts, mut tb) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..rounds {
         for _ in 0..per_round {
             let t0 = Instant::now();
@@ -204,9 +206,14 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
             sync(&sac.update(&b, &mut rng).critic_loss);
             ts.push(t0.elapsed().as_secs_f64() * 1e3);
         }
+        for _ in 0..per_round {
+            let t0 = Instant::now();
+            sync(&behavior_sac.update(&b, &mut rng).critic_loss);
+            tb.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
     }
     let threads = tch::get_num_threads() as usize;
-    [("ilq", ti), ("sac", ts)]
+    [("ilq", ti), ("sac", ts), ("sac-2x256", tb)]
         .into_iter()
         .map(|(algorithm, mut v)| {
             v.sort_by(f64::total_cmp);

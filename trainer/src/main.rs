@@ -243,9 +243,9 @@ fn export_cmd(checkpoint: &std::path::Path, out: &std::path::Path) -> anyhow::Re
 fn updates_cmd(rounds: usize, calls: usize, json: bool) -> anyhow::Result<()> {
     let rows = ilq_trainer::bench::updates(system::default_device(), rounds.max(1), calls.clamp(1, 50), 10);
     for r in &rows {
-        println!("{:>4}: p50 {:.2} ms/step, p90 {:.2} ms ({} threads, {} steps)", r.algorithm, r.p50_ms, r.p90_ms, r.threads, r.steps);
+        println!("{:>9}: p50 {:.2} ms/step, p90 {:.2} ms ({} threads, {} steps)", r.algorithm, r.p50_ms, r.p90_ms, r.threads, r.steps);
     }
-    println!("ilq / sac: {:.2}", rows[0].p50_ms / rows[1].p50_ms);
+    println!("ilq / sac (same sizes): {:.2}", rows[0].p50_ms / rows[1].p50_ms);
     if json {
         println!("{}", serde_json::to_string(&rows)?);
     }
