@@ -76,10 +76,6 @@ impl Mlp {
     pub fn device(&self) -> tch::Device {
         self.layers[0].0.device()
     }
-
-    pub fn weights(&self) -> impl Iterator<Item = &Tensor> {
-        self.layers.iter().map(|(w, _)| w)
-    }
 }
 
 /// rlkit's bounds on the actor's log standard deviation.

@@ -79,11 +79,6 @@ impl TrainRng {
     pub fn below(&mut self, n: u64) -> u64 {
         self.rng.random_range(0..n)
     }
-
-    /// A fresh seed for a sub-task (an evaluation env, a collection run).
-    pub fn next_seed(&mut self) -> u64 {
-        self.rng.random()
-    }
 }
 
 #[cfg(test)]
