@@ -53,13 +53,16 @@ pub struct RuntimePolicy {
 
 impl RuntimePolicy {
     pub fn load(path: &Path, env: EnvKind) -> Result<RuntimePolicy, BackendError> {
-        let data = std::fs::read(path).map_err(|error| BackendError::Io { path: path.into(), error })?;
-        let mut words = vec![0u64; data.len().div_ceil(8)];
-        // SAFETY: the u64 buffer holds at least data.len() bytes; any bytes are valid u64 bits.
-        unsafe { std::ptr::copy_nonoverlapping(data.as_ptr(), words.as_mut_ptr().cast::<u8>(), data.len()) };
+        let io = |error| BackendError::Io { path: path.into(), error };
+        let mut file = std::fs::File::open(path).map_err(io)?;
+        let len = file.metadata().map_err(io)?.len() as usize;
+        let mut words = vec![0u64; len.div_ceil(8)];
+        // SAFETY: the u64 buffer holds at least `len` bytes, and any bytes are valid u64 bits.
+        let bytes = unsafe { std::slice::from_raw_parts_mut(words.as_mut_ptr().cast::<u8>(), len) };
+        std::io::Read::read_exact(&mut file, bytes).map_err(io)?;
         // SAFETY: the heap buffer of `words` never moves or changes while `self` lives, and the
         // policy borrowing it is dropped before it (field order), so 'static is never observed.
-        let view: &'static [u8] = unsafe { std::slice::from_raw_parts(words.as_ptr().cast::<u8>(), data.len()) };
+        let view: &'static [u8] = unsafe { std::slice::from_raw_parts(words.as_ptr().cast::<u8>(), len) };
         let policy = ilq_core::Policy::<MAX_WIDTH>::load(view).map_err(|error| BackendError::Core { path: path.into(), error })?;
         check_env(path, policy.obs_dim(), policy.act_dim(), env)?;
         let name = format!("{} (ilq-core, {:?} kernel)", path.display(), policy.kernel());
