@@ -157,11 +157,10 @@ fn pretrained(dir: &Path, key: &PretrainKey, req: &TrainRequest, data: &Data, tr
 }
 
 /// Scalars of one log row.
-fn row(step: usize, s: &IlqStats, sps: f64, eval: Option<(f64, f64)>) -> String {
+fn row(step: usize, s: &IlqStats, sps: f64, ret: f64, score: f64) -> String {
     let v = |t: &Tensor| t.double_value(&[]);
-    let (ret, score) = eval.map_or((String::new(), String::new()), |(r, sc)| (format!("{r:.3}"), format!("{sc:.3}")));
     format!(
-        "{step},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{sps:.1},{ret},{score}",
+        "{step},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{sps:.1},{ret:.3},{score:.3}",
         v(&s.critic_loss), v(&s.actor_loss), v(&s.q_in), v(&s.q_ood), v(&s.y_img), v(&s.y_lmt), v(&s.gap_min), v(&s.gap_max), s.alpha.double_value(&[0])
     )
 }
@@ -232,7 +231,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
             let (score, _) = mean_std(&report.scores());
             scores.push(score);
             let sps = (step - interval.1) as f64 / interval.0.elapsed().as_secs_f64().max(1e-9);
-            writeln!(metrics, "{}", row(step, &stats, sps, Some((ret, score))))?;
+            writeln!(metrics, "{}", row(step, &stats, sps, ret, score))?;
             let wall = wall_before + t0.elapsed().as_secs_f64();
             checkpoint::save(&req.out.join("state.safetensors"), &ilq.ac.state_tensors(), &Default::default())?;
             write_json(&state_path, &RunState { step, rng: rng.state(), optimizer_steps: ilq.ac.optimizer_steps(), wall_seconds: wall, eval_scores: scores.clone() })?;
