@@ -32,7 +32,9 @@ fn tch_onnx_and_the_runtime_agree_to_1e5() {
     for (i, env) in EnvKind::ALL.into_iter().enumerate() {
         let actor = random_actor(env, &[256, 256, 256], i as i64);
         let (o, a) = (env.obs_dim(), env.act_dim());
-        let mut p = ExportedPolicy::from_actor(&actor, Some(((0..o).map(|j| j as f32 * 0.1).collect(), (0..o).map(|j| 0.5 + j as f32 * 0.05).collect())));
+        let mut p = ExportedPolicy::from_actor(&actor);
+        p.obs_mean = (0..o).map(|j| j as f32 * 0.1).collect();
+        p.obs_std = (0..o).map(|j| 0.5 + j as f32 * 0.05).collect();
         p.action_low = (0..a).map(|j| -1.0 - j as f32 * 0.1).collect();
         p.action_high = (0..a).map(|j| 0.5 + j as f32 * 0.2).collect();
         let prefix = dir.join(env.name());
@@ -66,7 +68,7 @@ fn tch_onnx_and_the_runtime_agree_to_1e5() {
 #[test]
 fn the_scalar_and_simd_kernels_agree() {
     let actor = random_actor(EnvKind::Walker2d, &[256, 256], 7);
-    let p = ExportedPolicy::from_actor(&actor, None);
+    let p = ExportedPolicy::from_actor(&actor);
     let dir = std::env::temp_dir().join(format!("ilq-kernel-test-{}", std::process::id()));
     let (st, _) = p.write(&dir.join("walker")).unwrap();
     let rt = RuntimePolicy::load(&st, EnvKind::Walker2d).unwrap();
@@ -87,7 +89,7 @@ fn an_exported_policy_scores_what_the_trainer_measured() {
     let mjcf = ilq_sim::env::default_mjcf_dir();
     for env in EnvKind::ALL {
         let actor = random_actor(env, &[64, 64], 11);
-        let (st, onnx) = ExportedPolicy::from_actor(&actor, None).write(&dir.join(env.name())).unwrap();
+        let (st, onnx) = ExportedPolicy::from_actor(&actor).write(&dir.join(env.name())).unwrap();
         let mut torch = ilq_trainer::actor::TorchPolicy { actor: &actor.actor, device: Device::Cpu, name: "tch".into() };
         let trainer = ilq_sim::eval::evaluate_seeded(env, &mjcf, 1_000_003, &mut torch, 3).unwrap();
         for mut exported in [Box::new(RuntimePolicy::load(&st, env).unwrap()) as Box<dyn Policy>, Box::new(OnnxPolicy::load(&onnx, env).unwrap())] {

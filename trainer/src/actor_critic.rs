@@ -6,7 +6,8 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use crate::checkpoint::{self, CheckpointError, Tensors};
-use crate::nets::{Activation, GaussianActor, Mlp};
+use crate::learner::{load_optimizers, load_stores, save_parts};
+use crate::nets::{GaussianActor, Mlp, Target};
 use crate::optim::Adam;
 use crate::rng::TrainRng;
 
@@ -17,12 +18,9 @@ pub struct ActorCritic {
     pub actor: GaussianActor,
     critic_vs: VarStore,
     pub critic: Mlp,
-    target_vs: VarStore,
-    pub target: Mlp,
+    pub target: Target,
     alpha_vs: VarStore,
     log_alpha: Tensor,
-    /// (target, online) critic variables, paired by name.
-    target_pairs: Vec<(Tensor, Tensor)>,
     critic_params: Vec<Tensor>,
     pub actor_opt: Adam,
     pub critic_opt: Adam,
@@ -30,10 +28,7 @@ pub struct ActorCritic {
 }
 
 fn twin_critic(vs: &VarStore, obs_dim: i64, act_dim: i64, hidden: &[i64]) -> Mlp {
-    let mut sizes = vec![obs_dim + act_dim];
-    sizes.extend_from_slice(hidden);
-    sizes.push(1);
-    Mlp::new(&vs.root(), &sizes, Activation::Relu, Some(2))
+    Mlp::relu(vs, obs_dim + act_dim, hidden, 1, Some(2))
 }
 
 /// Q-values `[2, ...]` of twin critics `net` for observations and actions whose leading
@@ -53,13 +48,9 @@ impl ActorCritic {
         let actor = GaussianActor::new(&actor_vs.root(), obs_dim, hidden, act_dim);
         let critic_vs = VarStore::new(device);
         let critic = twin_critic(&critic_vs, obs_dim, act_dim, hidden);
-        let mut target_vs = VarStore::new(device);
-        let target = twin_critic(&target_vs, obs_dim, act_dim, hidden);
-        target_vs.copy(&critic_vs).expect("target and online critics have the same variables");
-        target_vs.freeze();
+        let target = Target::of(&critic_vs, |vs| twin_critic(vs, obs_dim, act_dim, hidden));
         let alpha_vs = VarStore::new(device);
         let log_alpha = alpha_vs.root().var("log_alpha", &[1], tch::nn::Init::Const(0.0));
-        let target_pairs = checkpoint::named(&target_vs, "").into_iter().zip(checkpoint::named(&critic_vs, "")).map(|((_, t), (_, s))| (t, s)).collect();
         let critic_params = checkpoint::named(&critic_vs, "").into_iter().map(|(_, t)| t).collect();
         ActorCritic {
             actor_opt: Adam::for_vars(&actor_vs, lrs.0),
@@ -71,11 +62,9 @@ impl ActorCritic {
             actor,
             critic_vs,
             critic,
-            target_vs,
             target,
             alpha_vs,
             log_alpha,
-            target_pairs,
             critic_params,
         }
     }
@@ -114,23 +103,16 @@ impl ActorCritic {
 
     /// theta^- <- tau theta + (1 - tau) theta^-.
     pub fn soft_update(&mut self, tau: f64) {
-        tch::no_grad(|| {
-            for (t, s) in &mut self.target_pairs {
-                let _ = t.lerp_(s, tau);
-            }
-        });
+        self.target.update(tau);
+    }
+
+    fn stores(&self) -> [(&'static str, &VarStore); 4] {
+        [("actor.", &self.actor_vs), ("critic.", &self.critic_vs), ("target.", &self.target.vs), ("alpha.", &self.alpha_vs)]
     }
 
     /// Every tensor of the learner state, optimizer moments included.
     pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
-        let mut out = checkpoint::named(&self.actor_vs, "actor.");
-        out.extend(checkpoint::named(&self.critic_vs, "critic."));
-        out.extend(checkpoint::named(&self.target_vs, "target."));
-        out.extend(checkpoint::named(&self.alpha_vs, "alpha."));
-        out.extend(self.actor_opt.state("adam_actor"));
-        out.extend(self.critic_opt.state("adam_critic"));
-        out.extend(self.alpha_opt.state("adam_alpha"));
-        out
+        save_parts(&self.stores(), &[("adam_actor", &self.actor_opt), ("adam_critic", &self.critic_opt), ("adam_alpha", &self.alpha_opt)])
     }
 
     /// Adam step counts, stored next to the tensors.
@@ -138,14 +120,9 @@ impl ActorCritic {
         [self.actor_opt.steps_taken(), self.critic_opt.steps_taken(), self.alpha_opt.steps_taken()]
     }
 
-    pub fn load_state(&mut self, t: &Tensors, optimizer_steps: [i64; 3]) -> Result<(), CheckpointError> {
-        t.load_into(&self.actor_vs, "actor.")?;
-        t.load_into(&self.critic_vs, "critic.")?;
-        t.load_into(&self.target_vs, "target.")?;
-        t.load_into(&self.alpha_vs, "alpha.")?;
-        self.actor_opt.load_state("adam_actor", t, optimizer_steps[0])?;
-        self.critic_opt.load_state("adam_critic", t, optimizer_steps[1])?;
-        self.alpha_opt.load_state("adam_alpha", t, optimizer_steps[2])
+    pub fn load_state(&mut self, t: &Tensors, optimizer_steps: &[i64]) -> Result<(), CheckpointError> {
+        load_stores(t, &self.stores())?;
+        load_optimizers(t, &mut [("adam_actor", &mut self.actor_opt), ("adam_critic", &mut self.critic_opt), ("adam_alpha", &mut self.alpha_opt)], optimizer_steps)
     }
 
     #[cfg(test)]

@@ -5,8 +5,12 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::nets::{Activation, Mlp};
+use crate::checkpoint::{CheckpointError, Tensors};
+use crate::learner::{first_failure, load_optimizers, load_stores, save_parts, Learner, RunConfig};
+use crate::nets::Mlp;
 use crate::optim::Adam;
+use crate::rng::TrainRng;
+use crate::sac::Batch;
 
 /// Every BC hyperparameter.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -18,11 +22,24 @@ pub struct BcConfig {
     pub lr: f64,
     /// Minibatch size (256).
     pub batch_size: usize,
+    /// Normalise states by the dataset's mean and std (true, as TD3+BC's BC).
+    pub normalize_states: bool,
+    pub run: RunConfig,
 }
 
 impl Default for BcConfig {
     fn default() -> Self {
-        BcConfig { hidden: vec![256, 256], lr: 3e-4, batch_size: 256 }
+        BcConfig { hidden: vec![256, 256], lr: 3e-4, batch_size: 256, normalize_states: true, run: RunConfig::default() }
+    }
+}
+
+impl BcConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        first_failure([
+            (!self.hidden.is_empty() && self.hidden.iter().all(|&h| h > 0), format!("hidden = {:?}: expected positive widths", self.hidden)),
+            (self.lr > 0.0, format!("lr = {}: expected a positive learning rate", self.lr)),
+            (self.batch_size >= 1, "batch_size = 0: expected at least 1".to_string()),
+        ])
     }
 }
 
@@ -41,10 +58,7 @@ pub struct Bc {
 impl Bc {
     pub fn new(cfg: BcConfig, obs_dim: i64, act_dim: i64, device: Device) -> Bc {
         let vs = VarStore::new(device);
-        let mut sizes = vec![obs_dim];
-        sizes.extend_from_slice(&cfg.hidden);
-        sizes.push(act_dim);
-        let actor = Mlp::new(&vs.root(), &sizes, Activation::Relu, None);
+        let actor = Mlp::relu(&vs, obs_dim, &cfg.hidden, act_dim, None);
         let opt = Adam::for_vars(&vs, cfg.lr);
         Bc { cfg, vs, actor, opt }
     }
@@ -61,10 +75,36 @@ impl Bc {
     }
 }
 
+impl Learner for Bc {
+    fn stat_names(&self) -> &'static [&'static str] {
+        &["actor_loss"]
+    }
+
+    fn update(&mut self, _step: usize, b: &Batch, _idx: &Tensor, _rng: &mut TrainRng) -> Vec<Tensor> {
+        vec![Bc::update(self, &b.obs, &b.act)]
+    }
+
+    fn actor_layers(&self) -> Vec<(Tensor, Tensor)> {
+        self.actor.layers()
+    }
+
+    fn state_tensors(&self) -> Vec<(String, Tensor)> {
+        save_parts(&[("actor.", &self.vs)], &[("adam_actor", &self.opt)])
+    }
+
+    fn optimizer_steps(&self) -> Vec<i64> {
+        vec![self.opt.steps_taken()]
+    }
+
+    fn load_state(&mut self, t: &Tensors, steps: &[i64]) -> Result<(), CheckpointError> {
+        load_stores(t, &[("actor.", &self.vs)])?;
+        load_optimizers(t, &mut [("adam_actor", &mut self.opt)], steps)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rng::TrainRng;
 
     #[test]
     fn loss_by_hand() {

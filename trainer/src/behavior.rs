@@ -155,7 +155,7 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
     let mut replay = Replay::new(cfg.replay_capacity, obs_dim, act_dim);
     if resuming {
         let st: RunState = serde_json::from_str(&std::fs::read_to_string(&state_json)?).with_context(|| format!("{}", state_json.display()))?;
-        sac.ac.load_state(&Tensors::load(&dir.join("state.safetensors"))?, st.optimizer_steps)?;
+        sac.ac.load_state(&Tensors::load(&dir.join("state.safetensors"))?, &st.optimizer_steps)?;
         rng = TrainRng::from_state(&st.rng).context("state.json: bad rng word_pos")?;
         (step, train_episodes, wall_before) = (st.step, st.train_episodes, st.wall_seconds);
         let replay_file = dir.join("replay.safetensors");

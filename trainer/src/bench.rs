@@ -165,56 +165,67 @@ pub struct UpdateRow {
 }
 
 /// ms per gradient step of ILQ (batch 256, M samples, 7-member dynamics, 3x256 twin critics and
-/// actor), of SAC with the same network sizes, and of the behavior-policy SAC (2x256, rlkit's),
-/// interleaved in rounds, on random data of the halfcheetah/walker2d sizes (17 observations, 6 actions).
+/// actor), of SAC with the same network sizes, of the behavior-policy SAC (2x256, rlkit's) and of
+/// the baselines BC, TD3+BC and IQL with their papers' sizes, interleaved in rounds, on random
+/// data of the halfcheetah/walker2d sizes (17 observations, 6 actions).
 pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: usize) -> Vec<UpdateRow> {
+    use crate::bc::{Bc, BcConfig};
     use crate::dynamics::{Dynamics, DynamicsConfig};
-    use crate::ilq::{Ilq, IlqConfig};
+    use crate::ilq::{Ilq, IlqConfig, IlqRun};
+    use crate::iql::{Iql, IqlConfig};
+    use crate::learner::Learner;
     use crate::rng::TrainRng;
     use crate::sac::{Batch, Sac, SacConfig};
+    use crate::td3bc::{Td3Bc, Td3BcConfig};
     let (o, a, n) = (17i64, 6i64, 256i64);
     let mut rng = TrainRng::new(0);
-    let batch = |rng: &mut TrainRng| Batch {
+    let b = Batch {
         obs: rng.normal(&[n, o], device),
         act: rng.uniform(&[n, a], -1.0, 1.0, device),
         rew: rng.normal(&[n], device),
         next_obs: rng.normal(&[n, o], device),
         done: tch::Tensor::zeros([n], (tch::Kind::Float, device)),
     };
-    let b = batch(&mut rng);
-    let behavior = rng.uniform(&[n, m_samples as i64, a], -1.0, 1.0, device);
+    let idx = tch::Tensor::arange(n, (tch::Kind::Int64, device));
     let cfg = IlqConfig { m_samples, ..IlqConfig::default() };
-    let mut ilq = Ilq::new(cfg.clone(), o, a, device);
-    let dynamics = Dynamics::new(DynamicsConfig::default(), o, a, device);
-    let mut sac = Sac::new(SacConfig { hidden: cfg.hidden.clone(), ..SacConfig::default() }, o, a, device);
-    let mut behavior_sac = Sac::new(SacConfig::default(), o, a, device);
-    let sync = |t: &tch::Tensor| t.double_value(&[]);
-    for i in 0..5 {
-        sync(&ilq.update(i, &b, &behavior, &dynamics, &mut rng).critic_loss);
-        sync(&sac.update(&b, &mut rng).critic_loss);
-        sync(&behavior_sac.update(&b, &mut rng).critic_loss);
+    let ilq = IlqRun { ilq: Ilq::new(cfg.clone(), o, a, device), dynamics: Dynamics::new(DynamicsConfig::default(), o, a, device), behavior: rng.uniform(&[n, m_samples as i64, a], -1.0, 1.0, device) };
+    let mut learners: Vec<(&'static str, Box<dyn Learner>)> = vec![
+        ("ilq", Box::new(ilq)),
+        ("bc", Box::new(Bc::new(BcConfig::default(), o, a, device))),
+        ("td3bc", Box::new(Td3Bc::new(Td3BcConfig::default(), o, a, device))),
+        ("iql", Box::new(Iql::new(IqlConfig::default(), o, a, device))),
+    ];
+    let mut sacs = [("sac", Sac::new(SacConfig { hidden: cfg.hidden.clone(), ..SacConfig::default() }, o, a, device)), ("sac-2x256", Sac::new(SacConfig::default(), o, a, device))];
+    // One timed step of algorithm `i` (learners first, then the SACs), synchronised by reading
+    // its first scalar back.
+    let names: Vec<&'static str> = learners.iter().map(|(n, _)| *n).chain(sacs.iter().map(|(n, _)| *n)).collect();
+    let count = names.len();
+    let mut step = |i: usize, k: usize, rng: &mut TrainRng| -> f64 {
+        let t0 = Instant::now();
+        let loss = match learners.get_mut(i) {
+            Some((_, l)) => l.update(k, &b, &idx, rng).swap_remove(0),
+            None => sacs[i - learners.len()].1.update(&b, rng).critic_loss,
+        };
+        let _ = loss.double_value(&[]);
+        t0.elapsed().as_secs_f64() * 1e3
+    };
+    for i in 0..count {
+        for k in 0..5 {
+            step(i, k, &mut rng);
+        }
     }
-    let (mut ti, mut ts, mut tb) = (Vec::new(), Vec::new(), Vec::new());
+    let mut times = vec![Vec::new(); count];
     for _ in 0..rounds {
-        for _ in 0..per_round {
-            let t0 = Instant::now();
-            sync(&ilq.update(0, &b, &behavior, &dynamics, &mut rng).critic_loss);
-            ti.push(t0.elapsed().as_secs_f64() * 1e3);
-        }
-        for _ in 0..per_round {
-            let t0 = Instant::now();
-            sync(&sac.update(&b, &mut rng).critic_loss);
-            ts.push(t0.elapsed().as_secs_f64() * 1e3);
-        }
-        for _ in 0..per_round {
-            let t0 = Instant::now();
-            sync(&behavior_sac.update(&b, &mut rng).critic_loss);
-            tb.push(t0.elapsed().as_secs_f64() * 1e3);
+        for (i, t) in times.iter_mut().enumerate() {
+            for k in 0..per_round {
+                t.push(step(i, k, &mut rng));
+            }
         }
     }
     let threads = tch::get_num_threads() as usize;
-    [("ilq", ti), ("sac", ts), ("sac-2x256", tb)]
+    names
         .into_iter()
+        .zip(times)
         .map(|(algorithm, mut v)| {
             v.sort_by(f64::total_cmp);
             let at = |q: f64| v[((q * v.len() as f64) as usize).min(v.len() - 1)];

@@ -43,29 +43,33 @@ fn values(t: &Tensor) -> Vec<f32> {
 }
 
 impl ExportedPolicy {
-    /// The mean head of a tanh-Gaussian actor; `obs_norm` = (mean, std) if the trainer
-    /// normalised observations.
-    pub fn from_actor(a: &ActorFile, obs_norm: Option<(Vec<f32>, Vec<f32>)>) -> ExportedPolicy {
-        let (obs_dim, act_dim) = (a.env.obs_dim(), a.env.act_dim());
-        let vars = a.vs.variables();
-        let n = a.hidden.len() + 1;
-        let mut layers = Vec::with_capacity(n);
+    /// The mean head of a tanh-Gaussian actor file (observations unnormalised).
+    pub fn from_actor(a: &ActorFile) -> ExportedPolicy {
+        let metadata = ["algorithm", "step", "dataset"].iter().filter_map(|k| a.metadata.get(*k).map(|v| (k.to_string(), v.clone()))).collect();
+        ExportedPolicy::from_layers(a.env, &a.actor.net.layers(), None, metadata)
+    }
+
+    /// A deterministic actor `tanh(mlp(s))` from its `(kernel [in, out], bias)` layers, of
+    /// which the last may have more than act_dim outputs (a Gaussian head's log-std columns,
+    /// dropped); `obs_norm` = (mean, std) if the trainer normalised observations.
+    pub fn from_layers(env: EnvKind, layers: &[(Tensor, Tensor)], obs_norm: Option<(Vec<f32>, Vec<f32>)>, mut metadata: Vec<(String, String)>) -> ExportedPolicy {
+        let (obs_dim, act_dim) = (env.obs_dim(), env.act_dim());
         let mut width = obs_dim;
-        for i in 0..n {
-            let (w, b) = (&vars[&format!("w{i}")], &vars[&format!("b{i}")]);
-            // The last layer outputs [mean, log_std]: keep the mean columns.
-            let (w, b) = if i + 1 == n { (w.narrow(1, 0, act_dim as i64), b.narrow(0, 0, act_dim as i64)) } else { (w.shallow_clone(), b.shallow_clone()) };
-            let out = b.size()[0] as usize;
-            layers.push((values(&w), values(&b), width, out));
-            width = out;
-        }
-        let (obs_mean, obs_std) = obs_norm.unwrap_or_else(|| (vec![0.0; obs_dim], vec![1.0; obs_dim]));
-        let mut metadata: Vec<(String, String)> = ["algorithm", "step", "dataset"]
+        let last = layers.len() - 1;
+        let layers = layers
             .iter()
-            .filter_map(|k| a.metadata.get(*k).map(|v| (k.to_string(), v.clone())))
+            .enumerate()
+            .map(|(i, (w, b))| {
+                let (w, b) = if i == last { (w.narrow(1, 0, act_dim as i64), b.narrow(0, 0, act_dim as i64)) } else { (w.shallow_clone(), b.shallow_clone()) };
+                let out = b.size()[0] as usize;
+                let layer = (values(&w), values(&b), width, out);
+                width = out;
+                layer
+            })
             .collect();
+        let (obs_mean, obs_std) = obs_norm.unwrap_or_else(|| (vec![0.0; obs_dim], vec![1.0; obs_dim]));
         metadata.sort();
-        ExportedPolicy { env: a.env, layers, obs_mean, obs_std, action_low: vec![-1.0; act_dim], action_high: vec![1.0; act_dim], metadata }
+        ExportedPolicy { env, layers, obs_mean, obs_std, action_low: vec![-1.0; act_dim], action_high: vec![1.0; act_dim], metadata }
     }
 
     pub fn obs_dim(&self) -> usize {

@@ -11,7 +11,9 @@ use tch::{Device, Kind, Tensor};
 
 use crate::actor_critic::{q, ActorCritic};
 use crate::diffusion::DiffusionConfig;
+use crate::checkpoint::{CheckpointError, Tensors};
 use crate::dynamics::{Dynamics, DynamicsConfig};
+use crate::learner::{first_failure, Learner, RunConfig};
 use crate::rng::TrainRng;
 use crate::sac::Batch;
 
@@ -62,11 +64,7 @@ pub struct IlqConfig {
     pub ood_target: OodTarget,
     /// Cosine learning-rate schedule (the paper: Adroit only).
     pub cosine_schedule: bool,
-    /// Gradient steps (1e6).
-    pub steps: usize,
-    /// Closed-loop evaluation every this many steps, with this many episodes (5000, 10).
-    pub eval_every: usize,
-    pub eval_episodes: usize,
+    pub run: RunConfig,
     pub dynamics: DynamicsConfig,
     pub diffusion: DiffusionConfig,
 }
@@ -89,9 +87,7 @@ impl Default for IlqConfig {
             reward_penalty: 0.0,
             ood_target: OodTarget::ImaginationLimited,
             cosine_schedule: false,
-            steps: 1_000_000,
-            eval_every: 5000,
-            eval_episodes: 10,
+            run: RunConfig::default(),
             dynamics: DynamicsConfig::default(),
             diffusion: DiffusionConfig::default(),
         }
@@ -99,15 +95,8 @@ impl Default for IlqConfig {
 }
 
 impl IlqConfig {
-    /// Parses a TOML config (unknown keys are errors) and checks every value's range.
-    pub fn from_toml(text: &str) -> Result<IlqConfig, String> {
-        let cfg: IlqConfig = toml::from_str(text).map_err(|e| e.to_string())?;
-        cfg.validate()?;
-        Ok(cfg)
-    }
-
     pub fn validate(&self) -> Result<(), String> {
-        let checks: [(bool, String); 9] = [
+        first_failure([
             ((0.0..=1.0).contains(&self.eta), format!("eta = {}: expected a value in [0, 1]", self.eta)),
             (self.delta.is_finite(), format!("delta = {}: expected a finite number", self.delta)),
             (self.m_samples >= 1, "m_samples = 0: expected at least 1 sampled behavior action".into()),
@@ -115,13 +104,9 @@ impl IlqConfig {
             (self.critic_lr > 0.0 && self.actor_lr > 0.0 && self.alpha_lr > 0.0, "learning rates must be positive".into()),
             ((0.0..1.0).contains(&self.gamma), format!("gamma = {}: expected a value in [0, 1)", self.gamma)),
             (self.tau > 0.0 && self.tau <= 1.0, format!("tau = {}: expected a value in (0, 1]", self.tau)),
-            (self.batch_size >= 1 && self.eval_every >= 1, "batch_size and eval_every must be at least 1".into()),
+            (self.batch_size >= 1, "batch_size = 0: expected at least 1".into()),
             (self.reward_penalty >= 0.0, format!("reward_penalty = {}: expected a value >= 0", self.reward_penalty)),
-        ];
-        match checks.into_iter().find(|(ok, _)| !ok) {
-            Some((_, msg)) => Err(msg),
-            None => Ok(()),
-        }
+        ])
     }
 }
 
@@ -181,10 +166,10 @@ impl Ilq {
         if self.cfg.entropy { self.ac.alpha() } else { Tensor::zeros([1], (Kind::Float, self.ac.device)) }
     }
 
-    /// Sets the learning rates for step `step` of `cfg.steps` (cosine decay when enabled).
+    /// Sets the learning rates for step `step` of `cfg.run.steps` (cosine decay when enabled).
     fn schedule(&mut self, step: usize) {
         if self.cfg.cosine_schedule {
-            let f = 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / self.cfg.steps.max(1) as f64).cos());
+            let f = 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / self.cfg.run.steps.max(1) as f64).cos());
             self.ac.actor_opt.lr = self.cfg.actor_lr * f;
             self.ac.critic_opt.lr = self.cfg.critic_lr * f;
         }
@@ -202,7 +187,7 @@ impl Ilq {
         let (y_in, a_oos, y_img, y_lmt, y_ood) = tch::no_grad(|| {
             // Eq. 12.
             let (a2, logp2) = ac.actor.sample(&b.next_obs, &ac.noise(n, rng));
-            let q2 = q(&ac.target, &b.next_obs, &a2).amin(&[0i64][..], false);
+            let q2 = q(&ac.target.net, &b.next_obs, &a2).amin(&[0i64][..], false);
             let y_in = in_sample_target(&b.rew, &b.done, &q2, &logp2, alpha_v, cfg.gamma);
             // OOD actions from the current policy.
             let (a_oos, _) = ac.actor.sample(&b.obs, &ac.noise(n, rng));
@@ -210,12 +195,12 @@ impl Ilq {
             let img = dynamics.step(&b.obs, &a_oos, rng);
             let r_hat = img.reward - img.uncertainty * cfg.reward_penalty;
             let (a3, logp3) = ac.actor.sample(&img.next_obs, &ac.noise(n, rng));
-            let q3 = q(&ac.target, &img.next_obs, &a3).amin(&[0i64][..], false);
+            let q3 = q(&ac.target.net, &img.next_obs, &a3).amin(&[0i64][..], false);
             let y_img = r_hat + (q3 - logp3 * alpha_v) * cfg.gamma;
             // Eq. 15 over the M behavior samples of each state.
             let m = behavior.size()[1];
             let obs_m = b.obs.unsqueeze(1).expand([n, m, -1], false);
-            let y_lmt = limitation_value(&q(&ac.target, &obs_m, behavior));
+            let y_lmt = limitation_value(&q(&ac.target.net, &obs_m, behavior));
             let y_ood = ood_target(&y_img, &y_lmt, cfg.delta, cfg.ood_target);
             (y_in, a_oos, y_img, y_lmt, y_ood)
         });
@@ -242,6 +227,41 @@ impl Ilq {
             gap_min: gap.min(),
             gap_max: gap.max(),
         }
+    }
+}
+
+/// ILQ with its frozen pre-trained parts, as `ilq train` runs it: the dynamics ensemble and the
+/// diffusion model's M samples `[N, M, act]` for every dataset state.
+pub struct IlqRun {
+    pub ilq: Ilq,
+    pub dynamics: Dynamics,
+    pub behavior: Tensor,
+}
+
+impl Learner for IlqRun {
+    fn stat_names(&self) -> &'static [&'static str] {
+        &["critic_loss", "actor_loss", "q_in", "q_ood", "y_img", "y_lmt", "gap_min", "gap_max", "alpha"]
+    }
+
+    fn update(&mut self, step: usize, b: &Batch, idx: &Tensor, rng: &mut TrainRng) -> Vec<Tensor> {
+        let s = self.ilq.update(step, b, &self.behavior.index_select(0, idx), &self.dynamics, rng);
+        vec![s.critic_loss, s.actor_loss, s.q_in, s.q_ood, s.y_img, s.y_lmt, s.gap_min, s.gap_max, s.alpha.view([])]
+    }
+
+    fn actor_layers(&self) -> Vec<(Tensor, Tensor)> {
+        self.ilq.ac.actor.net.layers()
+    }
+
+    fn state_tensors(&self) -> Vec<(String, Tensor)> {
+        self.ilq.ac.state_tensors()
+    }
+
+    fn optimizer_steps(&self) -> Vec<i64> {
+        self.ilq.ac.optimizer_steps().to_vec()
+    }
+
+    fn load_state(&mut self, t: &Tensors, steps: &[i64]) -> Result<(), CheckpointError> {
+        self.ilq.ac.load_state(t, steps)
     }
 }
 
@@ -298,15 +318,22 @@ mod tests {
         close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, 1.0), &[15.0]);
     }
 
+    fn from_toml(text: &str) -> Result<IlqConfig, String> {
+        match crate::learner::AlgoConfig::from_toml(crate::learner::Algo::Ilq, text)? {
+            crate::learner::AlgoConfig::Ilq(c) => Ok(c),
+            _ => unreachable!("parsed as ILQ"),
+        }
+    }
+
     #[test]
     fn bad_config_values_are_refused() {
-        let e = IlqConfig::from_toml("eta = 1.5").unwrap_err();
+        let e = from_toml("eta = 1.5").unwrap_err();
         assert!(e.contains("eta = 1.5: expected a value in [0, 1]"), "{e}");
-        let e = IlqConfig::from_toml("m_samples = 0").unwrap_err();
+        let e = from_toml("m_samples = 0").unwrap_err();
         assert!(e.contains("m_samples = 0"), "{e}");
-        let e = IlqConfig::from_toml("etaa = 0.5").unwrap_err();
+        let e = from_toml("etaa = 0.5").unwrap_err();
         assert!(e.contains("unknown field `etaa`"), "{e}");
-        let c = IlqConfig::from_toml("eta = 0.95\ndelta = -2\nreward_penalty = 2.0\n[dynamics]\nmax_epochs = 40").unwrap();
+        let c = from_toml("eta = 0.95\ndelta = -2\nreward_penalty = 2.0\n[dynamics]\nmax_epochs = 40").unwrap();
         assert_eq!((c.eta, c.delta, c.reward_penalty, c.m_samples), (0.95, -2.0, 2.0, 10));
     }
 
@@ -319,7 +346,7 @@ mod tests {
             if path.file_stem().unwrap() == "quickstart" {
                 continue;
             }
-            let cfg = IlqConfig::from_toml(&std::fs::read_to_string(&path).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            let cfg = from_toml(&std::fs::read_to_string(&path).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             let task = path.file_stem().unwrap().to_str().unwrap();
             assert!(ilq_sim::score::ref_returns(task).is_ok(), "{task} is a D4RL task");
             assert!(cfg.eta > 0.0);

@@ -14,6 +14,8 @@ pub mod diffusion;
 pub mod dynamics;
 pub mod export;
 pub mod ilq;
+pub mod iql;
+pub mod learner;
 pub mod malloc;
 pub mod nets;
 pub mod optim;

@@ -12,7 +12,7 @@ use ilq_trainer::behavior::{self, BehaviorConfig};
 use ilq_trainer::collect::{self, CollectRequest, Level};
 use ilq_trainer::dataset::D4rlData;
 use ilq_trainer::export::ExportedPolicy;
-use ilq_trainer::ilq::IlqConfig;
+use ilq_trainer::learner::{Algo, AlgoConfig};
 use ilq_trainer::train::TrainRequest;
 use ilq_trainer::{malloc, system};
 use tch::{Kind, Tensor};
@@ -55,18 +55,25 @@ enum Command {
         #[arg(long)]
         quiet: bool,
     },
-    /// Train ILQ offline on a D4RL-format dataset (resumes when OUT holds a run).
+    /// Train offline on a D4RL-format dataset (resumes when OUT holds a run).
     Train {
         #[arg(long)]
         dataset: PathBuf,
         #[arg(long)]
         env: String,
-        /// A TOML file of IlqConfig fields (e.g. trainer/configs/hopper-medium.toml).
+        /// bc, td3bc, iql or ilq.
+        #[arg(long, default_value = "ilq")]
+        algo: Algo,
+        /// A TOML file of the algorithm's config fields (for ILQ e.g.
+        /// trainer/configs/hopper-medium.toml; the paper defaults otherwise).
         #[arg(long)]
         config: Option<PathBuf>,
-        /// Gradient steps (default: the config's, 1e6).
+        /// Gradient steps (default: the config's run.steps, 1e6).
         #[arg(long)]
         steps: Option<usize>,
+        /// Stop at the first checkpoint at or after this step; the same command resumes.
+        #[arg(long)]
+        stop_after: Option<usize>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Run folder: config.toml, metrics.csv, state.*, pretrained/, policy.{safetensors,onnx}.
@@ -216,17 +223,30 @@ fn collect_cmd(env: String, level: String, out: PathBuf, transitions: Option<usi
     Ok(())
 }
 
-fn train_cmd(dataset: PathBuf, env: &str, config: Option<PathBuf>, steps: Option<usize>, seed: u64, out: PathBuf, quiet: bool) -> anyhow::Result<()> {
+struct TrainArgs {
+    dataset: PathBuf,
+    env: String,
+    algo: Algo,
+    config: Option<PathBuf>,
+    steps: Option<usize>,
+    stop_after: Option<usize>,
+    seed: u64,
+    out: PathBuf,
+    quiet: bool,
+}
+
+fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
+    let TrainArgs { dataset, env, algo, config, steps, stop_after, seed, out, quiet } = args;
     let env: EnvKind = env.parse()?;
     let mut cfg = match &config {
-        Some(p) => IlqConfig::from_toml(&std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?)
+        Some(p) => AlgoConfig::from_toml(algo, &std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?)
             .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
-        None => IlqConfig::default(),
+        None => AlgoConfig::default_for(algo),
     };
     if let Some(n) = steps {
-        cfg.steps = n;
+        cfg = cfg.with_steps(n);
     }
-    let req = TrainRequest { dataset, env, config: cfg, seed, out, mjcf_dir: ilq_sim::env::default_mjcf_dir(), device: system::default_device(), progress: !quiet };
+    let req = TrainRequest { dataset, env, config: cfg, seed, out, mjcf_dir: ilq_sim::env::default_mjcf_dir(), device: system::default_device(), progress: !quiet, stop_after };
     let score = ilq_trainer::train::train(&req).with_context(|| format!("training in {}", req.out.display()))?;
     println!("{}: final D4RL score (mean of the last 10 evaluations) {score:.1}", req.out.display());
     Ok(())
@@ -234,7 +254,7 @@ fn train_cmd(dataset: PathBuf, env: &str, config: Option<PathBuf>, steps: Option
 
 fn export_cmd(checkpoint: &std::path::Path, out: &std::path::Path) -> anyhow::Result<()> {
     let actor = ilq_trainer::actor::load(checkpoint, tch::Device::Cpu)?;
-    let policy = ExportedPolicy::from_actor(&actor, None);
+    let policy = ExportedPolicy::from_actor(&actor);
     let (st, onnx) = policy.write(out)?;
     println!("{} ({} -> {:?} -> {}): {} and {}", checkpoint.display(), policy.obs_dim(), actor.hidden, policy.act_dim(), st.display(), onnx.display());
     Ok(())
@@ -335,7 +355,7 @@ fn main() -> ExitCode {
         Command::Collect { env, level, out, transitions, seed, behavior, quiet } => collect_cmd(env, level, out, transitions, seed, behavior, quiet),
         Command::Dataset { command } => dataset_cmd(command),
         Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
-        Command::Train { dataset, env, config, steps, seed, out, quiet } => train_cmd(dataset, &env, config, steps, seed, out, quiet),
+        Command::Train { dataset, env, algo, config, steps, stop_after, seed, out, quiet } => train_cmd(TrainArgs { dataset, env, algo, config, steps, stop_after, seed, out, quiet }),
         Command::Bench { updates: true, rounds, calls, json, .. } => updates_cmd(rounds, calls, json),
         Command::Bench { policy, env, rounds, calls, json, .. } => bench_cmd(&policy.expect("clap requires --policy"), env, rounds, calls, json),
     };

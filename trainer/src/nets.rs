@@ -73,8 +73,49 @@ impl Mlp {
         h
     }
 
+    /// A ReLU MLP `input -> hidden... -> out` in `vs` (an ensemble of `members` if given).
+    pub fn relu(vs: &tch::nn::VarStore, input: i64, hidden: &[i64], out: i64, members: Option<i64>) -> Mlp {
+        let sizes: Vec<i64> = std::iter::once(input).chain(hidden.iter().copied()).chain(std::iter::once(out)).collect();
+        Mlp::new(&vs.root(), &sizes, Activation::Relu, members)
+    }
+
+    /// `(w{i}, b{i})` per layer (shallow copies: they share the variables' storage).
+    pub fn layers(&self) -> Vec<(Tensor, Tensor)> {
+        self.layers.iter().map(|(w, b)| (w.shallow_clone(), b.shallow_clone())).collect()
+    }
+
     pub fn device(&self) -> tch::Device {
         self.layers[0].0.device()
+    }
+}
+
+/// A target network: a frozen copy of an online network (same variables, no gradients), moved
+/// towards it by Polyak averaging.
+pub struct Target {
+    pub vs: tch::nn::VarStore,
+    pub net: Mlp,
+    /// (target, online) variables, paired by name.
+    pairs: Vec<(Tensor, Tensor)>,
+}
+
+impl Target {
+    /// `build` must create the online network's variables in the store it is given.
+    pub fn of(online: &tch::nn::VarStore, build: impl Fn(&tch::nn::VarStore) -> Mlp) -> Target {
+        let mut vs = tch::nn::VarStore::new(online.device());
+        let net = build(&vs);
+        vs.copy(online).expect("target and online networks have the same variables");
+        vs.freeze();
+        let pairs = crate::checkpoint::named(&vs, "").into_iter().zip(crate::checkpoint::named(online, "")).map(|((_, t), (_, s))| (t, s)).collect();
+        Target { vs, net, pairs }
+    }
+
+    /// theta^- <- tau theta + (1 - tau) theta^-.
+    pub fn update(&mut self, tau: f64) {
+        tch::no_grad(|| {
+            for (t, s) in &mut self.pairs {
+                let _ = t.lerp_(s, tau);
+            }
+        });
     }
 }
 

@@ -1,5 +1,6 @@
 //! SVG plots of a run's `metrics.csv`: the evaluation score curve and the Q-value curves
-//! (in-sample and OOD Q, y_img, y_lmt and the range of y_img - y_lmt, the paper's appendix figure).
+//! the algorithm logs (for ILQ in-sample and OOD Q, y_img, y_lmt and the range of y_img - y_lmt,
+//! the paper's appendix figure; for IQL Q, V and the advantage).
 //! SVG needs no font files, so nothing beyond plotters is required.
 
 use std::path::Path;
@@ -57,7 +58,7 @@ pub fn plot_run(run_dir: &Path, title: &str) -> anyhow::Result<()> {
     let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).with_context(|| format!("{}", run_dir.display()))?;
     let (h, rows) = columns(&csv)?;
     chart(&run_dir.join("score.svg"), &format!("{title}: D4RL normalized score"), "score", &[("eval score", series(&h, &rows, "eval_score"))])?;
-    let q: Vec<(&str, Vec<(f64, f64)>)> = ["q_in", "q_ood", "y_img", "y_lmt", "gap_min", "gap_max"].iter().map(|n| (*n, series(&h, &rows, n))).collect();
+    let q: Vec<(&str, Vec<(f64, f64)>)> = ["q_in", "q_ood", "y_img", "y_lmt", "gap_min", "gap_max", "v_mean", "adv_mean"].iter().map(|n| (*n, series(&h, &rows, n))).filter(|(_, s)| !s.is_empty()).collect();
     chart(&run_dir.join("q_values.svg"), &format!("{title}: Q-values and targets"), "value", &q)
 }
 

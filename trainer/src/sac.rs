@@ -79,7 +79,7 @@ impl Sac {
         // Soft Bellman target with the smaller target critic.
         let y: Tensor = tch::no_grad(|| {
             let (a2, logp2) = ac.actor.sample(&b.next_obs, &ac.noise(n, rng));
-            let v2 = q(&ac.target, &b.next_obs, &a2).amin(&[0i64][..], false) - &alpha * logp2;
+            let v2 = q(&ac.target.net, &b.next_obs, &a2).amin(&[0i64][..], false) - &alpha * logp2;
             &b.rew + (1.0 - &b.done) * v2 * self.cfg.gamma
         });
         let q_sa = q(&ac.critic, &b.obs, &b.act);

@@ -7,7 +7,9 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use crate::actor_critic::q;
-use crate::nets::{Activation, Mlp};
+use crate::checkpoint::{CheckpointError, Tensors};
+use crate::learner::{first_failure, load_optimizers, load_stores, save_parts, Learner, RunConfig};
+use crate::nets::{Mlp, Target};
 use crate::optim::Adam;
 use crate::rng::TrainRng;
 use crate::sac::Batch;
@@ -33,11 +35,41 @@ pub struct Td3BcConfig {
     pub policy_freq: usize,
     /// Minibatch size (256).
     pub batch_size: usize,
+    /// Normalise states by the dataset's mean and std + 1e-3 (true).
+    pub normalize_states: bool,
+    pub run: RunConfig,
 }
 
 impl Default for Td3BcConfig {
     fn default() -> Self {
-        Td3BcConfig { alpha: 2.5, hidden: vec![256, 256], actor_lr: 3e-4, critic_lr: 3e-4, gamma: 0.99, tau: 0.005, policy_noise: 0.2, noise_clip: 0.5, policy_freq: 2, batch_size: 256 }
+        Td3BcConfig {
+            alpha: 2.5,
+            hidden: vec![256, 256],
+            actor_lr: 3e-4,
+            critic_lr: 3e-4,
+            gamma: 0.99,
+            tau: 0.005,
+            policy_noise: 0.2,
+            noise_clip: 0.5,
+            policy_freq: 2,
+            batch_size: 256,
+            normalize_states: true,
+            run: RunConfig::default(),
+        }
+    }
+}
+
+impl Td3BcConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        first_failure([
+            (self.alpha >= 0.0 && self.alpha.is_finite(), format!("alpha = {}: expected a finite value >= 0", self.alpha)),
+            (!self.hidden.is_empty() && self.hidden.iter().all(|&h| h > 0), format!("hidden = {:?}: expected positive widths", self.hidden)),
+            (self.actor_lr > 0.0 && self.critic_lr > 0.0, "learning rates must be positive".to_string()),
+            ((0.0..1.0).contains(&self.gamma), format!("gamma = {}: expected a value in [0, 1)", self.gamma)),
+            (self.tau > 0.0 && self.tau <= 1.0, format!("tau = {}: expected a value in (0, 1]", self.tau)),
+            (self.policy_noise >= 0.0 && self.noise_clip >= 0.0, "policy_noise and noise_clip must be >= 0".to_string()),
+            (self.policy_freq >= 1 && self.batch_size >= 1, "policy_freq and batch_size must be at least 1".to_string()),
+        ])
     }
 }
 
@@ -67,47 +99,24 @@ pub struct Td3Bc {
     act_dim: i64,
     pub actor_vs: VarStore,
     pub actor: Mlp,
-    actor_target_vs: VarStore,
-    actor_target: Mlp,
+    actor_target: Target,
     critic_vs: VarStore,
     critic: Mlp,
-    critic_target_vs: VarStore,
-    critic_target: Mlp,
+    critic_target: Target,
     actor_opt: Adam,
     critic_opt: Adam,
-}
-
-fn mlp(vs: &VarStore, input: i64, hidden: &[i64], out: i64, members: Option<i64>) -> Mlp {
-    let mut sizes = vec![input];
-    sizes.extend_from_slice(hidden);
-    sizes.push(out);
-    Mlp::new(&vs.root(), &sizes, Activation::Relu, members)
-}
-
-fn copy_of(src: &VarStore, build: impl Fn(&VarStore) -> Mlp, device: Device) -> (VarStore, Mlp) {
-    let mut vs = VarStore::new(device);
-    let net = build(&vs);
-    vs.copy(src).expect("same variables");
-    vs.freeze();
-    (vs, net)
-}
-
-fn polyak(target: &VarStore, online: &VarStore, tau: f64) {
-    tch::no_grad(|| {
-        for ((_, mut t), (_, s)) in crate::checkpoint::named(target, "").into_iter().zip(crate::checkpoint::named(online, "")) {
-            let _ = t.lerp_(&s, tau);
-        }
-    });
+    /// The latest actor loss, logged on steps without an actor update.
+    last_actor_loss: Tensor,
 }
 
 impl Td3Bc {
     pub fn new(cfg: Td3BcConfig, obs_dim: i64, act_dim: i64, device: Device) -> Td3Bc {
         let actor_vs = VarStore::new(device);
-        let actor = mlp(&actor_vs, obs_dim, &cfg.hidden, act_dim, None);
+        let actor = Mlp::relu(&actor_vs, obs_dim, &cfg.hidden, act_dim, None);
         let critic_vs = VarStore::new(device);
-        let critic = mlp(&critic_vs, obs_dim + act_dim, &cfg.hidden, 1, Some(2));
-        let (actor_target_vs, actor_target) = copy_of(&actor_vs, |vs| mlp(vs, obs_dim, &cfg.hidden, act_dim, None), device);
-        let (critic_target_vs, critic_target) = copy_of(&critic_vs, |vs| mlp(vs, obs_dim + act_dim, &cfg.hidden, 1, Some(2)), device);
+        let critic = Mlp::relu(&critic_vs, obs_dim + act_dim, &cfg.hidden, 1, Some(2));
+        let actor_target = Target::of(&actor_vs, |vs| Mlp::relu(vs, obs_dim, &cfg.hidden, act_dim, None));
+        let critic_target = Target::of(&critic_vs, |vs| Mlp::relu(vs, obs_dim + act_dim, &cfg.hidden, 1, Some(2)));
         Td3Bc {
             actor_opt: Adam::for_vars(&actor_vs, cfg.actor_lr),
             critic_opt: Adam::for_vars(&critic_vs, cfg.critic_lr),
@@ -116,12 +125,11 @@ impl Td3Bc {
             act_dim,
             actor_vs,
             actor,
-            actor_target_vs,
             actor_target,
             critic_vs,
             critic,
-            critic_target_vs,
             critic_target,
+            last_actor_loss: Tensor::from(f32::NAN),
         }
     }
 
@@ -134,8 +142,8 @@ impl Td3Bc {
         let n = b.obs.size()[0];
         let y: Tensor = tch::no_grad(|| {
             let noise = (rng.normal(&[n, self.act_dim], self.device) * self.cfg.policy_noise).clamp(-self.cfg.noise_clip, self.cfg.noise_clip);
-            let a2 = (self.actor_target.forward(&b.next_obs).tanh() + noise).clamp(-1.0, 1.0);
-            let q2 = q(&self.critic_target, &b.next_obs, &a2).amin(&[0i64][..], false);
+            let a2 = (self.actor_target.net.forward(&b.next_obs).tanh() + noise).clamp(-1.0, 1.0);
+            let q2 = q(&self.critic_target.net, &b.next_obs, &a2).amin(&[0i64][..], false);
             critic_target(&b.rew, &b.done, &q2, self.cfg.gamma)
         });
         let q_sa = q(&self.critic, &b.obs, &b.act);
@@ -148,11 +156,46 @@ impl Td3Bc {
             let q_pi = q(&self.critic, &b.obs, &pi).get(0);
             let loss = crate::td3bc::actor_loss(&q_pi, &pi, &b.act, self.cfg.alpha);
             self.actor_opt.backward_step(&loss);
-            polyak(&self.critic_target_vs, &self.critic_vs, self.cfg.tau);
-            polyak(&self.actor_target_vs, &self.actor_vs, self.cfg.tau);
+            self.critic_target.update(self.cfg.tau);
+            self.actor_target.update(self.cfg.tau);
             actor_loss = Some(loss.detach());
+            self.last_actor_loss = loss.detach();
         }
         Td3BcStats { critic_loss: critic_loss.detach(), actor_loss, q_mean: q_sa.detach().mean(Kind::Float) }
+    }
+}
+
+impl Td3Bc {
+    fn stores(&self) -> [(&'static str, &VarStore); 4] {
+        [("actor.", &self.actor_vs), ("actor_target.", &self.actor_target.vs), ("critic.", &self.critic_vs), ("critic_target.", &self.critic_target.vs)]
+    }
+}
+
+impl Learner for Td3Bc {
+    fn stat_names(&self) -> &'static [&'static str] {
+        &["critic_loss", "actor_loss", "q_in"]
+    }
+
+    fn update(&mut self, step: usize, b: &Batch, _idx: &Tensor, rng: &mut TrainRng) -> Vec<Tensor> {
+        let s = Td3Bc::update(self, step, b, rng);
+        vec![s.critic_loss, self.last_actor_loss.shallow_clone(), s.q_mean]
+    }
+
+    fn actor_layers(&self) -> Vec<(Tensor, Tensor)> {
+        self.actor.layers()
+    }
+
+    fn state_tensors(&self) -> Vec<(String, Tensor)> {
+        save_parts(&self.stores(), &[("adam_actor", &self.actor_opt), ("adam_critic", &self.critic_opt)])
+    }
+
+    fn optimizer_steps(&self) -> Vec<i64> {
+        vec![self.actor_opt.steps_taken(), self.critic_opt.steps_taken()]
+    }
+
+    fn load_state(&mut self, t: &Tensors, steps: &[i64]) -> Result<(), CheckpointError> {
+        load_stores(t, &self.stores())?;
+        load_optimizers(t, &mut [("adam_actor", &mut self.actor_opt), ("adam_critic", &mut self.critic_opt)], steps)
     }
 }
 

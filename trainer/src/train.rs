@@ -1,7 +1,8 @@
-//! `ilq train`: the offline run around [`crate::ilq`]. Loads a D4RL file, pre-trains (or
-//! reuses) the dynamics ensemble and the behavior diffusion model and its M samples per dataset
-//! state, then runs ILQ's gradient steps with periodic closed-loop evaluation, metrics, atomic
-//! checkpoints (exact resume on CPU) and a final export of the actor.
+//! `ilq train`: the offline run around any [`Learner`]. Loads a D4RL file (normalising states or
+//! scaling rewards where the algorithm's paper does), for ILQ pre-trains (or reuses) the dynamics
+//! ensemble, the behavior diffusion model and its M samples per dataset state, then runs the
+//! gradient steps with periodic closed-loop evaluation of the exported policy through the
+//! runtime, metrics, atomic checkpoints (exact resume on CPU) and plots.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -14,33 +15,40 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tch::{Device, Tensor};
 
-use crate::actor::TorchPolicy;
+use crate::bc::Bc;
 use crate::checkpoint::{self, Tensors};
 use crate::dataset::{D4rlData, Transitions};
 use crate::diffusion::DiffusionBehavior;
 use crate::dynamics::{Dynamics, DynamicsReport};
 use crate::export::ExportedPolicy;
-use crate::ilq::{Ilq, IlqConfig, IlqStats};
+use crate::ilq::{Ilq, IlqConfig, IlqRun};
+use crate::iql::Iql;
+use crate::learner::{Algo, AlgoConfig, Learner};
 use crate::rng::{RngState, TrainRng};
 use crate::sac::Batch;
+use crate::td3bc::Td3Bc;
 
 pub struct TrainRequest {
     pub dataset: PathBuf,
     pub env: EnvKind,
-    pub config: IlqConfig,
+    pub config: AlgoConfig,
     pub seed: u64,
     pub out: PathBuf,
     pub mjcf_dir: PathBuf,
     pub device: Device,
     pub progress: bool,
+    /// Stop at the first checkpoint at or after this step, as if killed there (a later call
+    /// resumes): splits a long run into sessions without changing it.
+    pub stop_after: Option<usize>,
 }
 
 /// `state.json` of a run.
 #[derive(Serialize, Deserialize)]
 struct RunState {
+    algorithm: Algo,
     step: usize,
     rng: RngState,
-    optimizer_steps: [i64; 3],
+    optimizer_steps: Vec<i64>,
     wall_seconds: f64,
     eval_scores: Vec<f64>,
 }
@@ -55,7 +63,8 @@ struct PretrainKey {
     m_samples: usize,
 }
 
-/// The dataset on the device, as Q-learning transitions.
+/// The dataset on the device, as Q-learning transitions (states normalised if the algorithm
+/// does).
 struct Data {
     n: usize,
     obs: Tensor,
@@ -66,10 +75,14 @@ struct Data {
 }
 
 impl Data {
-    fn new(t: &Transitions, device: Device) -> Data {
+    fn new(t: &Transitions, norm: Option<&(Vec<f32>, Vec<f32>)>, device: Device) -> Data {
         let (n, o, a) = (t.len() as i64, t.obs_dim as i64, t.act_dim as i64);
         let m = |v: &[f32], w: i64| Tensor::from_slice(v).reshape([n, w]).to_device(device);
-        Data { n: t.len(), obs: m(&t.obs, o), act: m(&t.act, a), rew: m(&t.rew, 1).view([-1]), next_obs: m(&t.next_obs, o), done: m(&t.done, 1).view([-1]) }
+        let states = |v: &[f32]| match norm {
+            Some((mean, std)) => (m(v, o) - Tensor::from_slice(mean).to_device(device)) / Tensor::from_slice(std).to_device(device),
+            None => m(v, o),
+        };
+        Data { n: t.len(), obs: states(&t.obs), act: m(&t.act, a), rew: m(&t.rew, 1).view([-1]), next_obs: states(&t.next_obs), done: m(&t.done, 1).view([-1]) }
     }
 
     fn batch(&self, idx: &Tensor) -> Batch {
@@ -104,8 +117,7 @@ fn write_json(path: &Path, v: &impl Serialize) -> anyhow::Result<()> {
 
 /// The frozen models of Algorithm 1 lines 3-4 and the behavior samples they give, from
 /// `dir` when its key matches, else trained and saved there.
-fn pretrained(dir: &Path, key: &PretrainKey, req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow::Result<(Dynamics, Tensor)> {
-    let cfg = &req.config;
+fn pretrained(dir: &Path, key: &PretrainKey, cfg: &IlqConfig, req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow::Result<(Dynamics, Tensor)> {
     let (o, a) = (req.env.obs_dim() as i64, req.env.act_dim() as i64);
     // Weight initialisation draws from libtorch's global generator: seed it first, so the same
     // key always gives the same models.
@@ -156,16 +168,41 @@ fn pretrained(dir: &Path, key: &PretrainKey, req: &TrainRequest, data: &Data, tr
     Ok((dynamics, samples))
 }
 
-/// Scalars of one log row.
-fn row(step: usize, s: &IlqStats, sps: f64, ret: f64, score: f64) -> String {
-    let v = |t: &Tensor| t.double_value(&[]);
-    format!(
-        "{step},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{sps:.1},{ret:.3},{score:.3}",
-        v(&s.critic_loss), v(&s.actor_loss), v(&s.q_in), v(&s.q_ood), v(&s.y_img), v(&s.y_lmt), v(&s.gap_min), v(&s.gap_max), s.alpha.double_value(&[0])
-    )
+/// The per-dimension mean and std + 1e-3 of the dataset's states (TD3+BC's normalisation).
+fn state_stats(t: &Transitions) -> (Vec<f32>, Vec<f32>) {
+    let (o, n) = (t.obs_dim, t.len() as f64);
+    let mut mean = vec![0.0f64; o];
+    let mut sq = vec![0.0f64; o];
+    for row in t.obs.chunks_exact(o) {
+        for (j, &x) in row.iter().enumerate() {
+            mean[j] += x as f64;
+            sq[j] += (x as f64) * (x as f64);
+        }
+    }
+    let mean: Vec<f64> = mean.iter().map(|s| s / n).collect();
+    let std = sq.iter().zip(&mean).map(|(s, m)| ((s / n - m * m).max(0.0).sqrt() + 1e-3) as f32).collect();
+    (mean.into_iter().map(|m| m as f32).collect(), std)
 }
 
-const HEADER: &str = "step,critic_loss,actor_loss,q_in,q_ood,y_img,y_lmt,gap_min,gap_max,alpha,steps_per_s,eval_return,eval_score";
+/// The learner `req.config` names, its frozen pre-trained parts built first for ILQ.
+fn learner(req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow::Result<Box<dyn Learner>> {
+    let (o, a, dev) = (req.env.obs_dim() as i64, req.env.act_dim() as i64, req.device);
+    let pre = match &req.config {
+        AlgoConfig::Ilq(cfg) => {
+            let key = PretrainKey { dataset_sha256: sha256_file(&req.dataset)?, seed: req.seed, dynamics: cfg.dynamics.clone(), diffusion: cfg.diffusion.clone(), m_samples: cfg.m_samples };
+            Some(pretrained(&req.out.join("pretrained"), &key, cfg, req, data, transitions)?)
+        }
+        _ => None,
+    };
+    tch::manual_seed(req.seed as i64);
+    Ok(match (&req.config, pre) {
+        (AlgoConfig::Bc(c), _) => Box::new(Bc::new(c.clone(), o, a, dev)),
+        (AlgoConfig::Td3bc(c), _) => Box::new(Td3Bc::new(c.clone(), o, a, dev)),
+        (AlgoConfig::Iql(c), _) => Box::new(Iql::new(c.clone(), o, a, dev)),
+        (AlgoConfig::Ilq(c), Some((dynamics, behavior))) => Box::new(IlqRun { ilq: Ilq::new(c.clone(), o, a, dev), dynamics, behavior }),
+        (AlgoConfig::Ilq(_), None) => unreachable!("ILQ's pre-training ran above"),
+    })
+}
 
 /// The final score as the paper reports it: the mean of the last 10 evaluations.
 pub fn final_score(scores: &[f64]) -> f64 {
@@ -175,81 +212,108 @@ pub fn final_score(scores: &[f64]) -> f64 {
 
 /// Trains, or resumes a run in `req.out` that has a `state.json`. Returns the final score.
 pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
-    req.config.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
     let cfg = &req.config;
+    let algo = cfg.algo();
+    cfg.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    let run = cfg.run().clone();
     std::fs::create_dir_all(&req.out).with_context(|| format!("{}", req.out.display()))?;
     let config_path = req.out.join("config.toml");
     let state_path = req.out.join("state.json");
-    let resuming = state_path.exists();
-    if resuming {
-        let saved = IlqConfig::from_toml(&std::fs::read_to_string(&config_path)?).map_err(|e| anyhow::anyhow!("{}: {e}", config_path.display()))?;
-        if (IlqConfig { steps: cfg.steps, ..saved }) != *cfg {
+    let saved_state: Option<RunState> = match std::fs::read_to_string(&state_path) {
+        Ok(text) => Some(serde_json::from_str(&text).with_context(|| format!("{}", state_path.display()))?),
+        Err(_) => None,
+    };
+    if let Some(st) = &saved_state {
+        if st.algorithm != algo {
+            bail!("{}: the run was started with --algo {}, not {algo}", req.out.display(), st.algorithm);
+        }
+        let text = std::fs::read_to_string(&config_path).with_context(|| format!("{}", config_path.display()))?;
+        let saved = AlgoConfig::from_toml(algo, &text).map_err(|e| anyhow::anyhow!("{}: {e}", config_path.display()))?;
+        if saved.with_steps(run.steps) != *cfg {
             bail!("{}: the run was started with another configuration (see config.toml)", req.out.display());
         }
     }
-    crate::atomic::write(&config_path, toml::to_string(cfg)?.as_bytes())?;
+    let header = format!("# ilq train --algo {algo} --config config.toml: the resolved configuration of this run\n");
+    crate::atomic::write(&config_path, (header + &cfg.to_toml()).as_bytes())?;
 
     let raw = D4rlData::read(&req.dataset, Some(req.env))?;
-    let transitions = raw.qlearning();
-    if transitions.len() < cfg.batch_size {
-        bail!("{}: {} transitions, fewer than one batch of {}", req.dataset.display(), transitions.len(), cfg.batch_size);
+    let mut transitions = raw.qlearning();
+    if transitions.len() < cfg.batch_size() {
+        bail!("{}: {} transitions, fewer than one batch of {}", req.dataset.display(), transitions.len(), cfg.batch_size());
     }
-    let data = Data::new(&transitions, req.device);
-    let key = PretrainKey { dataset_sha256: sha256_file(&req.dataset)?, seed: req.seed, dynamics: cfg.dynamics.clone(), diffusion: cfg.diffusion.clone(), m_samples: cfg.m_samples };
-    let (dynamics, behavior) = pretrained(&req.out.join("pretrained"), &key, req, &data, &transitions)?;
+    if cfg.scale_rewards() {
+        let returns: Vec<f64> = raw.episodes().into_iter().map(|(r, _)| raw.rewards[r].iter().map(|&x| x as f64).sum()).collect();
+        let scale = crate::iql::reward_scale(&returns).map_err(|e| anyhow::anyhow!("{}: {e}", req.dataset.display()))? as f32;
+        transitions.rew.iter_mut().for_each(|r| *r *= scale);
+    }
+    let norm = cfg.normalize_states().then(|| state_stats(&transitions));
+    let data = Data::new(&transitions, norm.as_ref(), req.device);
+    let mut learner = learner(req, &data, &transitions)?;
+    let names = learner.stat_names();
 
-    let (o, a) = (req.env.obs_dim() as i64, req.env.act_dim() as i64);
-    tch::manual_seed(req.seed as i64);
-    let mut ilq = Ilq::new(cfg.clone(), o, a, req.device);
     let mut rng = TrainRng::new(req.seed);
     let (mut step, mut wall_before, mut scores) = (0usize, 0.0, Vec::new());
-    if resuming {
-        let st: RunState = serde_json::from_str(&std::fs::read_to_string(&state_path)?).with_context(|| format!("{}", state_path.display()))?;
-        ilq.ac.load_state(&Tensors::load(&req.out.join("state.safetensors"))?, st.optimizer_steps)?;
-        rng = TrainRng::from_state(&st.rng).context("state.json: bad rng word_pos")?;
+    if let Some(st) = saved_state {
+        let want = learner.optimizer_steps().len();
+        if st.optimizer_steps.len() != want {
+            bail!("{}: optimizer_steps has {} entries, expected {want} for {algo}", state_path.display(), st.optimizer_steps.len());
+        }
+        learner.load_state(&Tensors::load(&req.out.join("state.safetensors"))?, &st.optimizer_steps)?;
+        rng = TrainRng::from_state(&st.rng).with_context(|| format!("{}: bad rng word_pos", state_path.display()))?;
         (step, wall_before, scores) = (st.step, st.wall_seconds, st.eval_scores);
         eprintln!("resuming {} at step {step}", req.out.display());
     }
     let metrics_path = req.out.join("metrics.csv");
-    if !resuming || !metrics_path.exists() {
-        crate::atomic::write(&metrics_path, format!("{HEADER}\n").as_bytes())?;
+    if step == 0 || !metrics_path.exists() {
+        crate::atomic::write(&metrics_path, format!("step,{},steps_per_s,eval_return,eval_score\n", names.join(",")).as_bytes())?;
     }
     let mut metrics = std::fs::OpenOptions::new().append(true).open(&metrics_path)?;
-    let bar = crate::progress::bar(cfg.steps as u64, req.progress);
+    let policy_prefix = req.out.join("policy");
+    let meta = |step: usize| vec![("algorithm".to_string(), algo.name().to_string()), ("step".to_string(), step.to_string()), ("dataset".to_string(), req.dataset.display().to_string())];
+    let bar = crate::progress::bar(run.steps as u64, req.progress);
     bar.set_position(step as u64);
     let t0 = Instant::now();
     let mut interval = (Instant::now(), step);
-    while step < cfg.steps {
-        let idx = rng.indices(data.n, cfg.batch_size, req.device);
-        let stats = ilq.update(step, &data.batch(&idx), &behavior.index_select(0, &idx), &dynamics, &mut rng);
+    while step < run.steps {
+        let idx = rng.indices(data.n, cfg.batch_size(), req.device);
+        let stats = learner.update(step, &data.batch(&idx), &idx, &mut rng);
         step += 1;
         bar.inc(1);
-        if step % cfg.eval_every == 0 || step == cfg.steps {
-            let mut policy = TorchPolicy { actor: &ilq.ac.actor, device: req.device, name: format!("ilq@{step}") };
-            let report = ilq_sim::eval::evaluate_seeded(req.env, &req.mjcf_dir, req.seed.wrapping_add(1_000_003), &mut policy, cfg.eval_episodes)?;
+        if step % run.eval_every == 0 || step == run.steps {
+            // Evaluate exactly what ships: the exported file, through the runtime.
+            let policy = ExportedPolicy::from_layers(req.env, &learner.actor_layers(), norm.clone(), meta(step));
+            let (st_path, _) = policy.write(&policy_prefix)?;
+            let mut runtime = ilq_sim::backends::RuntimePolicy::load(&st_path, req.env)?;
+            let report = ilq_sim::eval::evaluate_seeded(req.env, &req.mjcf_dir, req.seed.wrapping_add(EVAL_SEED_OFFSET), &mut runtime, run.eval_episodes)?;
             let (ret, _) = mean_std(&report.returns);
             let (score, _) = mean_std(&report.scores());
             scores.push(score);
             let sps = (step - interval.1) as f64 / interval.0.elapsed().as_secs_f64().max(1e-9);
-            writeln!(metrics, "{}", row(step, &stats, sps, ret, score))?;
+            let values: Vec<String> = stats.iter().map(|t| format!("{:.5}", t.double_value(&[]))).collect();
+            writeln!(metrics, "{step},{},{sps:.1},{ret:.3},{score:.3}", values.join(","))?;
             let wall = wall_before + t0.elapsed().as_secs_f64();
-            checkpoint::save(&req.out.join("state.safetensors"), &ilq.ac.state_tensors(), &Default::default())?;
-            write_json(&state_path, &RunState { step, rng: rng.state(), optimizer_steps: ilq.ac.optimizer_steps(), wall_seconds: wall, eval_scores: scores.clone() })?;
+            checkpoint::save(&req.out.join("state.safetensors"), &learner.state_tensors(), &Default::default())?;
+            write_json(&state_path, &RunState { algorithm: algo, step, rng: rng.state(), optimizer_steps: learner.optimizer_steps(), wall_seconds: wall, eval_scores: scores.clone() })?;
             bar.set_message(format!("score {score:.1}"));
             interval = (Instant::now(), step);
+            if req.stop_after.is_some_and(|s| step >= s) && step < run.steps {
+                bar.abandon();
+                eprintln!("stopped at step {step} of {} (--stop-after); the same command resumes", run.steps);
+                return Ok(final_score(&scores));
+            }
         }
     }
     bar.finish();
-    let actor_path = req.out.join("actor.safetensors");
-    crate::actor::save(&actor_path, &ilq.ac.actor_vs, req.env, &cfg.hidden, &[("algorithm", "ilq".into()), ("step", step.to_string()), ("dataset", req.dataset.display().to_string())])?;
-    let actor = crate::actor::load(&actor_path, Device::Cpu)?;
-    ExportedPolicy::from_actor(&actor, None).write(&req.out.join("policy"))?;
-    crate::plots::plot_run(&req.out, &format!("ILQ {}", req.dataset.file_stem().and_then(|s| s.to_str()).unwrap_or("")))?;
+    crate::plots::plot_run(&req.out, &format!("{} {}", algo.label(), req.dataset.file_stem().and_then(|s| s.to_str()).unwrap_or("")))?;
     let final_score = final_score(&scores);
     write_json(&req.out.join("summary.json"), &serde_json::json!({
-        "env": req.env.name(), "dataset": req.dataset.display().to_string(), "steps": step, "seed": req.seed,
-        "final_score": final_score, "evaluations": scores.len(), "eval_scores": scores,
+        "algorithm": algo.name(), "env": req.env.name(), "dataset": req.dataset.display().to_string(), "steps": step, "seed": req.seed,
+        "final_score": final_score, "evaluations": scores.len(), "eval_scores": scores, "eval_seed": req.seed.wrapping_add(EVAL_SEED_OFFSET),
         "wall_seconds": wall_before + t0.elapsed().as_secs_f64(), "commit": crate::export::COMMIT,
     }))?;
     Ok(final_score)
 }
+
+/// Evaluation episodes use seed + this, so they never share initial states with anything the
+/// training seed drew; `ilq-eval --seed <seed + this>` reproduces the logged scores.
+pub const EVAL_SEED_OFFSET: u64 = 1_000_003;

@@ -1,12 +1,14 @@
-//! `ilq train` end to end on a tiny dataset: a 200-step run writes all its outputs, and a run
-//! killed half-way and resumed ends with exactly the weights of an uninterrupted one.
+//! `ilq train --algo bc|td3bc|iql|ilq` end to end on a tiny dataset: a 200-step run writes all
+//! its outputs, and a run killed half-way and resumed ends with exactly the state of an
+//! uninterrupted one.
 
 use std::path::{Path, PathBuf};
 
 use ilq_sim::EnvKind;
 use ilq_trainer::checkpoint::Tensors;
 use ilq_trainer::collect::{self, CollectRequest, Level};
-use ilq_trainer::ilq::IlqConfig;
+use ilq_trainer::learner::{Algo, AlgoConfig};
+use ilq_sim::backends::RuntimePolicy;
 use ilq_trainer::train::{self, TrainRequest};
 
 /// Tiny networks and budgets: what is tested is the pipeline, not the learning.
@@ -15,8 +17,6 @@ hidden = [32, 32]
 eta = 0.9
 delta = -0.5
 reward_penalty = 1.0
-eval_every = 100
-eval_episodes = 2
 batch_size = 64
 m_samples = 4
 [dynamics]
@@ -29,6 +29,9 @@ weight_decay = [2.5e-5, 5e-5, 1e-4]
 [diffusion]
 hidden = 32
 train_steps = 50
+[run]
+eval_every = 100
+eval_episodes = 2
 "#;
 
 fn dir() -> PathBuf {
@@ -48,41 +51,91 @@ fn dataset() -> PathBuf {
     .clone()
 }
 
-fn request(out: &Path, steps: usize) -> TrainRequest {
-    let mut config = IlqConfig::from_toml(TINY).unwrap();
-    config.steps = steps;
-    TrainRequest { dataset: dataset(), env: EnvKind::Hopper, config, seed: 4, out: out.to_path_buf(), mjcf_dir: ilq_sim::env::default_mjcf_dir(), device: tch::Device::Cpu, progress: false }
+/// The tiny config of each algorithm.
+fn config(algo: Algo) -> AlgoConfig {
+    let text = match algo {
+        Algo::Ilq => TINY.to_string(),
+        Algo::Bc => format!("hidden = [32, 32]\nbatch_size = 64\n{RUN}"),
+        Algo::Td3bc | Algo::Iql => format!("hidden = [32, 32]\nbatch_size = 64\ntau = 0.05\n{RUN}"),
+    };
+    AlgoConfig::from_toml(algo, &text).unwrap()
 }
 
-#[test]
-fn a_200_step_run_writes_all_outputs_and_resumes_exactly() {
+const RUN: &str = "[run]\neval_every = 100\neval_episodes = 2\n";
+
+fn request(algo: Algo, out: &Path, steps: usize) -> TrainRequest {
+    TrainRequest { dataset: dataset(), env: EnvKind::Hopper, config: config(algo).with_steps(steps), seed: 4, out: out.to_path_buf(), mjcf_dir: ilq_sim::env::default_mjcf_dir(), device: tch::Device::Cpu, progress: false, stop_after: None }
+}
+
+/// libtorch's seed and thread count are process-wide: runs in parallel tests would interleave.
+static LIBTORCH: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Every tensor of two state files is identical.
+fn same_state(a: &Path, b: &Path) {
+    let (a, b) = (Tensors::load(&a.join("state.safetensors")).unwrap(), Tensors::load(&b.join("state.safetensors")).unwrap());
+    assert_eq!(a.tensors.len(), b.tensors.len());
+    let mut differ: Vec<(String, f64)> = a.tensors.iter().map(|(name, t)| (name.clone(), (t - &b.tensors[name]).abs().max().double_value(&[]))).filter(|(_, d)| *d != 0.0).collect();
+    differ.sort_by(|x, y| x.0.cmp(&y.0));
+    assert!(differ.is_empty(), "tensors that differ after resume (max |diff|): {differ:?}");
+}
+
+/// A 200-step run writes all its outputs; killed after its first evaluation (a 100-step run)
+/// and resumed to 200, it ends in exactly the state of the uninterrupted run; its exported
+/// policy scores in `evaluate_seeded` what the last metrics row logged.
+fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
+    let _serial = LIBTORCH.lock().unwrap_or_else(|e| e.into_inner());
     ilq_trainer::malloc::tune();
     tch::set_num_threads(1);
-    let straight = dir().join("straight");
-    let score = train::train(&request(&straight, 200)).unwrap();
+    let straight = dir().join(format!("{algo}-straight"));
+    let score = train::train(&request(algo, &straight, 200)).unwrap();
     assert!(score.is_finite());
-    for f in ["config.toml", "metrics.csv", "state.json", "state.safetensors", "summary.json", "actor.safetensors", "policy.safetensors", "policy.onnx", "pretrained/key.json", "pretrained/dynamics.safetensors", "pretrained/diffusion.safetensors", "pretrained/behavior_samples.safetensors"] {
-        assert!(straight.join(f).is_file(), "{f}");
+    for f in ["config.toml", "metrics.csv", "state.json", "state.safetensors", "summary.json", "policy.safetensors", "policy.onnx", "score.svg"].iter().chain(extra_files) {
+        assert!(straight.join(f).is_file(), "{algo}: {f}");
     }
     let metrics = std::fs::read_to_string(straight.join("metrics.csv")).unwrap();
     assert_eq!(metrics.lines().count(), 3, "header + a row per evaluation:\n{metrics}");
+    let logged: f64 = metrics.lines().last().unwrap().rsplit(',').next().unwrap().parse().unwrap();
+    let mut policy = RuntimePolicy::load(&straight.join("policy.safetensors"), EnvKind::Hopper).unwrap();
+    let report = ilq_sim::eval::evaluate_seeded(EnvKind::Hopper, &ilq_sim::env::default_mjcf_dir(), 4 + train::EVAL_SEED_OFFSET, &mut policy, 2).unwrap();
+    let score = ilq_sim::eval::mean_std(&report.scores()).0;
+    assert!((score - logged).abs() < 1e-3, "{algo}: exported policy scores {score}, the run logged {logged}");
 
-    // Killed after its first evaluation (a 100-step run), then resumed to 200, reusing the
-    // pre-trained models of its own folder.
-    let resumed = dir().join("resumed");
-    train::train(&request(&resumed, 100)).unwrap();
-    train::train(&request(&resumed, 200)).unwrap();
-    let a = Tensors::load(&straight.join("actor.safetensors")).unwrap();
-    let b = Tensors::load(&resumed.join("actor.safetensors")).unwrap();
-    for (name, t) in &a.tensors {
-        let diff = (t - &b.tensors[name]).abs().max().double_value(&[]);
-        assert_eq!(diff, 0.0, "{name} differs after resume");
-    }
+    let resumed = dir().join(format!("{algo}-resumed"));
+    let killed = TrainRequest { stop_after: Some(100), ..request(algo, &resumed, 200) };
+    train::train(&killed).unwrap();
+    assert_eq!(std::fs::read_to_string(resumed.join("metrics.csv")).unwrap().lines().count(), 2);
+    train::train(&request(algo, &resumed, 200)).unwrap();
+    same_state(&straight, &resumed);
     assert_eq!(std::fs::read_to_string(resumed.join("metrics.csv")).unwrap().lines().count(), 3);
+}
 
-    // A different configuration in the same folder is refused.
-    let mut other = request(&resumed, 300);
-    other.config.eta = 0.5;
+#[test]
+fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
+    runs_and_resumes_exactly(Algo::Ilq, &["q_values.svg", "pretrained/key.json", "pretrained/dynamics.safetensors", "pretrained/diffusion.safetensors", "pretrained/behavior_samples.safetensors"]);
+    // A different configuration, or another algorithm, in the same folder is refused.
+    let resumed = dir().join("ilq-resumed");
+    let mut other = request(Algo::Ilq, &resumed, 300);
+    if let AlgoConfig::Ilq(c) = &mut other.config {
+        c.eta = 0.5;
+    }
+    let _serial = LIBTORCH.lock().unwrap_or_else(|e| e.into_inner());
     let e = train::train(&other).unwrap_err();
     assert!(format!("{e:#}").contains("another configuration"), "{e:#}");
+    let e = train::train(&request(Algo::Iql, &resumed, 300)).unwrap_err();
+    assert!(format!("{e:#}").contains("started with --algo ilq, not iql"), "{e:#}");
+}
+
+#[test]
+fn bc_runs_and_resumes_exactly() {
+    runs_and_resumes_exactly(Algo::Bc, &[]);
+}
+
+#[test]
+fn td3bc_runs_and_resumes_exactly() {
+    runs_and_resumes_exactly(Algo::Td3bc, &["q_values.svg"]);
+}
+
+#[test]
+fn iql_runs_and_resumes_exactly() {
+    runs_and_resumes_exactly(Algo::Iql, &["q_values.svg"]);
 }

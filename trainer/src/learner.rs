@@ -1,0 +1,277 @@
+//! What `ilq train` needs from an offline algorithm, and the choice among them (`--algo`).
+//!
+//! Each algorithm lives in its own file with its typed config (`bc.rs`, `td3bc.rs`, `iql.rs`,
+//! `ilq.rs`); this module only names them, parses their configs and holds the run schedule
+//! they share.
+
+use serde::{Deserialize, Serialize};
+use tch::nn::VarStore;
+use tch::Tensor;
+
+use crate::bc::BcConfig;
+use crate::checkpoint::{self, CheckpointError, Tensors};
+use crate::optim::Adam;
+use crate::ilq::IlqConfig;
+use crate::iql::IqlConfig;
+use crate::rng::TrainRng;
+use crate::sac::Batch;
+use crate::td3bc::Td3BcConfig;
+
+/// The schedule of a run, the same for every algorithm (the `[run]` table of a config file).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Gradient steps (1e6, as every paper here).
+    pub steps: usize,
+    /// Closed-loop evaluation every this many steps (5000) with this many deterministic
+    /// episodes (10).
+    pub eval_every: usize,
+    pub eval_episodes: usize,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig { steps: 1_000_000, eval_every: 5000, eval_episodes: 10 }
+    }
+}
+
+impl RunConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        first_failure([
+            (self.steps >= 1, "run.steps = 0: expected at least 1 gradient step".to_string()),
+            (self.eval_every >= 1, "run.eval_every = 0: expected at least 1".to_string()),
+            (self.eval_episodes >= 1, "run.eval_episodes = 0: expected at least 1 episode".to_string()),
+        ])
+    }
+}
+
+/// The message of the first failed `(ok, message)` check.
+pub fn first_failure<const N: usize>(checks: [(bool, String); N]) -> Result<(), String> {
+    match checks.into_iter().find(|(ok, _)| !ok) {
+        Some((_, msg)) => Err(msg),
+        None => Ok(()),
+    }
+}
+
+/// An offline learner as the training loop drives it.
+pub trait Learner {
+    /// Names of the scalars `update` returns: metrics.csv's columns after `step`.
+    fn stat_names(&self) -> &'static [&'static str];
+    /// One gradient step on the minibatch `batch` (dataset rows `idx`). Returns scalar
+    /// tensors, left on the device until logged.
+    fn update(&mut self, step: usize, batch: &Batch, idx: &Tensor, rng: &mut TrainRng) -> Vec<Tensor>;
+    /// The deterministic actor as `(kernel [in, out], bias [out])` per layer, ReLU between
+    /// layers; the action is tanh of the last layer's first `act_dim` outputs.
+    fn actor_layers(&self) -> Vec<(Tensor, Tensor)>;
+    /// Every tensor of the learner state (networks, targets, optimizer moments).
+    fn state_tensors(&self) -> Vec<(String, Tensor)>;
+    /// Adam step counts, stored next to the tensors.
+    fn optimizer_steps(&self) -> Vec<i64>;
+    fn load_state(&mut self, t: &Tensors, optimizer_steps: &[i64]) -> Result<(), CheckpointError>;
+}
+
+/// A learner state made of var stores (tensors `{prefix}{name}`) and Adam optimizers (moments
+/// under `{prefix}.m.` / `{prefix}.v.`).
+pub fn save_parts(stores: &[(&str, &VarStore)], opts: &[(&str, &Adam)]) -> Vec<(String, Tensor)> {
+    let mut out: Vec<(String, Tensor)> = stores.iter().flat_map(|(p, vs)| checkpoint::named(vs, p)).collect();
+    out.extend(opts.iter().flat_map(|(p, o)| o.state(p)));
+    out
+}
+
+/// Restores the var stores [`save_parts`] saved.
+pub fn load_stores(t: &Tensors, stores: &[(&str, &VarStore)]) -> Result<(), CheckpointError> {
+    stores.iter().try_for_each(|(p, vs)| t.load_into(vs, p))
+}
+
+/// Restores the optimizers [`save_parts`] saved; `steps` are their step counts, in order.
+pub fn load_optimizers(t: &Tensors, opts: &mut [(&str, &mut Adam)], steps: &[i64]) -> Result<(), CheckpointError> {
+    opts.iter_mut().zip(steps).try_for_each(|((p, o), s)| o.load_state(p, t, *s))
+}
+
+/// The algorithms `ilq train --algo` offers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algo {
+    Bc,
+    Td3bc,
+    Iql,
+    Ilq,
+}
+
+impl Algo {
+    pub const ALL: [Algo; 4] = [Algo::Bc, Algo::Td3bc, Algo::Iql, Algo::Ilq];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Bc => "bc",
+            Algo::Td3bc => "td3bc",
+            Algo::Iql => "iql",
+            Algo::Ilq => "ilq",
+        }
+    }
+
+    /// What a plot or table calls it.
+    pub fn label(self) -> &'static str {
+        match self {
+            Algo::Bc => "BC",
+            Algo::Td3bc => "TD3+BC",
+            Algo::Iql => "IQL",
+            Algo::Ilq => "ILQ",
+        }
+    }
+}
+
+impl std::str::FromStr for Algo {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Algo, String> {
+        Algo::ALL.into_iter().find(|a| a.name() == s).ok_or_else(|| format!("unknown algorithm `{s}`: expected one of bc, td3bc, iql, ilq"))
+    }
+}
+
+impl std::fmt::Display for Algo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// One algorithm's complete configuration.
+#[derive(Clone, Debug, PartialEq)]
+pub enum AlgoConfig {
+    Bc(BcConfig),
+    Td3bc(Td3BcConfig),
+    Iql(IqlConfig),
+    Ilq(IlqConfig),
+}
+
+fn parse<T: serde::de::DeserializeOwned>(text: &str) -> Result<T, String> {
+    toml::from_str(text).map_err(|e| e.to_string())
+}
+
+impl AlgoConfig {
+    /// The paper defaults of `algo`.
+    pub fn default_for(algo: Algo) -> AlgoConfig {
+        match algo {
+            Algo::Bc => AlgoConfig::Bc(BcConfig::default()),
+            Algo::Td3bc => AlgoConfig::Td3bc(Td3BcConfig::default()),
+            Algo::Iql => AlgoConfig::Iql(IqlConfig::default()),
+            Algo::Ilq => AlgoConfig::Ilq(IlqConfig::default()),
+        }
+    }
+
+    /// Parses a TOML file of `algo`'s fields (unknown keys are errors) and checks every value.
+    pub fn from_toml(algo: Algo, text: &str) -> Result<AlgoConfig, String> {
+        let cfg = match algo {
+            Algo::Bc => AlgoConfig::Bc(parse(text)?),
+            Algo::Td3bc => AlgoConfig::Td3bc(parse(text)?),
+            Algo::Iql => AlgoConfig::Iql(parse(text)?),
+            Algo::Ilq => AlgoConfig::Ilq(parse(text)?),
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn to_toml(&self) -> String {
+        let r = match self {
+            AlgoConfig::Bc(c) => toml::to_string(c),
+            AlgoConfig::Td3bc(c) => toml::to_string(c),
+            AlgoConfig::Iql(c) => toml::to_string(c),
+            AlgoConfig::Ilq(c) => toml::to_string(c),
+        };
+        r.expect("configs serialise to TOML")
+    }
+
+    pub fn algo(&self) -> Algo {
+        match self {
+            AlgoConfig::Bc(_) => Algo::Bc,
+            AlgoConfig::Td3bc(_) => Algo::Td3bc,
+            AlgoConfig::Iql(_) => Algo::Iql,
+            AlgoConfig::Ilq(_) => Algo::Ilq,
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        self.run().validate()?;
+        match self {
+            AlgoConfig::Bc(c) => c.validate(),
+            AlgoConfig::Td3bc(c) => c.validate(),
+            AlgoConfig::Iql(c) => c.validate(),
+            AlgoConfig::Ilq(c) => c.validate(),
+        }
+    }
+
+    pub fn run(&self) -> &RunConfig {
+        match self {
+            AlgoConfig::Bc(c) => &c.run,
+            AlgoConfig::Td3bc(c) => &c.run,
+            AlgoConfig::Iql(c) => &c.run,
+            AlgoConfig::Ilq(c) => &c.run,
+        }
+    }
+
+    pub fn run_mut(&mut self) -> &mut RunConfig {
+        match self {
+            AlgoConfig::Bc(c) => &mut c.run,
+            AlgoConfig::Td3bc(c) => &mut c.run,
+            AlgoConfig::Iql(c) => &mut c.run,
+            AlgoConfig::Ilq(c) => &mut c.run,
+        }
+    }
+
+    pub fn batch_size(&self) -> usize {
+        match self {
+            AlgoConfig::Bc(c) => c.batch_size,
+            AlgoConfig::Td3bc(c) => c.batch_size,
+            AlgoConfig::Iql(c) => c.batch_size,
+            AlgoConfig::Ilq(c) => c.batch_size,
+        }
+    }
+
+    /// Whether states are normalised by the dataset's mean and std (+1e-3), as TD3+BC does; the
+    /// exported policy then carries the statistics.
+    pub fn normalize_states(&self) -> bool {
+        match self {
+            AlgoConfig::Bc(c) => c.normalize_states,
+            AlgoConfig::Td3bc(c) => c.normalize_states,
+            AlgoConfig::Iql(_) | AlgoConfig::Ilq(_) => false,
+        }
+    }
+
+    /// Whether rewards are scaled by 1000 / (max - min episode return), IQL's locomotion rule.
+    pub fn scale_rewards(&self) -> bool {
+        matches!(self, AlgoConfig::Iql(c) if c.scale_rewards)
+    }
+
+    /// The same configuration with another step budget (what a resumed run may change).
+    pub fn with_steps(&self, steps: usize) -> AlgoConfig {
+        let mut c = self.clone();
+        c.run_mut().steps = steps;
+        c
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_algorithm_parses_its_defaults_back() {
+        for algo in Algo::ALL {
+            let c = AlgoConfig::default_for(algo);
+            assert_eq!(AlgoConfig::from_toml(algo, &c.to_toml()).unwrap(), c, "{algo}");
+            assert_eq!(algo.name().parse::<Algo>().unwrap(), algo);
+        }
+        assert!("cql".parse::<Algo>().unwrap_err().contains("expected one of bc, td3bc, iql, ilq"));
+    }
+
+    #[test]
+    fn the_run_table_is_checked_for_every_algorithm() {
+        for algo in Algo::ALL {
+            let e = AlgoConfig::from_toml(algo, "[run]\neval_every = 0").unwrap_err();
+            assert!(e.contains("run.eval_every = 0"), "{algo}: {e}");
+            let e = AlgoConfig::from_toml(algo, "[run]\nstepz = 10").unwrap_err();
+            assert!(e.contains("unknown field `stepz`"), "{algo}: {e}");
+            let c = AlgoConfig::from_toml(algo, "[run]\nsteps = 10").unwrap();
+            assert_eq!((c.run().steps, c.run().eval_every), (10, 5000));
+        }
+    }
+}
