@@ -89,7 +89,7 @@ pub fn load_optimizers(t: &Tensors, opts: &mut [(&str, &mut Adam)], steps: &[i64
 }
 
 /// The algorithms `ilq train --algo` offers.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Algo {
     Bc,

@@ -22,6 +22,7 @@ pub mod optim;
 pub mod plots;
 pub mod progress;
 pub mod replay;
+pub mod report;
 pub mod rng;
 pub mod sac;
 pub mod system;

@@ -82,6 +82,19 @@ enum Command {
         #[arg(long)]
         quiet: bool,
     },
+    /// The results table (into the report markers of OUT) and per-task score curves of every
+    /// finished run under RUNS/<task>/<algo>-seed<S>/.
+    Report {
+        #[arg(long, default_value = "runs/results")]
+        runs: PathBuf,
+        /// Scores the ILQ paper reports, [task] tables of `algorithm = score`.
+        #[arg(long, default_value = "results/paper-scores.toml")]
+        paper: PathBuf,
+        #[arg(long, default_value = "results/README.md")]
+        out: PathBuf,
+        #[arg(long, default_value = "results/plots")]
+        plots: PathBuf,
+    },
     /// Export an actor checkpoint as PREFIX.safetensors (ilq-core) and PREFIX.onnx.
     Export {
         /// An actor checkpoint (e.g. models/behavior/hopper/actor-0100000.safetensors).
@@ -252,6 +265,14 @@ fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn report_cmd(runs: &std::path::Path, paper: &std::path::Path, out: &std::path::Path, plots: &std::path::Path) -> anyhow::Result<()> {
+    use ilq_trainer::report;
+    let md = report::report(runs, &report::read_paper_scores(paper)?, plots)?;
+    report::splice(out, &md)?;
+    println!("{}: table of the runs under {}; curves in {}", out.display(), runs.display(), plots.display());
+    Ok(())
+}
+
 fn export_cmd(checkpoint: &std::path::Path, out: &std::path::Path) -> anyhow::Result<()> {
     let actor = ilq_trainer::actor::load(checkpoint, tch::Device::Cpu)?;
     let policy = ExportedPolicy::from_actor(&actor);
@@ -355,6 +376,7 @@ fn main() -> ExitCode {
         Command::Collect { env, level, out, transitions, seed, behavior, quiet } => collect_cmd(env, level, out, transitions, seed, behavior, quiet),
         Command::Dataset { command } => dataset_cmd(command),
         Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
+        Command::Report { runs, paper, out, plots } => report_cmd(&runs, &paper, &out, &plots),
         Command::Train { dataset, env, algo, config, steps, stop_after, seed, out, quiet } => train_cmd(TrainArgs { dataset, env, algo, config, steps, stop_after, seed, out, quiet }),
         Command::Bench { updates: true, rounds, calls, json, .. } => updates_cmd(rounds, calls, json),
         Command::Bench { policy, env, rounds, calls, json, .. } => bench_cmd(&policy.expect("clap requires --policy"), env, rounds, calls, json),

@@ -21,7 +21,7 @@ fn series(header: &[String], rows: &[Vec<f64>], name: &str) -> Vec<(f64, f64)> {
     rows.iter().filter_map(|r| Some((*r.get(x)?, *r.get(y)?))).filter(|(_, v)| v.is_finite()).collect()
 }
 
-fn chart(path: &Path, title: &str, y_label: &str, lines: &[(&str, Vec<(f64, f64)>)]) -> anyhow::Result<()> {
+pub(crate) fn chart(path: &Path, title: &str, y_label: &str, lines: &[(&str, Vec<(f64, f64)>)]) -> anyhow::Result<()> {
     let points: Vec<&(f64, f64)> = lines.iter().flat_map(|(_, s)| s).collect();
     if points.is_empty() {
         return Ok(());

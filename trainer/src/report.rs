@@ -1,0 +1,179 @@
+//! `ilq report`: the results table and the per-task score curves of every algorithm, from run
+//! folders laid out as `RUNS/<task>/<algo>-seed<S>/` (each with the `summary.json` and
+//! `metrics.csv` that `ilq train` writes), next to the scores the ILQ paper reports.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use ilq_sim::eval::mean_std;
+use serde::Deserialize;
+
+use crate::learner::Algo;
+
+/// The fields of `summary.json` the report reads.
+#[derive(Deserialize)]
+struct Summary {
+    algorithm: Algo,
+    steps: usize,
+    seed: u64,
+    final_score: f64,
+    wall_seconds: f64,
+    commit: String,
+}
+
+/// One finished run.
+struct Run {
+    dir: PathBuf,
+    summary: Summary,
+    /// (step, eval score) per evaluation.
+    curve: Vec<(f64, f64)>,
+}
+
+/// The scores a paper table reports: task -> algorithm label -> score.
+pub type PaperScores = BTreeMap<String, BTreeMap<String, f64>>;
+
+pub fn read_paper_scores(path: &Path) -> anyhow::Result<PaperScores> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("{}: expected [task] tables of `algorithm = score`", path.display()))
+}
+
+fn read_run(dir: &Path) -> anyhow::Result<Run> {
+    let path = dir.join("summary.json");
+    let summary: Summary = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?).with_context(|| format!("{}", path.display()))?;
+    let csv_path = dir.join("metrics.csv");
+    let csv = std::fs::read_to_string(&csv_path).with_context(|| format!("{}", csv_path.display()))?;
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).with_context(|| format!("{}: no `{name}` column", csv_path.display()));
+    let (s, e) = (col("step")?, col("eval_score")?);
+    let curve = lines
+        .filter_map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            Some((v.get(s)?.parse().ok()?, v.get(e)?.parse().ok()?))
+        })
+        .collect();
+    Ok(Run { dir: dir.to_path_buf(), summary, curve })
+}
+
+/// Every finished run under `root`, by task.
+fn runs(root: &Path) -> anyhow::Result<BTreeMap<String, Vec<Run>>> {
+    let mut out: BTreeMap<String, Vec<Run>> = BTreeMap::new();
+    let entries = |d: &Path| -> anyhow::Result<Vec<PathBuf>> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(d).with_context(|| format!("{}", d.display()))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
+        v.sort();
+        Ok(v)
+    };
+    for task_dir in entries(root)? {
+        let task = task_dir.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_string();
+        for run_dir in entries(&task_dir)? {
+            if run_dir.join("summary.json").is_file() {
+                out.entry(task.clone()).or_default().push(read_run(&run_dir)?);
+            }
+        }
+    }
+    if out.is_empty() {
+        bail!("{}: no finished runs (expected <task>/<algo>-seed<S>/summary.json)", root.display());
+    }
+    Ok(out)
+}
+
+/// `mean ± std (n)` of the final scores.
+fn cell(runs: &[&Run]) -> String {
+    if runs.is_empty() {
+        return "–".into();
+    }
+    let scores: Vec<f64> = runs.iter().map(|r| r.summary.final_score).collect();
+    let (m, s) = mean_std(&scores);
+    if runs.len() == 1 { format!("{m:.1}") } else { format!("{m:.1} ± {s:.1} ({})", runs.len()) }
+}
+
+/// The markdown of the table, the run list and the per-step times; writes `<task>.svg` curves
+/// into `plots_dir`.
+pub fn report(root: &Path, paper: &PaperScores, plots_dir: &Path) -> anyhow::Result<String> {
+    let by_task = runs(root)?;
+    std::fs::create_dir_all(plots_dir).with_context(|| format!("{}", plots_dir.display()))?;
+    let mut md = String::new();
+    md.push_str("| task | ");
+    md.push_str(&Algo::ALL.iter().map(|a| format!("{} (here)", a.label())).collect::<Vec<_>>().join(" | "));
+    md.push_str(" | ");
+    md.push_str(&Algo::ALL.iter().map(|a| format!("{} (paper)", a.label())).collect::<Vec<_>>().join(" | "));
+    md.push_str(" |\n|---|");
+    md.push_str(&"---|".repeat(2 * Algo::ALL.len()));
+    md.push('\n');
+    let mut runs_md = String::new();
+    let mut per_step: BTreeMap<Algo, Vec<f64>> = BTreeMap::new();
+    for (task, runs) in &by_task {
+        let of = |a: Algo| -> Vec<&Run> { runs.iter().filter(|r| r.summary.algorithm == a).collect() };
+        let here: Vec<String> = Algo::ALL.iter().map(|&a| cell(&of(a))).collect();
+        let theirs: Vec<String> = Algo::ALL.iter().map(|a| paper.get(task).and_then(|t| t.get(a.label())).map_or("–".into(), |s| format!("{s:.1}"))).collect();
+        md.push_str(&format!("| {task} | {} | {} |\n", here.join(" | "), theirs.join(" | ")));
+        let mut lines = Vec::new();
+        for &a in &Algo::ALL {
+            for r in of(a) {
+                let s = &r.summary;
+                runs_md.push_str(&format!(
+                    "| {task} | {} | {} | {} | {:.1} | {:.2} | {:.1} | `{}` | `{}` |\n",
+                    a.label(), s.seed, s.steps, s.final_score, s.wall_seconds / 3600.0, 1e3 * s.wall_seconds / s.steps.max(1) as f64, r.dir.display(), s.commit
+                ));
+                per_step.entry(a).or_default().push(s.wall_seconds / s.steps.max(1) as f64);
+                lines.push((format!("{} seed {}", a.label(), s.seed), r.curve.clone()));
+            }
+        }
+        let refs: Vec<(&str, Vec<(f64, f64)>)> = lines.iter().map(|(n, c)| (n.as_str(), c.clone())).collect();
+        crate::plots::chart(&plots_dir.join(format!("{task}.svg")), &format!("{task} (regenerated): D4RL normalized score"), "score", &refs)?;
+    }
+    md.push_str("\n| task | algorithm | seed | steps | final score | wall h | ms/step (wall, with evaluations) | run | commit |\n|---|---|---|---|---|---|---|---|---|\n");
+    md.push_str(&runs_md);
+    Ok(md)
+}
+
+/// Replaces the text between `<!-- report:begin -->` and `<!-- report:end -->` of `doc`
+/// (atomically), keeping everything else.
+pub fn splice(doc: &Path, generated: &str) -> anyhow::Result<()> {
+    const BEGIN: &str = "<!-- report:begin -->";
+    const END: &str = "<!-- report:end -->";
+    let text = std::fs::read_to_string(doc).with_context(|| format!("{}", doc.display()))?;
+    let (Some(b), Some(e)) = (text.find(BEGIN), text.find(END)) else {
+        bail!("{}: expected the markers {BEGIN} and {END}", doc.display());
+    };
+    if e < b {
+        bail!("{}: {END} comes before {BEGIN}", doc.display());
+    }
+    let out = format!("{}{BEGIN}\n{generated}{}", &text[..b], &text[e..]);
+    crate::atomic::write(doc, out.as_bytes()).with_context(|| format!("{}", doc.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fake_run(root: &Path, task: &str, algo: &str, seed: u64, score: f64) {
+        let dir = root.join(task).join(format!("{algo}-seed{seed}"));
+        std::fs::create_dir_all(&dir).unwrap();
+        let s = serde_json::json!({"algorithm": algo, "steps": 1000, "seed": seed, "final_score": score, "wall_seconds": 10.0, "commit": "abc"});
+        std::fs::write(dir.join("summary.json"), s.to_string()).unwrap();
+        std::fs::write(dir.join("metrics.csv"), format!("step,actor_loss,eval_score\n500,0.1,{}\n1000,0.1,{score}\n", score / 2.0)).unwrap();
+    }
+
+    #[test]
+    fn table_of_seeds_and_paper_scores() {
+        let root = std::env::temp_dir().join(format!("ilq-report-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        fake_run(&root, "hopper-medium", "ilq", 0, 60.0);
+        fake_run(&root, "hopper-medium", "ilq", 1, 80.0);
+        fake_run(&root, "hopper-medium", "bc", 0, 50.0);
+        let paper: PaperScores = toml::from_str("[hopper-medium]\nBC = 53.4\nILQ = 92.1\n").unwrap();
+        let md = report(&root, &paper, &root.join("plots")).unwrap();
+        // BC, TD3+BC, IQL, ILQ here, then the paper's.
+        assert!(md.contains("| hopper-medium | 50.0 | – | – | 70.0 ± 10.0 (2) | 53.4 | – | – | 92.1 |"), "{md}");
+        assert!(md.contains("| hopper-medium | ILQ | 1 | 1000 | 80.0 |"), "{md}");
+        assert!(std::fs::read_to_string(root.join("plots/hopper-medium.svg")).unwrap().contains("ILQ seed 1"));
+
+        let doc = root.join("README.md");
+        std::fs::write(&doc, "# Results\nprose\n<!-- report:begin -->\nold\n<!-- report:end -->\nmore prose\n").unwrap();
+        splice(&doc, "new\n").unwrap();
+        assert_eq!(std::fs::read_to_string(&doc).unwrap(), "# Results\nprose\n<!-- report:begin -->\nnew\n<!-- report:end -->\nmore prose\n");
+        assert!(splice(&root.join("plots/hopper-medium.svg"), "x").unwrap_err().to_string().contains("expected the markers"));
+    }
+}
