@@ -6,6 +6,8 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
+use crate::checkpoint::{CheckpointError, Tensors};
+use crate::learner::{load_optimizers, load_stores, save_parts};
 use crate::nets::{Activation, Mlp};
 use crate::optim::Adam;
 use crate::rng::TrainRng;
@@ -128,6 +130,20 @@ impl DiffusionBehavior {
         let noise = rng.normal(&[n, self.act_dim], dev);
         let x = self.schedule.sqrt_ac.index_select(0, &t).unsqueeze(-1) * act + self.schedule.sqrt_one_minus_ac.index_select(0, &t).unsqueeze(-1) * &noise;
         (self.eps(&x, &t, obs) - noise).square().mean(Kind::Float)
+    }
+
+    /// The model and its optimizer's moments, for a checkpoint during training.
+    pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
+        save_parts(&[("", &self.vs)], &[("adam", &self.opt)])
+    }
+
+    pub fn optimizer_steps(&self) -> Vec<i64> {
+        vec![self.opt.steps_taken()]
+    }
+
+    pub fn load_state(&mut self, t: &Tensors, steps: &[i64]) -> Result<(), CheckpointError> {
+        load_stores(t, &[("", &self.vs)])?;
+        load_optimizers(t, &mut [("adam", &mut self.opt)], steps)
     }
 
     /// One Adam step on a minibatch; returns the loss.

@@ -53,15 +53,25 @@ struct RunState {
     eval_scores: Vec<f64>,
 }
 
-/// What `pretrained/key.json` must match for the cached models to be reused.
-#[derive(Serialize, Deserialize, PartialEq)]
-struct PretrainKey {
+/// What a cached pre-training stage (`pretrained/<stage>.key.json`) must match to be reused.
+#[derive(Clone, Serialize, Deserialize, PartialEq)]
+struct StageKey {
     dataset_sha256: String,
     seed: u64,
-    dynamics: crate::dynamics::DynamicsConfig,
-    diffusion: crate::diffusion::DiffusionConfig,
-    m_samples: usize,
+    config: serde_json::Value,
 }
+
+/// A partially trained diffusion model: `diffusion-partial.json` next to its tensors.
+#[derive(Serialize, Deserialize)]
+struct DiffusionProgress {
+    key: StageKey,
+    step: usize,
+    rng: RngState,
+    optimizer_steps: Vec<i64>,
+}
+
+/// Diffusion training checkpoints this often (it is the longest pre-training stage).
+const DIFFUSION_CHECKPOINT_EVERY: usize = 20_000;
 
 /// The dataset on the device, as Q-learning transitions (states normalised if the algorithm
 /// does).
@@ -115,43 +125,53 @@ fn write_json(path: &Path, v: &impl Serialize) -> anyhow::Result<()> {
     crate::atomic::write(path, serde_json::to_string_pretty(v)?.as_bytes()).with_context(|| format!("{}", path.display()))
 }
 
-/// The frozen models of Algorithm 1 lines 3-4 and the behavior samples they give, from
-/// `dir` when its key matches, else trained and saved there.
-fn pretrained(dir: &Path, key: &PretrainKey, cfg: &IlqConfig, req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow::Result<(Dynamics, Tensor)> {
+fn stage_cached(dir: &Path, stage: &str, key: &StageKey) -> bool {
+    std::fs::read_to_string(dir.join(format!("{stage}.key.json"))).ok().and_then(|s| serde_json::from_str::<StageKey>(&s).ok()).is_some_and(|k| k == *key)
+}
+
+/// The frozen models of Algorithm 1 lines 3-4 and the behavior samples they give. Each stage
+/// (dynamics, diffusion model, samples) is reused from `dir` when its key matches, else
+/// trained and saved there; the diffusion model also checkpoints during training. Every stage
+/// seeds its own weights and random stream, so a reused stage changes nothing downstream.
+fn pretrained(dir: &Path, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow::Result<(Dynamics, Tensor)> {
     let (o, a) = (req.env.obs_dim() as i64, req.env.act_dim() as i64);
-    // Weight initialisation draws from libtorch's global generator: seed it first, so the same
-    // key always gives the same models.
+    let key = |config: serde_json::Value| StageKey { dataset_sha256: dataset_sha256.to_string(), seed: req.seed, config };
+    std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
+
+    // Weight initialisation draws from libtorch's global generator: seed it first.
     tch::manual_seed(req.seed as i64 ^ 0x5a5a);
     let mut dynamics = Dynamics::new(cfg.dynamics.clone(), o, a, req.device);
-    let key_path = dir.join("key.json");
-    let cached = std::fs::read_to_string(&key_path).ok().and_then(|s| serde_json::from_str::<PretrainKey>(&s).ok()).is_some_and(|k| k == *key);
-    if cached {
+    let dyn_key = key(serde_json::to_value(&cfg.dynamics)?);
+    if stage_cached(dir, "dynamics", &dyn_key) {
         dynamics.load(&dir.join("dynamics.safetensors"))?;
-        let t = Tensors::load(&dir.join("behavior_samples.safetensors"))?;
-        let samples = t.get("samples", &[data.n as i64, cfg.m_samples as i64, a])?.to_device(req.device);
-        eprintln!("reusing the pre-trained dynamics and behavior samples in {}", dir.display());
-        return Ok((dynamics, samples));
+        eprintln!("reusing the pre-trained dynamics ensemble in {}", dir.display());
+    } else {
+        eprintln!("pre-training the dynamics ensemble ({} transitions) ...", data.n);
+        let report: DynamicsReport = dynamics.train(transitions, &mut TrainRng::new(req.seed ^ 0xd1ff_0000), req.progress);
+        dynamics.save(&dir.join("dynamics.safetensors"))?;
+        write_json(&dir.join("dynamics.json"), &report)?;
+        write_json(&dir.join("dynamics.key.json"), &dyn_key)?;
     }
-    std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
-    let mut rng = TrainRng::new(req.seed ^ 0xd1ff_0000);
-    eprintln!("pre-training the dynamics ensemble ({} transitions) ...", data.n);
-    let report: DynamicsReport = dynamics.train(transitions, &mut rng, req.progress);
-    dynamics.save(&dir.join("dynamics.safetensors"))?;
-    write_json(&dir.join("dynamics.json"), &report)?;
 
-    eprintln!("pre-training the behavior diffusion model ({} steps) ...", cfg.diffusion.train_steps);
-    let mut diffusion = DiffusionBehavior::new(cfg.diffusion.clone(), o, a, req.device);
-    let bar = crate::progress::bar(cfg.diffusion.train_steps as u64, req.progress);
-    let mut last_loss = f64::NAN;
-    for _ in 0..cfg.diffusion.train_steps {
-        let idx = rng.indices(data.n, cfg.diffusion.batch_size, req.device);
-        last_loss = diffusion.train_step(&data.obs.index_select(0, &idx), &data.act.index_select(0, &idx), &mut rng);
-        bar.inc(1);
+    let samples_key = key(serde_json::json!({ "diffusion": &cfg.diffusion, "m_samples": cfg.m_samples }));
+    let samples_path = dir.join("behavior_samples.safetensors");
+    if stage_cached(dir, "behavior_samples", &samples_key) {
+        let t = Tensors::load(&samples_path)?;
+        eprintln!("reusing the behavior samples in {}", dir.display());
+        return Ok((dynamics, t.get("samples", &[data.n as i64, cfg.m_samples as i64, a])?.to_device(req.device)));
     }
-    bar.finish_and_clear();
-    checkpoint::save(&dir.join("diffusion.safetensors"), &checkpoint::named(&diffusion.vs, ""), &[("final_loss".to_string(), last_loss.to_string())].into_iter().collect())?;
+    tch::manual_seed(req.seed as i64 ^ 0x5a5b);
+    let mut diffusion = DiffusionBehavior::new(cfg.diffusion.clone(), o, a, req.device);
+    let diff_key = key(serde_json::to_value(&cfg.diffusion)?);
+    if stage_cached(dir, "diffusion", &diff_key) {
+        Tensors::load(&dir.join("diffusion.safetensors"))?.load_into(&diffusion.vs, "")?;
+        eprintln!("reusing the behavior diffusion model in {}", dir.display());
+    } else {
+        train_diffusion(dir, diff_key, &mut diffusion, req, data)?;
+    }
 
     // The behavior model is frozen from here on: sample its M actions per state once.
+    let mut rng = TrainRng::new(req.seed ^ 0xd1ff_0002);
     let m = cfg.m_samples as i64;
     let mut chunks = Vec::new();
     let chunk = 4096i64;
@@ -163,9 +183,43 @@ fn pretrained(dir: &Path, key: &PretrainKey, cfg: &IlqConfig, req: &TrainRequest
         start += len;
     }
     let samples = Tensor::cat(&chunks, 0);
-    checkpoint::save(&dir.join("behavior_samples.safetensors"), &[("samples".to_string(), samples.shallow_clone())], &Default::default())?;
-    write_json(&key_path, key)?;
+    checkpoint::save(&samples_path, &[("samples".to_string(), samples.shallow_clone())], &Default::default())?;
+    write_json(&dir.join("behavior_samples.key.json"), &samples_key)?;
     Ok((dynamics, samples))
+}
+
+/// Eq. 8's training of the behavior model, resumable from `diffusion-partial.*`.
+fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior, req: &TrainRequest, data: &Data) -> anyhow::Result<()> {
+    let cfg = diffusion.cfg.clone();
+    let (partial, progress_path) = (dir.join("diffusion-partial.safetensors"), dir.join("diffusion-partial.json"));
+    let mut rng = TrainRng::new(req.seed ^ 0xd1ff_0001);
+    let mut step = 0;
+    if let Some(p) = std::fs::read_to_string(&progress_path).ok().and_then(|s| serde_json::from_str::<DiffusionProgress>(&s).ok()).filter(|p| p.key == key) {
+        diffusion.load_state(&Tensors::load(&partial)?, &p.optimizer_steps)?;
+        rng = TrainRng::from_state(&p.rng).with_context(|| format!("{}: bad rng word_pos", progress_path.display()))?;
+        step = p.step;
+        eprintln!("resuming the behavior diffusion model at step {step}");
+    }
+    eprintln!("pre-training the behavior diffusion model ({} steps) ...", cfg.train_steps);
+    let bar = crate::progress::bar(cfg.train_steps as u64, req.progress);
+    bar.set_position(step as u64);
+    let mut last_loss = f64::NAN;
+    while step < cfg.train_steps {
+        let idx = rng.indices(data.n, cfg.batch_size, req.device);
+        last_loss = diffusion.train_step(&data.obs.index_select(0, &idx), &data.act.index_select(0, &idx), &mut rng);
+        step += 1;
+        bar.inc(1);
+        if step % DIFFUSION_CHECKPOINT_EVERY == 0 && step < cfg.train_steps {
+            checkpoint::save(&partial, &diffusion.state_tensors(), &Default::default())?;
+            write_json(&progress_path, &DiffusionProgress { key: key.clone(), step, rng: rng.state(), optimizer_steps: diffusion.optimizer_steps() })?;
+        }
+    }
+    bar.finish_and_clear();
+    checkpoint::save(&dir.join("diffusion.safetensors"), &checkpoint::named(&diffusion.vs, ""), &[("final_loss".to_string(), last_loss.to_string())].into_iter().collect())?;
+    write_json(&dir.join("diffusion.key.json"), &key)?;
+    let _ = std::fs::remove_file(&partial);
+    let _ = std::fs::remove_file(&progress_path);
+    Ok(())
 }
 
 /// The per-dimension mean and std + 1e-3 of the dataset's states (TD3+BC's normalisation).
@@ -189,8 +243,7 @@ fn learner(req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow
     let (o, a, dev) = (req.env.obs_dim() as i64, req.env.act_dim() as i64, req.device);
     let pre = match &req.config {
         AlgoConfig::Ilq(cfg) => {
-            let key = PretrainKey { dataset_sha256: sha256_file(&req.dataset)?, seed: req.seed, dynamics: cfg.dynamics.clone(), diffusion: cfg.diffusion.clone(), m_samples: cfg.m_samples };
-            Some(pretrained(&req.out.join("pretrained"), &key, cfg, req, data, transitions)?)
+            Some(pretrained(&req.out.join("pretrained"), &sha256_file(&req.dataset)?, cfg, req, data, transitions)?)
         }
         _ => None,
     };

@@ -111,7 +111,7 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
 
 #[test]
 fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
-    runs_and_resumes_exactly(Algo::Ilq, &["q_values.svg", "pretrained/key.json", "pretrained/dynamics.safetensors", "pretrained/diffusion.safetensors", "pretrained/behavior_samples.safetensors"]);
+    runs_and_resumes_exactly(Algo::Ilq, &["q_values.svg", "pretrained/dynamics.key.json", "pretrained/diffusion.key.json", "pretrained/behavior_samples.key.json", "pretrained/dynamics.safetensors", "pretrained/diffusion.safetensors", "pretrained/behavior_samples.safetensors"]);
     // A different configuration, or another algorithm, in the same folder is refused.
     let resumed = dir().join("ilq-resumed");
     let mut other = request(Algo::Ilq, &resumed, 300);
@@ -123,6 +123,16 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
     assert!(format!("{e:#}").contains("another configuration"), "{e:#}");
     let e = train::train(&request(Algo::Iql, &resumed, 300)).unwrap_err();
     assert!(format!("{e:#}").contains("started with --algo ilq, not iql"), "{e:#}");
+
+    // Reusing the cached dynamics and diffusion stages (the samples are redrawn) changes nothing.
+    let straight = dir().join("ilq-straight");
+    let restaged = dir().join("ilq-restaged");
+    std::fs::create_dir_all(restaged.join("pretrained")).unwrap();
+    for f in ["dynamics.safetensors", "dynamics.key.json", "diffusion.safetensors", "diffusion.key.json"] {
+        std::fs::copy(straight.join("pretrained").join(f), restaged.join("pretrained").join(f)).unwrap();
+    }
+    train::train(&request(Algo::Ilq, &restaged, 200)).unwrap();
+    same_state(&straight, &restaged);
 }
 
 #[test]
