@@ -77,7 +77,7 @@ pub struct CheckpointInfo {
 
 /// The seed of a run's evaluations (`ilq-eval --seed` reproduces them).
 pub fn eval_seed(cfg: &BehaviorConfig) -> u64 {
-    cfg.seed.wrapping_add(1_000_003)
+    cfg.seed.wrapping_add(crate::train::EVAL_SEED_OFFSET)
 }
 
 pub fn actor_path(dir: &Path, step: usize) -> PathBuf {
