@@ -5,9 +5,9 @@
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::checkpoint::{self, CheckpointError, Tensors};
+use crate::checkpoint::{CheckpointError, Tensors};
 use crate::learner::{load_optimizers, load_stores, save_parts};
-use crate::nets::{GaussianActor, Mlp, Target};
+use crate::nets::{without_weight_grads, GaussianActor, Mlp, Target};
 use crate::optim::Adam;
 use crate::rng::TrainRng;
 
@@ -21,7 +21,6 @@ pub struct ActorCritic {
     pub target: Target,
     alpha_vs: VarStore,
     log_alpha: Tensor,
-    critic_params: Vec<Tensor>,
     pub actor_opt: Adam,
     pub critic_opt: Adam,
     alpha_opt: Adam,
@@ -51,7 +50,6 @@ impl ActorCritic {
         let target = Target::of(&critic_vs, |vs| twin_critic(vs, obs_dim, act_dim, hidden));
         let alpha_vs = VarStore::new(device);
         let log_alpha = alpha_vs.root().var("log_alpha", &[1], tch::nn::Init::Const(0.0));
-        let critic_params = checkpoint::named(&critic_vs, "").into_iter().map(|(_, t)| t).collect();
         ActorCritic {
             actor_opt: Adam::for_vars(&actor_vs, lrs.0),
             critic_opt: Adam::for_vars(&critic_vs, lrs.1),
@@ -65,7 +63,6 @@ impl ActorCritic {
             target,
             alpha_vs,
             log_alpha,
-            critic_params,
         }
     }
 
@@ -82,17 +79,15 @@ impl ActorCritic {
     /// SAC's actor step (ILQ Eq. 16): minimise E[alpha log pi(a|s) - min_j Q_j(s, a)], a ~ pi(s).
     /// The critics' own gradients are switched off meanwhile. Returns the loss and log pi.
     pub fn actor_step(&mut self, obs: &Tensor, alpha: &Tensor, rng: &mut TrainRng) -> (Tensor, Tensor) {
-        for p in &mut self.critic_params {
-            let _ = p.set_requires_grad(false);
-        }
-        let (a_pi, logp) = self.actor.sample(obs, &self.noise(obs.size()[0], rng));
-        let q_pi = q(&self.critic, obs, &a_pi).amin(&[0i64][..], false);
-        let loss = (alpha * &logp - q_pi).mean(Kind::Float);
-        self.actor_opt.backward_step(&loss);
-        for p in &mut self.critic_params {
-            let _ = p.set_requires_grad(true);
-        }
-        (loss.detach(), logp.detach())
+        let noise = self.noise(obs.size()[0], rng);
+        let (actor, critic, opt) = (&self.actor, &self.critic, &mut self.actor_opt);
+        without_weight_grads(&self.critic_vs, || {
+            let (a_pi, logp) = actor.sample(obs, &noise);
+            let q_pi = q(critic, obs, &a_pi).amin(&[0i64][..], false);
+            let loss = (alpha * &logp - q_pi).mean(Kind::Float);
+            opt.backward_step(&loss);
+            (loss.detach(), logp.detach())
+        })
     }
 
     /// The temperature step towards `target_entropy`.
@@ -127,6 +122,6 @@ impl ActorCritic {
 
     #[cfg(test)]
     pub fn critic_vars(&self) -> Vec<(String, Tensor)> {
-        checkpoint::named(&self.critic_vs, "")
+        crate::checkpoint::named(&self.critic_vs, "")
     }
 }

@@ -89,6 +89,20 @@ impl Mlp {
     }
 }
 
+/// Runs `f` with the gradients of `vs`'s variables switched off: an actor's step through a
+/// critic needs only the critic's input gradient, not its weight gradients.
+pub fn without_weight_grads<T>(vs: &tch::nn::VarStore, f: impl FnOnce() -> T) -> T {
+    let mut vars = vs.trainable_variables();
+    for v in &mut vars {
+        let _ = v.set_requires_grad(false);
+    }
+    let out = f();
+    for v in &mut vars {
+        let _ = v.set_requires_grad(true);
+    }
+    out
+}
+
 /// A target network: a frozen copy of an online network (same variables, no gradients), moved
 /// towards it by Polyak averaging.
 pub struct Target {

@@ -9,7 +9,7 @@ use tch::{Device, Kind, Tensor};
 use crate::actor_critic::q;
 use crate::checkpoint::{CheckpointError, Tensors};
 use crate::learner::{first_failure, load_optimizers, load_stores, save_parts, Learner, RunConfig};
-use crate::nets::{Mlp, Target};
+use crate::nets::{without_weight_grads, Mlp, Target};
 use crate::optim::Adam;
 use crate::rng::TrainRng;
 use crate::sac::Batch;
@@ -151,11 +151,15 @@ impl Td3Bc {
         self.critic_opt.backward_step(&critic_loss);
         let mut actor_loss = None;
         if step % self.cfg.policy_freq == 0 {
-            let pi = self.act(&b.obs);
-            // TD3 uses the first critic for the actor.
-            let q_pi = q(&self.critic, &b.obs, &pi).get(0);
-            let loss = crate::td3bc::actor_loss(&q_pi, &pi, &b.act, self.cfg.alpha);
-            self.actor_opt.backward_step(&loss);
+            let (actor, critic, opt, alpha) = (&self.actor, &self.critic, &mut self.actor_opt, self.cfg.alpha);
+            let loss = without_weight_grads(&self.critic_vs, || {
+                let pi = actor.forward(&b.obs).tanh();
+                // TD3 uses the first critic for the actor.
+                let q_pi = q(critic, &b.obs, &pi).get(0);
+                let loss = self::actor_loss(&q_pi, &pi, &b.act, alpha);
+                opt.backward_step(&loss);
+                loss
+            });
             self.critic_target.update(self.cfg.tau);
             self.actor_target.update(self.cfg.tau);
             actor_loss = Some(loss.detach());
