@@ -85,7 +85,7 @@ enum Command {
     /// The results table (into the report markers of OUT) and per-task score curves of every
     /// finished run under RUNS/<task>/<algo>-seed<S>/.
     Report {
-        #[arg(long, default_value = "runs/results")]
+        #[arg(long, default_value = "results/runs")]
         runs: PathBuf,
         /// Scores the ILQ paper reports, [task] tables of `algorithm = score`.
         #[arg(long, default_value = "results/paper-scores.toml")]

@@ -125,8 +125,10 @@ fn write_json(path: &Path, v: &impl Serialize) -> anyhow::Result<()> {
     crate::atomic::write(path, serde_json::to_string_pretty(v)?.as_bytes()).with_context(|| format!("{}", path.display()))
 }
 
+/// Whether `<stage>.safetensors` exists and `<stage>.key.json` matches `key`.
 fn stage_cached(dir: &Path, stage: &str, key: &StageKey) -> bool {
-    std::fs::read_to_string(dir.join(format!("{stage}.key.json"))).ok().and_then(|s| serde_json::from_str::<StageKey>(&s).ok()).is_some_and(|k| k == *key)
+    dir.join(format!("{stage}.safetensors")).is_file()
+        && std::fs::read_to_string(dir.join(format!("{stage}.key.json"))).ok().and_then(|s| serde_json::from_str::<StageKey>(&s).ok()).is_some_and(|k| k == *key)
 }
 
 /// The frozen models of Algorithm 1 lines 3-4 and the behavior samples they give. Each stage

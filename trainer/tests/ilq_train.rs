@@ -124,11 +124,12 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
     let e = train::train(&request(Algo::Iql, &resumed, 300)).unwrap_err();
     assert!(format!("{e:#}").contains("started with --algo ilq, not iql"), "{e:#}");
 
-    // Reusing the cached dynamics and diffusion stages (the samples are redrawn) changes nothing.
+    // Reusing the cached dynamics and diffusion stages changes nothing; the samples, whose key
+    // is there but whose file is not (it is not committed), are redrawn.
     let straight = dir().join("ilq-straight");
     let restaged = dir().join("ilq-restaged");
     std::fs::create_dir_all(restaged.join("pretrained")).unwrap();
-    for f in ["dynamics.safetensors", "dynamics.key.json", "diffusion.safetensors", "diffusion.key.json"] {
+    for f in ["dynamics.safetensors", "dynamics.key.json", "diffusion.safetensors", "diffusion.key.json", "behavior_samples.key.json"] {
         std::fs::copy(straight.join("pretrained").join(f), restaged.join("pretrained").join(f)).unwrap();
     }
     train::train(&request(Algo::Ilq, &restaged, 200)).unwrap();
