@@ -3,6 +3,7 @@
 //! bounded log-variance; trained by maximum likelihood with a holdout set, early stopping and
 //! elites, and queried with MOPO's optional uncertainty penalty on the reward.
 
+use anyhow::Context;
 use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
@@ -74,6 +75,48 @@ pub struct DynamicsReport {
     pub elites: Vec<i64>,
 }
 
+/// Where [`Dynamics::train`] checkpoints after each epoch (`dynamics-partial.*` in `dir`), and
+/// the key a checkpoint must carry to be continued from.
+pub struct EpochCheckpoint {
+    pub dir: std::path::PathBuf,
+    pub key: serde_json::Value,
+}
+
+#[derive(Serialize, Deserialize)]
+struct EpochState {
+    key: serde_json::Value,
+    epochs: usize,
+    stale: usize,
+    best: Vec<f64>,
+    rng: crate::rng::RngState,
+    optimizer_steps: i64,
+}
+
+impl EpochCheckpoint {
+    fn paths(&self) -> (std::path::PathBuf, std::path::PathBuf) {
+        (self.dir.join("dynamics-partial.safetensors"), self.dir.join("dynamics-partial.json"))
+    }
+
+    fn load(&self) -> Option<(std::path::PathBuf, EpochState)> {
+        let (t, j) = self.paths();
+        let state: EpochState = serde_json::from_str(&std::fs::read_to_string(j).ok()?).ok()?;
+        (state.key == self.key && t.is_file()).then_some((t, state))
+    }
+
+    fn save(&self, tensors: &[(String, Tensor)], state: &EpochState) -> anyhow::Result<()> {
+        let (t, j) = self.paths();
+        checkpoint::save(&t, tensors, &Default::default())?;
+        crate::atomic::write(&j, serde_json::to_string(state)?.as_bytes()).with_context(|| format!("{}", j.display()))
+    }
+
+    /// Deletes the checkpoint (once the trained model is saved elsewhere).
+    pub fn remove(&self) {
+        let (t, j) = self.paths();
+        let _ = std::fs::remove_file(j);
+        let _ = std::fs::remove_file(t);
+    }
+}
+
 /// One imagined step for a batch.
 pub struct Imagined {
     pub reward: Tensor,
@@ -139,8 +182,9 @@ impl Dynamics {
         nll + (self.max_logvar.sum(Kind::Float) - self.min_logvar.sum(Kind::Float)) * self.cfg.logvar_bound_coef
     }
 
-    /// Fits the ensemble to `data` (MOPO's procedure); sets the elites.
-    pub fn train(&mut self, data: &Transitions, rng: &mut TrainRng, progress: bool) -> DynamicsReport {
+    /// Fits the ensemble to `data` (MOPO's procedure); sets the elites. With `resume`, the
+    /// state is checkpointed after every epoch and a matching checkpoint is continued from.
+    pub fn train(&mut self, data: &Transitions, rng: &mut TrainRng, progress: bool, resume: Option<&EpochCheckpoint>) -> anyhow::Result<DynamicsReport> {
         let dev = self.device();
         let n = data.len();
         let (o, a) = (self.obs_dim, self.act_dim);
@@ -188,9 +232,24 @@ impl Dynamics {
         let mut best = holdout_mse(self);
         let mut best_state: Vec<Tensor> = checkpoint::named(&self.vs, "").into_iter().map(|(_, t)| t.detach().copy()).collect();
         let (mut stale, mut epochs) = (0, 0);
+        if let Some(p) = resume.and_then(|c| c.load()) {
+            let t = Tensors::load(&p.0)?;
+            t.load_into(&self.vs, "")?;
+            tch::no_grad(|| -> anyhow::Result<()> {
+                for ((name, _), saved) in checkpoint::named(&self.vs, "").iter().zip(best_state.iter_mut()) {
+                    saved.copy_(t.get(&format!("best.{name}"), &saved.size())?);
+                }
+                Ok(())
+            })?;
+            opt.load_state("adam", &t, p.1.optimizer_steps)?;
+            *rng = TrainRng::from_state(&p.1.rng).context("dynamics-partial.json: bad rng word_pos")?;
+            (epochs, stale, best) = (p.1.epochs, p.1.stale, p.1.best);
+            eprintln!("resuming the dynamics ensemble after epoch {epochs}");
+        }
         let bs = self.cfg.batch_size as i64;
         let bar = crate::progress::bar(self.cfg.max_epochs as u64, progress);
-        while epochs < self.cfg.max_epochs {
+        bar.set_position(epochs as u64);
+        while stale < self.cfg.patience && epochs < self.cfg.max_epochs {
             // Shuffle each member's bootstrap rows.
             let order = rng.permutation(m, dev);
             let idx = boot.index_select(1, &order);
@@ -224,8 +283,11 @@ impl Dynamics {
             bar.inc(1);
             bar.set_message(format!("holdout mse {:.4}", mse.iter().copied().fold(f64::INFINITY, f64::min)));
             stale = if improved { 0 } else { stale + 1 };
-            if stale >= self.cfg.patience {
-                break;
+            if let Some(c) = resume {
+                let mut tensors = checkpoint::named(&self.vs, "");
+                tensors.extend(checkpoint::named(&self.vs, "best.").into_iter().zip(&best_state).map(|((n, _), t)| (n, t.shallow_clone())));
+                tensors.extend(opt.state("adam"));
+                c.save(&tensors, &EpochState { key: c.key.clone(), epochs, stale, best: best.clone(), rng: rng.state(), optimizer_steps: opt.steps_taken() })?;
             }
         }
         bar.finish_and_clear();
@@ -239,7 +301,7 @@ impl Dynamics {
         let mut order: Vec<usize> = (0..e as usize).collect();
         order.sort_by(|&i, &j| best[i].total_cmp(&best[j]));
         self.elites = order[..self.cfg.elites].iter().map(|&i| i as i64).collect();
-        DynamicsReport { epochs, holdout_mse: best, elites: self.elites.clone() }
+        Ok(DynamicsReport { epochs, holdout_mse: best, elites: self.elites.clone() })
     }
 
     /// One imagined step: each row's reward and next state come from a random elite's Gaussian.
@@ -301,7 +363,7 @@ mod tests {
         let cfg = DynamicsConfig { members: 3, elites: 2, hidden: 64, hidden_layers: 2, max_epochs: 100, weight_decay: vec![2.5e-5, 5e-5, 1e-4], ..Default::default() };
         let mut model = Dynamics::new(cfg, 3, 2, Device::Cpu);
         let mut rng = TrainRng::new(1);
-        let report = model.train(&data(4000, 2), &mut rng, false);
+        let report = model.train(&data(4000, 2), &mut rng, false, None).unwrap();
         assert_eq!(report.elites.len(), 2);
         let best = report.holdout_mse.iter().copied().fold(f64::INFINITY, f64::min);
         // The targets [r, s' - s] have variance about 0.4 (reward) and 0.003-0.01 (deltas).
@@ -328,5 +390,32 @@ mod tests {
         assert_eq!(loaded.elites, model.elites);
         let (a, b) = (model.step(&obs, &act, &mut TrainRng::new(9)), loaded.step(&obs, &act, &mut TrainRng::new(9)));
         assert!((a.next_obs - b.next_obs).abs().max().double_value(&[]) < 1e-6);
+    }
+
+    #[test]
+    fn training_killed_after_an_epoch_resumes_exactly() {
+        tch::set_num_threads(1);
+        let cfg = |max_epochs| DynamicsConfig { members: 3, elites: 2, hidden: 16, hidden_layers: 1, max_epochs, patience: 100, weight_decay: vec![2.5e-5, 1e-4], ..Default::default() };
+        let train = |max_epochs, dir: &std::path::Path, init_seed| {
+            tch::manual_seed(init_seed);
+            let mut model = Dynamics::new(cfg(max_epochs), 3, 2, Device::Cpu);
+            let ckpt = EpochCheckpoint { dir: dir.to_path_buf(), key: serde_json::json!("k") };
+            let report = model.train(&data(600, 2), &mut TrainRng::new(5), false, Some(&ckpt)).unwrap();
+            (model, report)
+        };
+        let root = std::env::temp_dir().join(format!("ilq-dynamics-resume-{}", std::process::id()));
+        let (straight_dir, killed_dir) = (root.join("straight"), root.join("killed"));
+        std::fs::create_dir_all(&straight_dir).unwrap();
+        std::fs::create_dir_all(&killed_dir).unwrap();
+        let (straight, a) = train(4, &straight_dir, 3);
+        // A 2-epoch run leaves the checkpoint of its last epoch, as a run killed there would;
+        // the resumed run starts from other initial weights, so only the checkpoint can make it
+        // end where the straight run does.
+        train(2, &killed_dir, 3);
+        let (resumed, b) = train(4, &killed_dir, 99);
+        assert_eq!((a.epochs, &a.holdout_mse), (b.epochs, &b.holdout_mse));
+        for ((n, x), (_, y)) in checkpoint::named(&straight.vs, "").iter().zip(checkpoint::named(&resumed.vs, "")) {
+            assert_eq!((x - y).abs().max().double_value(&[]), 0.0, "{n}");
+        }
     }
 }

@@ -19,7 +19,7 @@ use crate::bc::Bc;
 use crate::checkpoint::{self, Tensors};
 use crate::dataset::{D4rlData, Transitions};
 use crate::diffusion::DiffusionBehavior;
-use crate::dynamics::{Dynamics, DynamicsReport};
+use crate::dynamics::{Dynamics, DynamicsReport, EpochCheckpoint};
 use crate::export::ExportedPolicy;
 use crate::ilq::{Ilq, IlqConfig, IlqRun};
 use crate::iql::Iql;
@@ -149,8 +149,10 @@ fn pretrained(dir: &Path, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequ
         eprintln!("reusing the pre-trained dynamics ensemble in {}", dir.display());
     } else {
         eprintln!("pre-training the dynamics ensemble ({} transitions) ...", data.n);
-        let report: DynamicsReport = dynamics.train(transitions, &mut TrainRng::new(req.seed ^ 0xd1ff_0000), req.progress);
+        let epochs = EpochCheckpoint { dir: dir.to_path_buf(), key: serde_json::to_value(&dyn_key)? };
+        let report: DynamicsReport = dynamics.train(transitions, &mut TrainRng::new(req.seed ^ 0xd1ff_0000), req.progress, Some(&epochs))?;
         dynamics.save(&dir.join("dynamics.safetensors"))?;
+        epochs.remove();
         write_json(&dir.join("dynamics.json"), &report)?;
         write_json(&dir.join("dynamics.key.json"), &dyn_key)?;
     }
