@@ -242,22 +242,29 @@ fn state_stats(t: &Transitions) -> (Vec<f32>, Vec<f32>) {
     (mean.into_iter().map(|m| m as f32).collect(), std)
 }
 
-/// The learner `req.config` names, its frozen pre-trained parts built first for ILQ.
+/// The learner `req.config` names, its frozen pre-trained parts built first for ILQ. Each
+/// network initialisation starts from libtorch's generator seeded with `--seed`.
 fn learner(req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow::Result<Box<dyn Learner>> {
     let (o, a, dev) = (req.env.obs_dim() as i64, req.env.act_dim() as i64, req.device);
-    let pre = match &req.config {
-        AlgoConfig::Ilq(cfg) => {
-            Some(pretrained(&req.out.join("pretrained"), &sha256_file(&req.dataset)?, cfg, req, data, transitions)?)
+    let seeded = || tch::manual_seed(req.seed as i64);
+    Ok(match &req.config {
+        AlgoConfig::Bc(c) => {
+            seeded();
+            Box::new(Bc::new(c.clone(), o, a, dev))
         }
-        _ => None,
-    };
-    tch::manual_seed(req.seed as i64);
-    Ok(match (&req.config, pre) {
-        (AlgoConfig::Bc(c), _) => Box::new(Bc::new(c.clone(), o, a, dev)),
-        (AlgoConfig::Td3bc(c), _) => Box::new(Td3Bc::new(c.clone(), o, a, dev)),
-        (AlgoConfig::Iql(c), _) => Box::new(Iql::new(c.clone(), o, a, dev)),
-        (AlgoConfig::Ilq(c), Some((dynamics, behavior))) => Box::new(IlqRun { ilq: Ilq::new(c.clone(), o, a, dev), dynamics, behavior }),
-        (AlgoConfig::Ilq(_), None) => unreachable!("ILQ's pre-training ran above"),
+        AlgoConfig::Td3bc(c) => {
+            seeded();
+            Box::new(Td3Bc::new(c.clone(), o, a, dev))
+        }
+        AlgoConfig::Iql(c) => {
+            seeded();
+            Box::new(Iql::new(c.clone(), o, a, dev))
+        }
+        AlgoConfig::Ilq(c) => {
+            let (dynamics, behavior) = pretrained(&req.out.join("pretrained"), &sha256_file(&req.dataset)?, c, req, data, transitions)?;
+            seeded();
+            Box::new(IlqRun { ilq: Ilq::new(c.clone(), o, a, dev), dynamics, behavior })
+        }
     })
 }
 
