@@ -1,6 +1,7 @@
 //! `ilq report`: the results table and the per-task score curves of every algorithm, from run
 //! folders laid out as `RUNS/<task>/<algo>-seed<S>/` (each with the `summary.json` and
-//! `metrics.csv` that `ilq train` writes), next to the scores the ILQ paper reports.
+//! `metrics.csv` that `ilq train` writes, or for a run still in progress its `state.json`),
+//! next to the scores the ILQ paper reports.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -22,10 +23,21 @@ struct Summary {
     commit: String,
 }
 
+/// The fields of an unfinished run's `state.json` the report reads.
+#[derive(Deserialize)]
+struct Progress {
+    algorithm: Algo,
+    step: usize,
+    wall_seconds: f64,
+    eval_scores: Vec<f64>,
+}
+
 /// One finished run.
 struct Run {
     dir: PathBuf,
     summary: Summary,
+    /// The planned steps of a run still in progress.
+    unfinished: Option<usize>,
     /// (step, eval score) per evaluation.
     curve: Vec<(f64, f64)>,
 }
@@ -38,9 +50,25 @@ pub fn read_paper_scores(path: &Path) -> anyhow::Result<PaperScores> {
     toml::from_str(&text).with_context(|| format!("{}: expected [task] tables of `algorithm = score`", path.display()))
 }
 
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
+    serde_json::from_str(&std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?).with_context(|| format!("{}", path.display()))
+}
+
+/// A finished run from its summary, or one in progress from its state, seed (the folder's
+/// `-seed<S>`) and planned steps (`config.toml`'s `run.steps`).
 fn read_run(dir: &Path) -> anyhow::Result<Run> {
-    let path = dir.join("summary.json");
-    let summary: Summary = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?).with_context(|| format!("{}", path.display()))?;
+    let (summary, unfinished) = if dir.join("summary.json").is_file() {
+        (read_json::<Summary>(&dir.join("summary.json"))?, None)
+    } else {
+        let p: Progress = read_json(&dir.join("state.json"))?;
+        let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        let seed = name.rsplit_once("-seed").and_then(|(_, s)| s.parse().ok()).with_context(|| format!("{}: expected a folder named <algo>-seed<S>", dir.display()))?;
+        let config_path = dir.join("config.toml");
+        let config: toml::Value = toml::from_str(&std::fs::read_to_string(&config_path).with_context(|| format!("{}", config_path.display()))?).with_context(|| format!("{}", config_path.display()))?;
+        let planned = config.get("run").and_then(|r| r.get("steps")).and_then(|s| s.as_integer()).with_context(|| format!("{}: no run.steps", config_path.display()))? as usize;
+        let summary = Summary { algorithm: p.algorithm, steps: p.step, seed, final_score: crate::train::final_score(&p.eval_scores), wall_seconds: p.wall_seconds, commit: "(in progress)".into() };
+        (summary, Some(planned))
+    };
     let csv_path = dir.join("metrics.csv");
     let csv = std::fs::read_to_string(&csv_path).with_context(|| format!("{}", csv_path.display()))?;
     let mut lines = csv.lines();
@@ -53,7 +81,7 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
             Some((v.get(s)?.parse().ok()?, v.get(e)?.parse().ok()?))
         })
         .collect();
-    Ok(Run { dir: dir.to_path_buf(), summary, curve })
+    Ok(Run { dir: dir.to_path_buf(), summary, unfinished, curve })
 }
 
 /// Every finished run under `root`, by task.
@@ -67,25 +95,26 @@ fn runs(root: &Path) -> anyhow::Result<BTreeMap<String, Vec<Run>>> {
     for task_dir in entries(root)? {
         let task = task_dir.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_string();
         for run_dir in entries(&task_dir)? {
-            if run_dir.join("summary.json").is_file() {
+            if run_dir.join("summary.json").is_file() || run_dir.join("state.json").is_file() {
                 out.entry(task.clone()).or_default().push(read_run(&run_dir)?);
             }
         }
     }
     if out.is_empty() {
-        bail!("{}: no finished runs (expected <task>/<algo>-seed<S>/summary.json)", root.display());
+        bail!("{}: no runs (expected <task>/<algo>-seed<S>/summary.json or state.json)", root.display());
     }
     Ok(out)
 }
 
-/// `mean ± std (n)` of the final scores.
+/// `mean ± std (n)` of the final scores, marked † if a run is still in progress.
 fn cell(runs: &[&Run]) -> String {
     if runs.is_empty() {
         return "–".into();
     }
     let scores: Vec<f64> = runs.iter().map(|r| r.summary.final_score).collect();
     let (m, s) = mean_std(&scores);
-    if runs.len() == 1 { format!("{m:.1}") } else { format!("{m:.1} ± {s:.1} ({})", runs.len()) }
+    let mark = if runs.iter().any(|r| r.unfinished.is_some()) { " †" } else { "" };
+    if runs.len() == 1 { format!("{m:.1}{mark}") } else { format!("{m:.1} ± {s:.1} ({}){mark}", runs.len()) }
 }
 
 /// The markdown of the table, the run list and the per-step times; writes `<task>.svg` curves
@@ -112,9 +141,13 @@ pub fn report(root: &Path, paper: &PaperScores, plots_dir: &Path) -> anyhow::Res
         for &a in &Algo::ALL {
             for r in of(a) {
                 let s = &r.summary;
+                let steps = match r.unfinished {
+                    Some(planned) => format!("{} of {planned} †", s.steps),
+                    None => s.steps.to_string(),
+                };
                 runs_md.push_str(&format!(
-                    "| {task} | {} | {} | {} | {:.1} | {:.2} | {:.1} | `{}` | `{}` |\n",
-                    a.label(), s.seed, s.steps, s.final_score, s.wall_seconds / 3600.0, 1e3 * s.wall_seconds / s.steps.max(1) as f64, r.dir.display(), s.commit
+                    "| {task} | {} | {} | {steps} | {:.1} | {:.2} | {:.1} | `{}` | `{}` |\n",
+                    a.label(), s.seed, s.final_score, s.wall_seconds / 3600.0, 1e3 * s.wall_seconds / s.steps.max(1) as f64, r.dir.display(), s.commit
                 ));
                 per_step.entry(a).or_default().push(s.wall_seconds / s.steps.max(1) as f64);
                 lines.push((format!("{} seed {}", a.label(), s.seed), r.curve.clone()));
@@ -125,6 +158,9 @@ pub fn report(root: &Path, paper: &PaperScores, plots_dir: &Path) -> anyhow::Res
     }
     md.push_str("\n| task | algorithm | seed | steps | final score | wall h | ms/step (wall, with evaluations) | run | commit |\n|---|---|---|---|---|---|---|---|---|\n");
     md.push_str(&runs_md);
+    if by_task.values().flatten().any(|r| r.unfinished.is_some()) {
+        md.push_str("\n† still training: the score is the mean of the last 10 evaluations so far.\n");
+    }
     Ok(md)
 }
 
@@ -163,10 +199,17 @@ mod tests {
         fake_run(&root, "hopper-medium", "ilq", 0, 60.0);
         fake_run(&root, "hopper-medium", "ilq", 1, 80.0);
         fake_run(&root, "hopper-medium", "bc", 0, 50.0);
+        // A TD3+BC run killed at step 500 of 1000.
+        let dir = root.join("hopper-medium/td3bc-seed2");
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("state.json"), r#"{"algorithm": "td3bc", "step": 500, "wall_seconds": 5.0, "eval_scores": [30.0, 40.0], "rng": {}}"#).unwrap();
+        std::fs::write(dir.join("config.toml"), "alpha = 2.5\n[run]\nsteps = 1000\n").unwrap();
+        std::fs::write(dir.join("metrics.csv"), "step,critic_loss,eval_score\n250,1,30\n500,1,40\n").unwrap();
         let paper: PaperScores = toml::from_str("[hopper-medium]\nBC = 53.4\nILQ = 92.1\n").unwrap();
         let md = report(&root, &paper, &root.join("plots")).unwrap();
         // BC, TD3+BC, IQL, ILQ here, then the paper's.
-        assert!(md.contains("| hopper-medium | 50.0 | – | – | 70.0 ± 10.0 (2) | 53.4 | – | – | 92.1 |"), "{md}");
+        assert!(md.contains("| hopper-medium | 50.0 | 35.0 † | – | 70.0 ± 10.0 (2) | 53.4 | – | – | 92.1 |"), "{md}");
+        assert!(md.contains("| hopper-medium | TD3+BC | 2 | 500 of 1000 † | 35.0 |"), "{md}");
         assert!(md.contains("| hopper-medium | ILQ | 1 | 1000 | 80.0 |"), "{md}");
         assert!(std::fs::read_to_string(root.join("plots/hopper-medium.svg")).unwrap().contains("ILQ seed 1"));
 
