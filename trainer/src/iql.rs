@@ -166,8 +166,8 @@ impl Iql {
         let v = self.value.forward(&b.obs).view([-1]);
         let value_loss = expectile_loss(&(&q_t - &v), self.cfg.expectile);
         self.value_opt.backward_step(&value_loss);
-        // Eq. 7, with the advantage of the value before this step's update (as IQL's code).
-        let adv = &q_t - v.detach();
+        // Eq. 7, with the advantage under the value just updated (as IQL's code).
+        let adv = tch::no_grad(|| &q_t - self.value.forward(&b.obs).view([-1]));
         let w = awr_weights(&adv, self.cfg.temperature);
         let log_std = self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX);
         let actor_loss = -(w * gaussian_log_prob(&self.act(&b.obs), &log_std, &b.act)).mean(Kind::Float);
