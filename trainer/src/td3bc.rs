@@ -87,8 +87,6 @@ pub fn critic_target(reward: &Tensor, done: &Tensor, q_next_min: &Tensor, gamma:
 
 pub struct Td3BcStats {
     pub critic_loss: Tensor,
-    /// The last actor loss (the actor updates every `policy_freq` steps).
-    pub actor_loss: Option<Tensor>,
     pub q_mean: Tensor,
 }
 
@@ -149,7 +147,6 @@ impl Td3Bc {
         let q_sa = q(&self.critic, &b.obs, &b.act);
         let critic_loss = (&q_sa - y.unsqueeze(0)).square().mean_dim(1, false, Kind::Float).sum(Kind::Float);
         self.critic_opt.backward_step(&critic_loss);
-        let mut actor_loss = None;
         if step % self.cfg.policy_freq == 0 {
             let (actor, critic, opt, alpha) = (&self.actor, &self.critic, &mut self.actor_opt, self.cfg.alpha);
             let loss = without_weight_grads(&self.critic_vs, || {
@@ -162,10 +159,9 @@ impl Td3Bc {
             });
             self.critic_target.update(self.cfg.tau);
             self.actor_target.update(self.cfg.tau);
-            actor_loss = Some(loss.detach());
             self.last_actor_loss = loss.detach();
         }
-        Td3BcStats { critic_loss: critic_loss.detach(), actor_loss, q_mean: q_sa.detach().mean(Kind::Float) }
+        Td3BcStats { critic_loss: critic_loss.detach(), q_mean: q_sa.detach().mean(Kind::Float) }
     }
 }
 
