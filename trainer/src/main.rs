@@ -57,28 +57,34 @@ enum Command {
     },
     /// Train offline on a D4RL-format dataset (resumes when OUT holds a run).
     Train {
-        #[arg(long)]
-        dataset: PathBuf,
-        #[arg(long)]
-        env: String,
+        #[arg(long, required_unless_present = "resume")]
+        dataset: Option<PathBuf>,
+        #[arg(long, required_unless_present = "resume")]
+        env: Option<String>,
         /// bc, td3bc, iql or ilq.
-        #[arg(long, default_value = "ilq")]
+        #[arg(long, default_value = "ilq", conflicts_with = "resume")]
         algo: Algo,
         /// A TOML file of the algorithm's config fields (for ILQ e.g.
         /// trainer/configs/hopper-medium.toml; the paper defaults otherwise).
-        #[arg(long)]
+        #[arg(long, conflicts_with = "resume")]
         config: Option<PathBuf>,
+        /// Continue the run in this folder (a killed or --stop-after run) with the dataset, env,
+        /// seed and config it was started with; --steps may extend it.
+        #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["dataset", "env", "out", "seed"])]
+        resume: Option<PathBuf>,
         /// Gradient steps (default: the config's run.steps, 1e6).
         #[arg(long)]
         steps: Option<usize>,
         /// Stop at the first checkpoint at or after this step; the same command resumes.
         #[arg(long)]
         stop_after: Option<usize>,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Run folder: config.toml, metrics.csv, state.*, pretrained/, policy.{safetensors,onnx}.
+        /// [default: 0]
         #[arg(long)]
-        out: PathBuf,
+        seed: Option<u64>,
+        /// Run folder: run.json, config.toml, metrics.csv, state.*, pretrained/,
+        /// policy.{safetensors,onnx}, score.svg, q_values.svg.
+        #[arg(long, required_unless_present = "resume")]
+        out: Option<PathBuf>,
         #[arg(long)]
         quiet: bool,
     },
@@ -237,28 +243,38 @@ fn collect_cmd(env: String, level: String, out: PathBuf, transitions: Option<usi
 }
 
 struct TrainArgs {
-    dataset: PathBuf,
-    env: String,
+    dataset: Option<PathBuf>,
+    env: Option<String>,
     algo: Algo,
     config: Option<PathBuf>,
+    resume: Option<PathBuf>,
     steps: Option<usize>,
     stop_after: Option<usize>,
-    seed: u64,
-    out: PathBuf,
+    seed: Option<u64>,
+    out: Option<PathBuf>,
     quiet: bool,
 }
 
 fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
-    let TrainArgs { dataset, env, algo, config, steps, stop_after, seed, out, quiet } = args;
-    let env: EnvKind = env.parse()?;
-    let mut cfg = match &config {
-        Some(p) => AlgoConfig::from_toml(algo, &std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
-        None => AlgoConfig::default_for(algo),
+    let TrainArgs { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet } = args;
+    let (dataset, env, cfg, seed, out) = match resume {
+        Some(dir) => {
+            let (origin, cfg) = ilq_trainer::train::resume_request(&dir, steps)?;
+            (origin.dataset, origin.env, cfg, origin.seed, dir)
+        }
+        None => {
+            let mut cfg = match &config {
+                Some(p) => AlgoConfig::from_toml(algo, &std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
+                None => AlgoConfig::default_for(algo),
+            };
+            if let Some(n) = steps {
+                cfg = cfg.with_steps(n);
+            }
+            let env: EnvKind = env.expect("clap requires --env").parse()?;
+            (dataset.expect("clap requires --dataset"), env, cfg, seed.unwrap_or(0), out.expect("clap requires --out"))
+        }
     };
-    if let Some(n) = steps {
-        cfg = cfg.with_steps(n);
-    }
     let req = TrainRequest { dataset, env, config: cfg, seed, out, mjcf_dir: ilq_sim::env::default_mjcf_dir(), device: system::default_device(), progress: !quiet, stop_after };
     let score = ilq_trainer::train::train(&req).with_context(|| format!("training in {}", req.out.display()))?;
     println!("{}: final D4RL score (mean of the last 10 evaluations) {score:.1}", req.out.display());
@@ -377,7 +393,7 @@ fn main() -> ExitCode {
         Command::Dataset { command } => dataset_cmd(command),
         Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
         Command::Report { runs, paper, out, plots } => report_cmd(&runs, &paper, &out, &plots),
-        Command::Train { dataset, env, algo, config, steps, stop_after, seed, out, quiet } => train_cmd(TrainArgs { dataset, env, algo, config, steps, stop_after, seed, out, quiet }),
+        Command::Train { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet } => train_cmd(TrainArgs { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet }),
         Command::Bench { updates: true, rounds, calls, json, .. } => updates_cmd(rounds, calls, json),
         Command::Bench { policy, env, rounds, calls, json, .. } => bench_cmd(&policy.expect("clap requires --policy"), env, rounds, calls, json),
     };

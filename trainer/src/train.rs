@@ -53,6 +53,45 @@ struct RunState {
     eval_scores: Vec<f64>,
 }
 
+/// `run.json`: what a run was started on, so `ilq train --resume DIR` needs nothing else and a
+/// resume on other data, another env or another seed is refused instead of mixing two runs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunOrigin {
+    pub algorithm: Algo,
+    pub dataset: PathBuf,
+    pub env: EnvKind,
+    pub seed: u64,
+}
+
+impl RunOrigin {
+    pub fn read(run_dir: &Path) -> anyhow::Result<Option<RunOrigin>> {
+        let path = run_dir.join("run.json");
+        match std::fs::read_to_string(&path) {
+            Ok(text) => Ok(Some(serde_json::from_str(&text).with_context(|| format!("{}: expected {{algorithm, dataset, env, seed}}", path.display()))?)),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e).with_context(|| format!("{}", path.display())),
+        }
+    }
+
+    fn same_dataset(&self, other: &Path) -> bool {
+        self.dataset == other || matches!((self.dataset.canonicalize(), other.canonicalize()), (Ok(a), Ok(b)) if a == b)
+    }
+}
+
+/// The request that continues the run in `run_dir` as it was started (`--resume`), with its
+/// saved config; `steps` extends or shortens it.
+pub fn resume_request(run_dir: &Path, steps: Option<usize>) -> anyhow::Result<(RunOrigin, AlgoConfig)> {
+    let origin = RunOrigin::read(run_dir)?
+        .with_context(|| format!("{}: no run.json (not a run folder, or started before run.json existed: resume it once with its full ilq train command)", run_dir.display()))?;
+    let config_path = run_dir.join("config.toml");
+    let text = std::fs::read_to_string(&config_path).with_context(|| format!("{}", config_path.display()))?;
+    let mut config = AlgoConfig::from_toml(origin.algorithm, &text).map_err(|e| anyhow::anyhow!("{}: {e}", config_path.display()))?;
+    if let Some(n) = steps {
+        config = config.with_steps(n);
+    }
+    Ok((origin, config))
+}
+
 /// What a cached pre-training stage (`pretrained/<stage>.key.json`) must match to be reused.
 #[derive(Clone, Serialize, Deserialize, PartialEq)]
 struct StageKey {
@@ -297,6 +336,17 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
             bail!("{}: the run was started with another configuration (see config.toml)", req.out.display());
         }
     }
+    let origin = RunOrigin { algorithm: algo, dataset: req.dataset.clone(), env: req.env, seed: req.seed };
+    if let Some(saved) = RunOrigin::read(&req.out)? {
+        if !saved.same_dataset(&req.dataset) || saved.env != req.env || saved.seed != req.seed {
+            bail!(
+                "{}: the run was started with --dataset {} --env {} --seed {}, not --dataset {} --env {} --seed {}",
+                req.out.display(), saved.dataset.display(), saved.env, saved.seed, req.dataset.display(), req.env, req.seed
+            );
+        }
+    } else {
+        write_json(&req.out.join("run.json"), &origin)?;
+    }
     let header = format!("# ilq train --algo {algo} --config config.toml: the resolved configuration of this run\n");
     crate::atomic::write(&config_path, (header + &cfg.to_toml()).as_bytes())?;
 
@@ -334,6 +384,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     let mut metrics = std::fs::OpenOptions::new().append(true).open(&metrics_path)?;
     let policy_prefix = req.out.join("policy");
     let meta = |step: usize| vec![("algorithm".to_string(), algo.name().to_string()), ("step".to_string(), step.to_string()), ("dataset".to_string(), req.dataset.display().to_string())];
+    let title = format!("{} {}", algo.label(), req.dataset.file_stem().and_then(|s| s.to_str()).unwrap_or(""));
     let bar = crate::progress::bar(run.steps as u64, req.progress);
     bar.set_position(step as u64);
     let t0 = Instant::now();
@@ -355,6 +406,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
             let sps = (step - interval.1) as f64 / interval.0.elapsed().as_secs_f64().max(1e-9);
             let values: Vec<String> = stats.iter().map(|t| format!("{:.5}", t.double_value(&[]))).collect();
             writeln!(metrics, "{step},{},{sps:.1},{ret:.3},{score:.3}", values.join(","))?;
+            crate::plots::plot_run(&req.out, &title)?;
             let wall = wall_before + t0.elapsed().as_secs_f64();
             checkpoint::save(&req.out.join("state.safetensors"), &learner.state_tensors(), &Default::default())?;
             write_json(&state_path, &RunState { algorithm: algo, step, rng: rng.state(), optimizer_steps: learner.optimizer_steps(), wall_seconds: wall, eval_scores: scores.clone() })?;
@@ -368,7 +420,6 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
         }
     }
     bar.finish();
-    crate::plots::plot_run(&req.out, &format!("{} {}", algo.label(), req.dataset.file_stem().and_then(|s| s.to_str()).unwrap_or("")))?;
     let final_score = final_score(&scores);
     write_json(&req.out.join("summary.json"), &serde_json::json!({
         "algorithm": algo.name(), "env": req.env.name(), "dataset": req.dataset.display().to_string(), "steps": step, "seed": req.seed,

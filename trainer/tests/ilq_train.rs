@@ -1,6 +1,6 @@
 //! `ilq train --algo bc|td3bc|iql|ilq` end to end on a tiny dataset: a 200-step run writes all
 //! its outputs, and a run killed half-way and resumed ends with exactly the state of an
-//! uninterrupted one.
+//! uninterrupted one, whether resumed by the same command or by `--resume RUN_DIR` alone.
 
 use std::path::{Path, PathBuf};
 
@@ -9,7 +9,7 @@ use ilq_trainer::checkpoint::Tensors;
 use ilq_trainer::collect::{self, CollectRequest, Level};
 use ilq_trainer::learner::{Algo, AlgoConfig};
 use ilq_sim::backends::RuntimePolicy;
-use ilq_trainer::train::{self, TrainRequest};
+use ilq_trainer::train::{self, RunOrigin, TrainRequest};
 
 /// Tiny networks and budgets: what is tested is the pipeline, not the learning.
 const TINY: &str = r#"
@@ -89,7 +89,7 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let straight = dir().join(format!("{algo}-straight"));
     let score = train::train(&request(algo, &straight, 200)).unwrap();
     assert!(score.is_finite());
-    for f in ["config.toml", "metrics.csv", "state.json", "state.safetensors", "summary.json", "policy.safetensors", "policy.onnx", "score.svg"].iter().chain(extra_files) {
+    for f in ["run.json", "config.toml", "metrics.csv", "state.json", "state.safetensors", "summary.json", "policy.safetensors", "policy.onnx", "score.svg"].iter().chain(extra_files) {
         assert!(straight.join(f).is_file(), "{algo}: {f}");
     }
     let metrics = std::fs::read_to_string(straight.join("metrics.csv")).unwrap();
@@ -104,7 +104,10 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let killed = TrainRequest { stop_after: Some(100), ..request(algo, &resumed, 200) };
     train::train(&killed).unwrap();
     assert_eq!(std::fs::read_to_string(resumed.join("metrics.csv")).unwrap().lines().count(), 2);
-    train::train(&request(algo, &resumed, 200)).unwrap();
+    // `--resume RUN_DIR`: everything else comes from the run folder.
+    let (origin, config) = train::resume_request(&resumed, None).unwrap();
+    assert_eq!(origin, RunOrigin { algorithm: algo, dataset: dataset(), env: EnvKind::Hopper, seed: 4 });
+    train::train(&TrainRequest { dataset: origin.dataset, env: origin.env, config, seed: origin.seed, ..request(algo, &resumed, 1) }).unwrap();
     same_state(&straight, &resumed);
     assert_eq!(std::fs::read_to_string(resumed.join("metrics.csv")).unwrap().lines().count(), 3);
 }
@@ -123,6 +126,8 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
     assert!(format!("{e:#}").contains("another configuration"), "{e:#}");
     let e = train::train(&request(Algo::Iql, &resumed, 300)).unwrap_err();
     assert!(format!("{e:#}").contains("started with --algo ilq, not iql"), "{e:#}");
+    let e = train::train(&TrainRequest { seed: 5, ..request(Algo::Ilq, &resumed, 200) }).unwrap_err();
+    assert!(format!("{e:#}").contains("--seed 4, not --dataset"), "{e:#}");
 
     // Reusing the cached dynamics and diffusion stages changes nothing; the samples, whose key
     // is there but whose file is not (it is not committed), are redrawn.
