@@ -170,6 +170,12 @@ impl AlgoConfig {
         Ok(cfg)
     }
 
+    /// [`Self::from_toml`] of a file; errors name the file.
+    pub fn read(algo: Algo, path: &std::path::Path) -> anyhow::Result<AlgoConfig> {
+        let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        AlgoConfig::from_toml(algo, &text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+    }
+
     pub fn to_toml(&self) -> String {
         let r = match self {
             AlgoConfig::Bc(c) => toml::to_string(c),

@@ -264,8 +264,7 @@ fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
         }
         None => {
             let mut cfg = match &config {
-                Some(p) => AlgoConfig::from_toml(algo, &std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?)
-                    .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
+                Some(p) => AlgoConfig::read(algo, p)?,
                 None => AlgoConfig::default_for(algo),
             };
             if let Some(n) = steps {

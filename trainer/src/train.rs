@@ -54,7 +54,7 @@ struct RunState {
 }
 
 /// `run.json`: what a run was started on, so `ilq train --resume DIR` needs nothing else and a
-/// resume on other data, another env or another seed is refused instead of mixing two runs.
+/// resume with another algorithm, dataset, env or seed is refused instead of mixing two runs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RunOrigin {
     pub algorithm: Algo,
@@ -83,9 +83,7 @@ impl RunOrigin {
 pub fn resume_request(run_dir: &Path, steps: Option<usize>) -> anyhow::Result<(RunOrigin, AlgoConfig)> {
     let origin = RunOrigin::read(run_dir)?
         .with_context(|| format!("{}: no run.json (not a run folder, or started before run.json existed: resume it once with its full ilq train command)", run_dir.display()))?;
-    let config_path = run_dir.join("config.toml");
-    let text = std::fs::read_to_string(&config_path).with_context(|| format!("{}", config_path.display()))?;
-    let mut config = AlgoConfig::from_toml(origin.algorithm, &text).map_err(|e| anyhow::anyhow!("{}: {e}", config_path.display()))?;
+    let mut config = AlgoConfig::read(origin.algorithm, &run_dir.join("config.toml"))?;
     if let Some(n) = steps {
         config = config.with_steps(n);
     }
@@ -330,18 +328,17 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
         if st.algorithm != algo {
             bail!("{}: the run was started with --algo {}, not {algo}", req.out.display(), st.algorithm);
         }
-        let text = std::fs::read_to_string(&config_path).with_context(|| format!("{}", config_path.display()))?;
-        let saved = AlgoConfig::from_toml(algo, &text).map_err(|e| anyhow::anyhow!("{}: {e}", config_path.display()))?;
+        let saved = AlgoConfig::read(algo, &config_path)?;
         if saved.with_steps(run.steps) != *cfg {
             bail!("{}: the run was started with another configuration (see config.toml)", req.out.display());
         }
     }
     let origin = RunOrigin { algorithm: algo, dataset: req.dataset.clone(), env: req.env, seed: req.seed };
     if let Some(saved) = RunOrigin::read(&req.out)? {
-        if !saved.same_dataset(&req.dataset) || saved.env != req.env || saved.seed != req.seed {
+        if !saved.same_dataset(&req.dataset) || saved.algorithm != algo || saved.env != req.env || saved.seed != req.seed {
             bail!(
-                "{}: the run was started with --dataset {} --env {} --seed {}, not --dataset {} --env {} --seed {}",
-                req.out.display(), saved.dataset.display(), saved.env, saved.seed, req.dataset.display(), req.env, req.seed
+                "{}: the run was started with --algo {} --dataset {} --env {} --seed {}, not --algo {algo} --dataset {} --env {} --seed {}",
+                req.out.display(), saved.algorithm, saved.dataset.display(), saved.env, saved.seed, req.dataset.display(), req.env, req.seed
             );
         }
     } else {

@@ -127,7 +127,7 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
     let e = train::train(&request(Algo::Iql, &resumed, 300)).unwrap_err();
     assert!(format!("{e:#}").contains("started with --algo ilq, not iql"), "{e:#}");
     let e = train::train(&TrainRequest { seed: 5, ..request(Algo::Ilq, &resumed, 200) }).unwrap_err();
-    assert!(format!("{e:#}").contains("--seed 4, not --dataset"), "{e:#}");
+    assert!(format!("{e:#}").contains("--seed 4, not --algo ilq"), "{e:#}");
 
     // Reusing the cached dynamics and diffusion stages changes nothing; the samples, whose key
     // is there but whose file is not (it is not committed), are redrawn.
