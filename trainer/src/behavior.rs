@@ -53,7 +53,7 @@ impl BehaviorConfig {
     }
 }
 
-/// `state.json`: where the run is.
+/// Where the run is: saved with its checkpoint, in `state.safetensors`'s metadata.
 #[derive(Serialize, Deserialize)]
 struct RunState {
     step: usize,
@@ -132,11 +132,12 @@ pub fn regenerate_training_samples(dir: &Path, upto: usize, mjcf_dir: &Path, mut
     Ok(())
 }
 
-/// Trains (or, with an existing `state.json` in `dir`, resumes) the behavior run.
+/// Trains (or, with a checkpoint `state.safetensors` in `dir`, resumes) the behavior run.
 pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, progress: bool) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
-    let state_json = dir.join("state.json");
-    let resuming = state_json.exists();
+    let state_path = dir.join("state.safetensors");
+    let saved_state: Option<RunState> = crate::checkpoint::read_state(&state_path)?;
+    let resuming = saved_state.is_some();
     if resuming {
         let saved = read_config(dir)?;
         if saved.total_steps != cfg.total_steps {
@@ -153,10 +154,9 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
     let mut rng = TrainRng::new(cfg.seed);
     let (mut step, mut train_episodes, mut wall_before) = (0, 0, 0.0);
     let mut replay = Replay::new(cfg.replay_capacity, obs_dim, act_dim);
-    if resuming {
-        let st: RunState = serde_json::from_str(&std::fs::read_to_string(&state_json)?).with_context(|| format!("{}", state_json.display()))?;
-        sac.ac.load_state(&Tensors::load(&dir.join("state.safetensors"))?, &st.optimizer_steps)?;
-        rng = TrainRng::from_state(&st.rng).context("state.json: bad rng word_pos")?;
+    if let Some(st) = saved_state {
+        sac.ac.load_state(&Tensors::load(&state_path)?, &st.optimizer_steps)?;
+        rng = TrainRng::from_state(&st.rng).with_context(|| format!("{}: bad rng word_pos", state_path.display()))?;
         (step, train_episodes, wall_before) = (st.step, st.train_episodes, st.wall_seconds);
         let replay_file = dir.join("replay.safetensors");
         match replay_file.exists().then(|| Replay::load(&replay_file, step, cfg.replay_capacity, obs_dim, act_dim)).transpose()?.flatten() {
@@ -194,9 +194,9 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
             let (sm, ss) = mean_std(&report.scores());
             let info = CheckpointInfo { step, eval_episodes: cfg.eval_episodes, eval_return_mean: rm, eval_return_std: rs, eval_score_mean: sm, eval_score_std: ss, wall_seconds: wall };
             write_json(&info_path(dir, step), &info)?;
-            crate::checkpoint::save(&dir.join("state.safetensors"), &sac.ac.state_tensors(), &Default::default())?;
             replay.save(&dir.join("replay.safetensors"), step)?;
-            write_json(&state_json, &RunState { step, rng: rng.state(), optimizer_steps: sac.ac.optimizer_steps(), train_episodes, wall_seconds: wall })?;
+            let state = RunState { step, rng: rng.state(), optimizer_steps: sac.ac.optimizer_steps(), train_episodes, wall_seconds: wall };
+            crate::checkpoint::save_with_state(&state_path, &sac.ac.state_tensors(), &state)?;
             let sps = (step - interval_start.1) as f64 / interval_start.0.elapsed().as_secs_f64().max(1e-9);
             let recent = if recent_returns.is_empty() { f64::NAN } else { mean_std(&recent_returns).0 };
             let (cl, al, alpha, q) = last_stats.as_ref().map_or((f64::NAN, f64::NAN, f64::NAN, f64::NAN), |s: &crate::sac::SacStats| {

@@ -46,6 +46,45 @@ pub fn save(path: &Path, tensors: &[(String, Tensor)], metadata: &HashMap<String
     crate::atomic::write(path, &bytes).map_err(io)
 }
 
+/// The metadata key under which [`save_with_state`] stores the state as JSON.
+const STATE_KEY: &str = "state";
+
+/// Writes a checkpoint's tensors and the state that belongs to them (step, RNG, optimizer
+/// counters ...) as one file, the state as JSON metadata: a kill between two separate writes
+/// could pair the weights of one step with the state of another and resume a different run.
+pub fn save_with_state(path: &Path, tensors: &[(String, Tensor)], state: &impl serde::Serialize) -> Result<(), CheckpointError> {
+    let json = serde_json::to_string(state).map_err(|e| CheckpointError::Format { path: path.to_path_buf(), reason: e.to_string() })?;
+    save(path, tensors, &HashMap::from([(STATE_KEY.to_string(), json)]))
+}
+
+/// The state [`save_with_state`] wrote, read from the file's header without its tensors;
+/// `None` when there is no file.
+pub fn read_state<S: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<S>, CheckpointError> {
+    use std::io::Read;
+    let format = |reason: String| CheckpointError::Format { path: path.to_path_buf(), reason };
+    let mut f = match std::fs::File::open(path) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(error) => return Err(CheckpointError::Io { path: path.to_path_buf(), error }),
+    };
+    let io = |error| CheckpointError::Io { path: path.to_path_buf(), error };
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).map_err(io)?;
+    let len = u64::from_le_bytes(len);
+    if len > 100 << 20 {
+        return Err(format(format!("header of {len} bytes")));
+    }
+    let mut header = vec![0u8; len as usize];
+    f.read_exact(&mut header).map_err(io)?;
+    #[derive(serde::Deserialize)]
+    struct Header {
+        #[serde(rename = "__metadata__", default)]
+        metadata: HashMap<String, String>,
+    }
+    let header: Header = serde_json::from_slice(&header).map_err(|e| format(format!("header: {e}")))?;
+    Tensors { path: path.to_path_buf(), tensors: HashMap::new(), metadata: header.metadata }.state().map(Some)
+}
+
 /// A loaded tensor file; `get` checks names and shapes and says which file was wrong.
 pub struct Tensors {
     pub path: PathBuf,
@@ -103,6 +142,12 @@ impl Tensors {
         })
     }
 
+    /// The state saved with the tensors by [`save_with_state`].
+    pub fn state<S: serde::de::DeserializeOwned>(&self) -> Result<S, CheckpointError> {
+        let value = self.meta(STATE_KEY)?;
+        serde_json::from_str(value).map_err(|e| CheckpointError::BadMeta { path: self.path.clone(), key: STATE_KEY.into(), value: value.into(), reason: e.to_string() })
+    }
+
     /// Copies every variable of `vs` from the tensor of the same name (`{prefix}{name}`).
     pub fn load_into(&self, vs: &tch::nn::VarStore, prefix: &str) -> Result<(), CheckpointError> {
         tch::no_grad(|| {
@@ -120,4 +165,26 @@ pub fn named(vs: &tch::nn::VarStore, prefix: &str) -> Vec<(String, Tensor)> {
     let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().map(|(n, t)| (format!("{prefix}{n}"), t)).collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::{json, Value};
+
+    #[test]
+    fn state_saved_with_the_tensors_reads_back_and_a_missing_state_is_named() {
+        let dir = std::env::temp_dir().join(format!("ilq-checkpoint-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("state.safetensors");
+        assert!(read_state::<Value>(&path).unwrap().is_none());
+        save_with_state(&path, &[("w".to_string(), Tensor::from_slice(&[1.0f32, 2.0]))], &json!({"step": 7})).unwrap();
+        assert_eq!(read_state::<Value>(&path).unwrap().unwrap()["step"], 7);
+        let t = Tensors::load(&path).unwrap();
+        assert_eq!(t.state::<Value>().unwrap()["step"], 7);
+        assert_eq!(Vec::<f32>::try_from(t.get("w", &[2]).unwrap()).unwrap(), [1.0, 2.0]);
+        save(&path, &[("w".to_string(), Tensor::from_slice(&[1.0f32]))], &HashMap::new()).unwrap();
+        let e = read_state::<Value>(&path).unwrap_err().to_string();
+        assert!(e.contains("state.safetensors: metadata `state` is missing"), "{e}");
+    }
 }

@@ -93,27 +93,26 @@ struct EpochState {
 }
 
 impl EpochCheckpoint {
-    fn paths(&self) -> (std::path::PathBuf, std::path::PathBuf) {
-        (self.dir.join("dynamics-partial.safetensors"), self.dir.join("dynamics-partial.json"))
+    fn path(&self) -> std::path::PathBuf {
+        self.dir.join("dynamics-partial.safetensors")
     }
 
-    fn load(&self) -> Option<(std::path::PathBuf, EpochState)> {
-        let (t, j) = self.paths();
-        let state: EpochState = serde_json::from_str(&std::fs::read_to_string(j).ok()?).ok()?;
-        (state.key == self.key && t.is_file()).then_some((t, state))
+    /// The saved epoch, if there is one for this key.
+    fn load(&self) -> anyhow::Result<Option<(Tensors, EpochState)>> {
+        let path = self.path();
+        match checkpoint::read_state::<EpochState>(&path)?.filter(|s| s.key == self.key) {
+            Some(state) => Ok(Some((Tensors::load(&path)?, state))),
+            None => Ok(None),
+        }
     }
 
     fn save(&self, tensors: &[(String, Tensor)], state: &EpochState) -> anyhow::Result<()> {
-        let (t, j) = self.paths();
-        checkpoint::save(&t, tensors, &Default::default())?;
-        crate::atomic::write(&j, serde_json::to_string(state)?.as_bytes()).with_context(|| format!("{}", j.display()))
+        Ok(checkpoint::save_with_state(&self.path(), tensors, state)?)
     }
 
     /// Deletes the checkpoint (once the trained model is saved elsewhere).
     pub fn remove(&self) {
-        let (t, j) = self.paths();
-        let _ = std::fs::remove_file(j);
-        let _ = std::fs::remove_file(t);
+        let _ = std::fs::remove_file(self.path());
     }
 }
 
@@ -232,8 +231,7 @@ impl Dynamics {
         let mut best = holdout_mse(self);
         let mut best_state: Vec<Tensor> = checkpoint::named(&self.vs, "").into_iter().map(|(_, t)| t.detach().copy()).collect();
         let (mut stale, mut epochs) = (0, 0);
-        if let Some(p) = resume.and_then(|c| c.load()) {
-            let t = Tensors::load(&p.0)?;
+        if let Some((t, st)) = resume.map(EpochCheckpoint::load).transpose()?.flatten() {
             t.load_into(&self.vs, "")?;
             tch::no_grad(|| -> anyhow::Result<()> {
                 for ((name, _), saved) in checkpoint::named(&self.vs, "").iter().zip(best_state.iter_mut()) {
@@ -241,9 +239,9 @@ impl Dynamics {
                 }
                 Ok(())
             })?;
-            opt.load_state("adam", &t, p.1.optimizer_steps)?;
-            *rng = TrainRng::from_state(&p.1.rng).context("dynamics-partial.json: bad rng word_pos")?;
-            (epochs, stale, best) = (p.1.epochs, p.1.stale, p.1.best);
+            opt.load_state("adam", &t, st.optimizer_steps)?;
+            *rng = TrainRng::from_state(&st.rng).with_context(|| format!("{}: bad rng word_pos", t.path.display()))?;
+            (epochs, stale, best) = (st.epochs, st.stale, st.best);
             eprintln!("resuming the dynamics ensemble after epoch {epochs}");
         }
         let bs = self.cfg.batch_size as i64;

@@ -1,6 +1,6 @@
 //! `ilq report`: the results table and the per-task score curves of every algorithm, from run
 //! folders laid out as `RUNS/<task>/<algo>-seed<S>/` (each with the `summary.json` and
-//! `metrics.csv` that `ilq train` writes, or for a run still in progress its `state.json`),
+//! `metrics.csv` that `ilq train` writes, or for a run still in progress its checkpoint `state.safetensors`),
 //! next to the scores the ILQ paper reports.
 
 use std::collections::BTreeMap;
@@ -21,15 +21,6 @@ struct Summary {
     final_score: f64,
     wall_seconds: f64,
     commit: String,
-}
-
-/// The fields of an unfinished run's `state.json` the report reads.
-#[derive(Deserialize)]
-struct Progress {
-    algorithm: Algo,
-    step: usize,
-    wall_seconds: f64,
-    eval_scores: Vec<f64>,
 }
 
 /// One finished run.
@@ -54,13 +45,23 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
     serde_json::from_str(&std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?).with_context(|| format!("{}", path.display()))
 }
 
+/// The fields of an unfinished run's state (saved with its checkpoint) the report reads.
+#[derive(Deserialize)]
+struct Progress {
+    algorithm: Algo,
+    step: usize,
+    wall_seconds: f64,
+    eval_scores: Vec<f64>,
+}
+
 /// A finished run from its summary, or one in progress from its state, seed (the folder's
 /// `-seed<S>`) and planned steps (`config.toml`'s `run.steps`).
 fn read_run(dir: &Path) -> anyhow::Result<Run> {
     let (summary, unfinished) = if dir.join("summary.json").is_file() {
         (read_json::<Summary>(&dir.join("summary.json"))?, None)
     } else {
-        let p: Progress = read_json(&dir.join("state.json"))?;
+        let state_path = dir.join("state.safetensors");
+        let p: Progress = crate::checkpoint::read_state(&state_path)?.with_context(|| format!("{}: missing", state_path.display()))?;
         let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or_default();
         let seed = name.rsplit_once("-seed").and_then(|(_, s)| s.parse().ok()).with_context(|| format!("{}: expected a folder named <algo>-seed<S>", dir.display()))?;
         let config_path = dir.join("config.toml");
@@ -95,13 +96,13 @@ fn runs(root: &Path) -> anyhow::Result<BTreeMap<String, Vec<Run>>> {
     for task_dir in entries(root)? {
         let task = task_dir.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_string();
         for run_dir in entries(&task_dir)? {
-            if run_dir.join("summary.json").is_file() || run_dir.join("state.json").is_file() {
+            if run_dir.join("summary.json").is_file() || run_dir.join("state.safetensors").is_file() {
                 out.entry(task.clone()).or_default().push(read_run(&run_dir)?);
             }
         }
     }
     if out.is_empty() {
-        bail!("{}: no runs (expected <task>/<algo>-seed<S>/summary.json or state.json)", root.display());
+        bail!("{}: no runs (expected <task>/<algo>-seed<S>/summary.json or state.safetensors)", root.display());
     }
     Ok(out)
 }
@@ -202,7 +203,8 @@ mod tests {
         // A TD3+BC run killed at step 500 of 1000.
         let dir = root.join("hopper-medium/td3bc-seed2");
         std::fs::create_dir_all(&dir).unwrap();
-        std::fs::write(dir.join("state.json"), r#"{"algorithm": "td3bc", "step": 500, "wall_seconds": 5.0, "eval_scores": [30.0, 40.0], "rng": {}}"#).unwrap();
+        let state = serde_json::json!({"algorithm": "td3bc", "step": 500, "wall_seconds": 5.0, "eval_scores": [30.0, 40.0], "rng": {}});
+        crate::checkpoint::save_with_state(&dir.join("state.safetensors"), &[("w".to_string(), tch::Tensor::from_slice(&[0.0f32]))], &state).unwrap();
         std::fs::write(dir.join("config.toml"), "alpha = 2.5\n[run]\nsteps = 1000\n").unwrap();
         std::fs::write(dir.join("metrics.csv"), "step,critic_loss,eval_score\n250,1,30\n500,1,40\n").unwrap();
         let paper: PaperScores = toml::from_str("[hopper-medium]\nBC = 53.4\nILQ = 92.1\n").unwrap();

@@ -42,7 +42,7 @@ pub struct TrainRequest {
     pub stop_after: Option<usize>,
 }
 
-/// `state.json` of a run.
+/// Where a run is: saved with its checkpoint, in `state.safetensors`'s metadata.
 #[derive(Serialize, Deserialize)]
 struct RunState {
     algorithm: Algo,
@@ -98,7 +98,7 @@ struct StageKey {
     config: serde_json::Value,
 }
 
-/// A partially trained diffusion model: `diffusion-partial.json` next to its tensors.
+/// A partially trained diffusion model: the state saved with `diffusion-partial.safetensors`.
 #[derive(Serialize, Deserialize)]
 struct DiffusionProgress {
     key: StageKey,
@@ -189,9 +189,10 @@ fn pretrained(dir: &Path, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequ
         let epochs = EpochCheckpoint { dir: dir.to_path_buf(), key: serde_json::to_value(&dyn_key)? };
         let report: DynamicsReport = dynamics.train(transitions, &mut TrainRng::new(req.seed ^ 0xd1ff_0000), req.progress, Some(&epochs))?;
         dynamics.save(&dir.join("dynamics.safetensors"))?;
-        epochs.remove();
         write_json(&dir.join("dynamics.json"), &report)?;
         write_json(&dir.join("dynamics.key.json"), &dyn_key)?;
+        // Only now: a kill before the key is written resumes from the last epoch, not epoch 0.
+        epochs.remove();
     }
 
     let samples_key = key(serde_json::json!({ "diffusion": &cfg.diffusion, "m_samples": cfg.m_samples }));
@@ -232,12 +233,12 @@ fn pretrained(dir: &Path, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequ
 /// Eq. 8's training of the behavior model, resumable from `diffusion-partial.*`.
 fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior, req: &TrainRequest, data: &Data) -> anyhow::Result<()> {
     let cfg = diffusion.cfg.clone();
-    let (partial, progress_path) = (dir.join("diffusion-partial.safetensors"), dir.join("diffusion-partial.json"));
+    let partial = dir.join("diffusion-partial.safetensors");
     let mut rng = TrainRng::new(req.seed ^ 0xd1ff_0001);
     let mut step = 0;
-    if let Some(p) = std::fs::read_to_string(&progress_path).ok().and_then(|s| serde_json::from_str::<DiffusionProgress>(&s).ok()).filter(|p| p.key == key) {
+    if let Some(p) = checkpoint::read_state::<DiffusionProgress>(&partial)?.filter(|p| p.key == key) {
         diffusion.load_state(&Tensors::load(&partial)?, &p.optimizer_steps)?;
-        rng = TrainRng::from_state(&p.rng).with_context(|| format!("{}: bad rng word_pos", progress_path.display()))?;
+        rng = TrainRng::from_state(&p.rng).with_context(|| format!("{}: bad rng word_pos", partial.display()))?;
         step = p.step;
         eprintln!("resuming the behavior diffusion model at step {step}");
     }
@@ -251,15 +252,14 @@ fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior,
         step += 1;
         bar.inc(1);
         if step % DIFFUSION_CHECKPOINT_EVERY == 0 && step < cfg.train_steps {
-            checkpoint::save(&partial, &diffusion.state_tensors(), &Default::default())?;
-            write_json(&progress_path, &DiffusionProgress { key: key.clone(), step, rng: rng.state(), optimizer_steps: diffusion.optimizer_steps() })?;
+            let progress = DiffusionProgress { key: key.clone(), step, rng: rng.state(), optimizer_steps: diffusion.optimizer_steps() };
+            checkpoint::save_with_state(&partial, &diffusion.state_tensors(), &progress)?;
         }
     }
     bar.finish_and_clear();
     checkpoint::save(&dir.join("diffusion.safetensors"), &checkpoint::named(&diffusion.vs, ""), &[("final_loss".to_string(), last_loss.to_string())].into_iter().collect())?;
     write_json(&dir.join("diffusion.key.json"), &key)?;
     let _ = std::fs::remove_file(&partial);
-    let _ = std::fs::remove_file(&progress_path);
     Ok(())
 }
 
@@ -305,13 +305,22 @@ fn learner(req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow
     })
 }
 
+/// The data rows of `metrics.csv` text whose step is at most `step`.
+fn metrics_up_to(text: &str, step: usize) -> String {
+    text.lines()
+        .skip(1)
+        .filter(|l| l.split(',').next().and_then(|s| s.parse::<usize>().ok()).is_some_and(|s| s <= step))
+        .map(|l| format!("{l}\n"))
+        .collect()
+}
+
 /// The final score as the paper reports it: the mean of the last 10 evaluations.
 pub fn final_score(scores: &[f64]) -> f64 {
     let tail = &scores[scores.len().saturating_sub(10)..];
     mean_std(tail).0
 }
 
-/// Trains, or resumes a run in `req.out` that has a `state.json`. Returns the final score.
+/// Trains, or resumes a run in `req.out` that has a checkpoint. Returns the final score.
 pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     let cfg = &req.config;
     let algo = cfg.algo();
@@ -319,11 +328,8 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     let run = cfg.run().clone();
     std::fs::create_dir_all(&req.out).with_context(|| format!("{}", req.out.display()))?;
     let config_path = req.out.join("config.toml");
-    let state_path = req.out.join("state.json");
-    let saved_state: Option<RunState> = match std::fs::read_to_string(&state_path) {
-        Ok(text) => Some(serde_json::from_str(&text).with_context(|| format!("{}", state_path.display()))?),
-        Err(_) => None,
-    };
+    let state_path = req.out.join("state.safetensors");
+    let saved_state: Option<RunState> = checkpoint::read_state(&state_path)?;
     if let Some(st) = &saved_state {
         if st.algorithm != algo {
             bail!("{}: the run was started with --algo {}, not {algo}", req.out.display(), st.algorithm);
@@ -369,15 +375,16 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
         if st.optimizer_steps.len() != want {
             bail!("{}: optimizer_steps has {} entries, expected {want} for {algo}", state_path.display(), st.optimizer_steps.len());
         }
-        learner.load_state(&Tensors::load(&req.out.join("state.safetensors"))?, &st.optimizer_steps)?;
+        learner.load_state(&Tensors::load(&state_path)?, &st.optimizer_steps)?;
         rng = TrainRng::from_state(&st.rng).with_context(|| format!("{}: bad rng word_pos", state_path.display()))?;
         (step, wall_before, scores) = (st.step, st.wall_seconds, st.eval_scores);
         eprintln!("resuming {} at step {step}", req.out.display());
     }
     let metrics_path = req.out.join("metrics.csv");
-    if step == 0 || !metrics_path.exists() {
-        crate::atomic::write(&metrics_path, format!("step,{},steps_per_s,eval_return,eval_score\n", names.join(",")).as_bytes())?;
-    }
+    let header = format!("step,{},steps_per_s,eval_return,eval_score\n", names.join(","));
+    // Rows a killed run logged after its last checkpoint are logged again by the resume.
+    let kept = std::fs::read_to_string(&metrics_path).map(|text| metrics_up_to(&text, step)).unwrap_or_default();
+    crate::atomic::write(&metrics_path, (header + &kept).as_bytes())?;
     let mut metrics = std::fs::OpenOptions::new().append(true).open(&metrics_path)?;
     let policy_prefix = req.out.join("policy");
     let meta = |step: usize| vec![("algorithm".to_string(), algo.name().to_string()), ("step".to_string(), step.to_string()), ("dataset".to_string(), req.dataset.display().to_string())];
@@ -405,8 +412,8 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
             writeln!(metrics, "{step},{},{sps:.1},{ret:.3},{score:.3}", values.join(","))?;
             crate::plots::plot_run(&req.out, &title)?;
             let wall = wall_before + t0.elapsed().as_secs_f64();
-            checkpoint::save(&req.out.join("state.safetensors"), &learner.state_tensors(), &Default::default())?;
-            write_json(&state_path, &RunState { algorithm: algo, step, rng: rng.state(), optimizer_steps: learner.optimizer_steps(), wall_seconds: wall, eval_scores: scores.clone() })?;
+            let state = RunState { algorithm: algo, step, rng: rng.state(), optimizer_steps: learner.optimizer_steps(), wall_seconds: wall, eval_scores: scores.clone() };
+            checkpoint::save_with_state(&state_path, &learner.state_tensors(), &state)?;
             bar.set_message(format!("score {score:.1}"));
             interval = (Instant::now(), step);
             if req.stop_after.is_some_and(|s| step >= s) && step < run.steps {

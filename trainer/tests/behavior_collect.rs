@@ -48,7 +48,7 @@ fn training_saves_evaluated_actors_and_the_learner_state() {
     let cps = behavior::checkpoints(dir).unwrap();
     assert_eq!(cps.iter().map(|c| c.step).collect::<Vec<_>>(), [0, 100, 200, 300]);
     assert!(cps.iter().all(|c| c.eval_episodes == 2 && c.eval_return_mean.is_finite()));
-    for f in ["config.json", "state.json", "state.safetensors", "replay.safetensors", "progress.csv"] {
+    for f in ["config.json", "state.safetensors", "replay.safetensors", "progress.csv"] {
         assert!(dir.join(f).is_file(), "{f}");
     }
     let csv = std::fs::read_to_string(dir.join("progress.csv")).unwrap();

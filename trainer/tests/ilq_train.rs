@@ -89,7 +89,7 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let straight = dir().join(format!("{algo}-straight"));
     let score = train::train(&request(algo, &straight, 200)).unwrap();
     assert!(score.is_finite());
-    for f in ["run.json", "config.toml", "metrics.csv", "state.json", "state.safetensors", "summary.json", "policy.safetensors", "policy.onnx", "score.svg"].iter().chain(extra_files) {
+    for f in ["run.json", "config.toml", "metrics.csv", "state.safetensors", "summary.json", "policy.safetensors", "policy.onnx", "score.svg"].iter().chain(extra_files) {
         assert!(straight.join(f).is_file(), "{algo}: {f}");
     }
     let metrics = std::fs::read_to_string(straight.join("metrics.csv")).unwrap();
@@ -103,7 +103,13 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let resumed = dir().join(format!("{algo}-resumed"));
     let killed = TrainRequest { stop_after: Some(100), ..request(algo, &resumed, 200) };
     train::train(&killed).unwrap();
-    assert_eq!(std::fs::read_to_string(resumed.join("metrics.csv")).unwrap().lines().count(), 2);
+    let metrics_path = resumed.join("metrics.csv");
+    let logged = std::fs::read_to_string(&metrics_path).unwrap();
+    assert_eq!(logged.lines().count(), 2);
+    // As if killed after logging step 200 but before its checkpoint: the resume logs step 200
+    // again, so the stale row must go (it used to stay, a duplicate).
+    let last = logged.lines().last().unwrap().replacen("100,", "200,", 1);
+    std::fs::write(&metrics_path, format!("{logged}{last}\n")).unwrap();
     // `--resume RUN_DIR`: everything else comes from the run folder.
     let (origin, config) = train::resume_request(&resumed, None).unwrap();
     assert_eq!(origin, RunOrigin { algorithm: algo, dataset: dataset(), env: EnvKind::Hopper, seed: 4 });
