@@ -135,6 +135,7 @@ pub fn regenerate_training_samples(dir: &Path, upto: usize, mjcf_dir: &Path, mut
 /// Trains (or, with a checkpoint `state.safetensors` in `dir`, resumes) the behavior run.
 pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, progress: bool) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
+    let _lock = crate::run_lock::lock(dir)?;
     let state_path = dir.join("state.safetensors");
     let saved_state: Option<RunState> = crate::checkpoint::read_state(&state_path)?;
     let resuming = saved_state.is_some();

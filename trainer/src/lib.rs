@@ -24,6 +24,7 @@ pub mod progress;
 pub mod replay;
 pub mod report;
 pub mod rng;
+pub mod run_lock;
 pub mod sac;
 pub mod system;
 pub mod td3bc;

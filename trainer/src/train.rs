@@ -327,6 +327,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     cfg.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
     let run = cfg.run().clone();
     std::fs::create_dir_all(&req.out).with_context(|| format!("{}", req.out.display()))?;
+    let _lock = crate::run_lock::lock(&req.out)?;
     let config_path = req.out.join("config.toml");
     let state_path = req.out.join("state.safetensors");
     let saved_state: Option<RunState> = checkpoint::read_state(&state_path)?;

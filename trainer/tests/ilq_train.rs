@@ -134,6 +134,11 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
     assert!(format!("{e:#}").contains("started with --algo ilq, not iql"), "{e:#}");
     let e = train::train(&TrainRequest { seed: 5, ..request(Algo::Ilq, &resumed, 200) }).unwrap_err();
     assert!(format!("{e:#}").contains("--seed 4, not --algo ilq"), "{e:#}");
+    // While another process trains in the folder, a second one is refused.
+    let held = ilq_trainer::run_lock::lock(&resumed).unwrap();
+    let e = train::train(&request(Algo::Ilq, &resumed, 200)).unwrap_err();
+    assert!(format!("{e:#}").contains("another process is training in this folder"), "{e:#}");
+    drop(held);
 
     // Reusing the cached dynamics and diffusion stages changes nothing; the samples, whose key
     // is there but whose file is not (it is not committed), are redrawn.
