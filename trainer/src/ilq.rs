@@ -5,6 +5,11 @@
 //! through the dynamics model (Eq. 14), limited by the best value of behavior actions sampled
 //! from the diffusion model (Eq. 15). The two parts are weighted by eta (Eq. 11). The actor is
 //! SAC's (Eq. 16).
+//!
+//! An imagined next state that fails the env's healthy test ends the episode there, as MOPO's
+//! termination functions make its model rollouts end: Eq. 14 then bootstraps nothing, as Eq. 12
+//! does not on a dataset terminal. Without this, an action that makes the hopper fall would be
+//! valued by the critics' extrapolation at fallen states, which they are never trained on.
 
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
@@ -16,6 +21,7 @@ use crate::dynamics::{Dynamics, DynamicsConfig};
 use crate::learner::{first_failure, Learner, RunConfig};
 use crate::rng::TrainRng;
 use crate::sac::Batch;
+use ilq_sim::Healthy;
 
 /// Which parts of the OOD target are used (the paper's ablations, Sec. 5.4).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -110,9 +116,23 @@ impl IlqConfig {
     }
 }
 
-/// Eq. 12: r + gamma (1 - d) (min_j Q_j^-(s', a') - alpha log pi(a'|s')), a' ~ pi(s').
-pub fn in_sample_target(reward: &Tensor, done: &Tensor, q_next_min: &Tensor, logp_next: &Tensor, alpha: f64, gamma: f64) -> Tensor {
+/// Eq. 12 on a dataset transition, Eq. 14 on an imagined one:
+/// r + gamma (1 - d) (min_j Q_j^-(s', a') - alpha log pi(a'|s')), a' ~ pi(s').
+pub fn bellman_target(reward: &Tensor, done: &Tensor, q_next_min: &Tensor, logp_next: &Tensor, alpha: f64, gamma: f64) -> Tensor {
     reward + (1.0 - done) * (q_next_min - logp_next * alpha) * gamma
+}
+
+/// 1 where an imagined next observation `[B, obs]` fails the healthy test, else 0.
+pub fn imagined_terminal(healthy: Option<Healthy>, next_obs: &Tensor) -> Tensor {
+    let n = next_obs.size()[0];
+    let Some(h) = healthy else { return Tensor::zeros([n], (Kind::Float, next_obs.device())) };
+    let within = |x: &Tensor, (lo, hi): (f64, f64)| x.gt(lo).logical_and(&x.lt(hi));
+    let mut ok = within(&next_obs.select(1, 0), h.z).logical_and(&within(&next_obs.select(1, 1), h.angle));
+    if let Some(m) = h.state_abs {
+        let rest = next_obs.narrow(1, 1, next_obs.size()[1] - 1);
+        ok = ok.logical_and(&within(&rest, (-m, m)).all_dim(1, false));
+    }
+    ok.logical_not().to_kind(Kind::Float)
 }
 
 /// Eq. 15: min_j max_m Q_j^-(s, a_m) over behavior samples, from Q-values `[2, B, M]`.
@@ -178,7 +198,8 @@ impl Ilq {
     /// One iteration of Algorithm 1 (lines 7-12) on a minibatch, with `behavior` `[B, M, act]`
     /// holding the diffusion model's samples for the batch states (precomputed: the model is
     /// frozen after pre-training).
-    pub fn update(&mut self, step: usize, b: &Batch, behavior: &Tensor, dynamics: &Dynamics, rng: &mut TrainRng) -> IlqStats {
+    /// `healthy` is the env's termination test for imagined states (`None`: never terminates).
+    pub fn update(&mut self, step: usize, b: &Batch, behavior: &Tensor, dynamics: &Dynamics, healthy: Option<Healthy>, rng: &mut TrainRng) -> IlqStats {
         self.schedule(step);
         let n = b.obs.size()[0];
         let alpha = self.alpha();
@@ -188,7 +209,7 @@ impl Ilq {
             // Eq. 12.
             let (a2, logp2) = ac.actor.sample(&b.next_obs, &ac.noise(n, rng));
             let q2 = q(&ac.target.net, &b.next_obs, &a2).amin(&[0i64][..], false);
-            let y_in = in_sample_target(&b.rew, &b.done, &q2, &logp2, alpha_v, cfg.gamma);
+            let y_in = bellman_target(&b.rew, &b.done, &q2, &logp2, alpha_v, cfg.gamma);
             // OOD actions from the current policy.
             let (a_oos, _) = ac.actor.sample(&b.obs, &ac.noise(n, rng));
             // Eq. 14: one imagined step through the dynamics model, reward penalised as MOPO.
@@ -196,7 +217,7 @@ impl Ilq {
             let r_hat = img.reward - img.uncertainty * cfg.reward_penalty;
             let (a3, logp3) = ac.actor.sample(&img.next_obs, &ac.noise(n, rng));
             let q3 = q(&ac.target.net, &img.next_obs, &a3).amin(&[0i64][..], false);
-            let y_img = r_hat + (q3 - logp3 * alpha_v) * cfg.gamma;
+            let y_img = bellman_target(&r_hat, &imagined_terminal(healthy, &img.next_obs), &q3, &logp3, alpha_v, cfg.gamma);
             // Eq. 15 over the M behavior samples of each state.
             let m = behavior.size()[1];
             let obs_m = b.obs.unsqueeze(1).expand([n, m, -1], false);
@@ -231,11 +252,12 @@ impl Ilq {
 }
 
 /// ILQ with its frozen pre-trained parts, as `ilq train` runs it: the dynamics ensemble and the
-/// diffusion model's M samples `[N, M, act]` for every dataset state.
+/// diffusion model's M samples `[N, M, act]` for every dataset state; `healthy` is the env's.
 pub struct IlqRun {
     pub ilq: Ilq,
     pub dynamics: Dynamics,
     pub behavior: Tensor,
+    pub healthy: Option<Healthy>,
 }
 
 impl Learner for IlqRun {
@@ -244,7 +266,7 @@ impl Learner for IlqRun {
     }
 
     fn update(&mut self, step: usize, b: &Batch, idx: &Tensor, rng: &mut TrainRng) -> Vec<Tensor> {
-        let s = self.ilq.update(step, b, &self.behavior.index_select(0, idx), &self.dynamics, rng);
+        let s = self.ilq.update(step, b, &self.behavior.index_select(0, idx), &self.dynamics, self.healthy, rng);
         vec![s.critic_loss, s.actor_loss, s.q_in, s.q_ood, s.y_img, s.y_lmt, s.gap_min, s.gap_max, s.alpha.view([])]
     }
 
@@ -282,10 +304,33 @@ mod tests {
     }
 
     #[test]
-    fn in_sample_target_by_hand() {
+    fn bellman_target_by_hand() {
         // r + 0.99 (1 - d) (q - 0.2 logp): [1 + 0.99 (5 - 0.2 * -1), 2 + 0, -1 + 0.99 (0.5 - 0.2 * 0.5)]
-        let y = in_sample_target(&t(&[1.0, 2.0, -1.0]), &t(&[0.0, 1.0, 0.0]), &t(&[5.0, 7.0, 0.5]), &t(&[-1.0, 3.0, 0.5]), 0.2, 0.99);
+        let y = bellman_target(&t(&[1.0, 2.0, -1.0]), &t(&[0.0, 1.0, 0.0]), &t(&[5.0, 7.0, 0.5]), &t(&[-1.0, 3.0, 0.5]), 0.2, 0.99);
         close(&y, &[1.0 + 0.99 * 5.2, 2.0, -1.0 + 0.99 * 0.4]);
+    }
+
+    /// The regression behind it: without the test, imagined falls were bootstrapped from the
+    /// critics' extrapolation at fallen states (ILQ hopper-medium collapsed to score 1).
+    #[test]
+    fn imagined_falls_are_terminal_as_the_env_says() {
+        use ilq_sim::EnvKind;
+        // Hopper observations [z, angle, 9 more]: healthy; too low; tilted; a joint at 150; NaN.
+        let mut rows = vec![[1.2, 0.05, 0.0]; 5];
+        rows[1][0] = 0.6;
+        rows[2][1] = -0.3;
+        rows[3][2] = 150.0;
+        rows[4][2] = f64::NAN;
+        let hopper: Vec<f32> = rows.iter().flat_map(|r| [r[0], r[1], r[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).map(|v| v as f32).collect();
+        let obs = t(&hopper).view([5, 11]);
+        close(&imagined_terminal(EnvKind::Hopper.healthy(), &obs), &[0.0, 1.0, 1.0, 1.0, 1.0]);
+        // Walker2d bounds z in (0.8, 2) and the angle in (-1, 1), nothing else.
+        let walker = t(&[1.2, 0.5, 150.0, 2.1, 0.0, 0.0, 1.0, -1.5, 0.0]).view([3, 3]);
+        close(&imagined_terminal(EnvKind::Walker2d.healthy(), &walker), &[0.0, 1.0, 1.0]);
+        close(&imagined_terminal(EnvKind::HalfCheetah.healthy(), &walker), &[0.0, 0.0, 0.0]);
+        // Eq. 14 with it: a terminal imagined step keeps only the reward.
+        let y = bellman_target(&t(&[3.0, 3.0]), &t(&[0.0, 1.0]), &t(&[100.0, 100.0]), &t(&[0.0, 0.0]), 0.2, 0.99);
+        close(&y, &[102.0, 3.0]);
     }
 
     #[test]
@@ -374,7 +419,7 @@ mod tests {
         let behavior = rng.uniform(&[n, m as i64, a], -1.0, 1.0, Device::Cpu);
         let before = ilq.ac.critic_vars()[0].1.copy();
         for step in 0..5 {
-            let s = ilq.update(step, &b, &behavior, &dynamics, &mut rng);
+            let s = ilq.update(step, &b, &behavior, &dynamics, None, &mut rng);
             assert!(s.critic_loss.double_value(&[]).is_finite() && s.actor_loss.double_value(&[]).is_finite());
             assert!(s.gap_min.double_value(&[]) <= s.gap_max.double_value(&[]));
         }

@@ -300,7 +300,7 @@ fn learner(req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow
         AlgoConfig::Ilq(c) => {
             let (dynamics, behavior) = pretrained(&req.out.join("pretrained"), &sha256_file(&req.dataset)?, c, req, data, transitions)?;
             seeded();
-            Box::new(IlqRun { ilq: Ilq::new(c.clone(), o, a, dev), dynamics, behavior })
+            Box::new(IlqRun { ilq: Ilq::new(c.clone(), o, a, dev), dynamics, behavior, healthy: req.env.healthy() })
         }
     })
 }

@@ -100,18 +100,18 @@ impl EnvKind {
         }
     }
 
-    /// Healthy-state test; `false` terminates the episode. HalfCheetah never terminates.
-    fn is_healthy(self, qpos: &[f64], qvel: &[f64]) -> bool {
-        let (z, angle) = (qpos[1], qpos[2]);
+    /// The healthy-state test (`None`: HalfCheetah never terminates).
+    pub fn healthy(self) -> Option<Healthy> {
         match self {
-            EnvKind::Hopper => {
-                // NaN fails every comparison, so this also ends episodes whose state is not finite.
-                let in_range = |v: &f64| -100.0 < *v && *v < 100.0;
-                qpos[2..].iter().chain(qvel).all(in_range) && z > 0.7 && -0.2 < angle && angle < 0.2
-            }
-            EnvKind::Walker2d => 0.8 < z && z < 2.0 && -1.0 < angle && angle < 1.0,
-            EnvKind::HalfCheetah => true,
+            EnvKind::Hopper => Some(Healthy { z: (0.7, f64::INFINITY), angle: (-0.2, 0.2), state_abs: Some(100.0) }),
+            EnvKind::Walker2d => Some(Healthy { z: (0.8, 2.0), angle: (-1.0, 1.0), state_abs: None }),
+            EnvKind::HalfCheetah => None,
         }
+    }
+
+    /// `false` terminates the episode.
+    fn is_healthy(self, qpos: &[f64], qvel: &[f64]) -> bool {
+        self.healthy().is_none_or(|h| h.holds(qpos[1], qpos[2], qpos[2..].iter().chain(qvel).copied()))
     }
 
     fn healthy_reward(self) -> f64 {
@@ -120,6 +120,27 @@ impl EnvKind {
             // Paid on every step, the terminal one included (gym's classic envs, gymnasium v4).
             EnvKind::Hopper | EnvKind::Walker2d => 1.0,
         }
+    }
+}
+
+/// Hopper's and Walker2d's healthy-state test as open ranges, so that the trainer applies the
+/// same test to predicted observations (`qpos[1:] ++ qvel`: observation 0 is the torso height,
+/// 1 its angle, 1.. the rest of the state; MOPO's termination functions).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Healthy {
+    /// Torso height `qpos[1]`.
+    pub z: (f64, f64),
+    /// Torso angle `qpos[2]`.
+    pub angle: (f64, f64),
+    /// A bound on `|v|` for every `qpos[2:]` and `qvel` entry, if the env has one.
+    pub state_abs: Option<f64>,
+}
+
+impl Healthy {
+    /// NaN fails every comparison, so a state that is not finite is never healthy.
+    pub fn holds(&self, z: f64, angle: f64, mut state: impl Iterator<Item = f64>) -> bool {
+        let within = |v: f64, (lo, hi): (f64, f64)| lo < v && v < hi;
+        within(z, self.z) && within(angle, self.angle) && self.state_abs.is_none_or(|m| state.all(|v| within(v, (-m, m))))
     }
 }
 

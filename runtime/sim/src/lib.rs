@@ -10,7 +10,7 @@ pub mod latency;
 pub mod policy;
 pub mod score;
 
-pub use env::{Env, EnvKind, Step, MAX_EPISODE_STEPS};
+pub use env::{Env, EnvKind, Healthy, Step, MAX_EPISODE_STEPS};
 pub use error::SimError;
 pub use eval::{evaluate, EvalReport};
 pub use policy::Policy;
