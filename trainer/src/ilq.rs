@@ -310,8 +310,8 @@ mod tests {
         close(&y, &[1.0 + 0.99 * 5.2, 2.0, -1.0 + 0.99 * 0.4]);
     }
 
-    /// The regression behind it: without the test, imagined falls were bootstrapped from the
-    /// critics' extrapolation at fallen states (ILQ hopper-medium collapsed to score 1).
+    /// Without this test, imagined falls were bootstrapped from the critics' extrapolation at
+    /// fallen states, where the critics are never trained.
     #[test]
     fn imagined_falls_are_terminal_as_the_env_says() {
         use ilq_sim::EnvKind;
