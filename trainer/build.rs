@@ -23,7 +23,13 @@ fn commit() {
     for f in ["HEAD", "refs/heads", "index"] {
         println!("cargo::rerun-if-changed={}", git.join(f).display());
     }
-    let out = std::process::Command::new("git").args(["describe", "--always", "--dirty", "--abbrev=12"]).output();
-    let commit = out.ok().filter(|o| o.status.success()).map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+    let git_out = |args: &[&str]| {
+        let out = std::process::Command::new("git").arg("-C").arg(git.parent().expect("the repository root")).args(args).output();
+        out.ok().filter(|o| o.status.success()).map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    // Edits to the code make a build "-dirty"; results/ and models/ do not: the background runs
+    // rewrite them all the time, and they are what a build produces, not what it is.
+    let dirty = git_out(&["status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)results", ":(exclude)models"]).is_some_and(|s| !s.is_empty());
+    let commit = git_out(&["rev-parse", "--short=12", "HEAD"]).map(|c| if dirty { c + "-dirty" } else { c });
     println!("cargo::rustc-env=ILQ_GIT_COMMIT={}", commit.unwrap_or_else(|| "unknown".into()));
 }
