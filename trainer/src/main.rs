@@ -400,7 +400,7 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("ilq: error: {e:#}");
-            ExitCode::FAILURE
+            if e.downcast_ref::<ilq_trainer::run_lock::Busy>().is_some() { ExitCode::from(ilq_trainer::run_lock::Busy::EXIT_CODE) } else { ExitCode::FAILURE }
         }
     }
 }

@@ -138,6 +138,7 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
     let held = ilq_trainer::run_lock::lock(&resumed).unwrap();
     let e = train::train(&request(Algo::Ilq, &resumed, 200)).unwrap_err();
     assert!(format!("{e:#}").contains("another process is training in this folder"), "{e:#}");
+    assert!(e.downcast_ref::<ilq_trainer::run_lock::Busy>().is_some(), "ilq exits with Busy::EXIT_CODE for it: {e:#}");
     drop(held);
 
     // Reusing the cached dynamics and diffusion stages changes nothing; the samples, whose key
