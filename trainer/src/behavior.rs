@@ -109,9 +109,6 @@ pub fn read_config(dir: &Path) -> anyhow::Result<BehaviorConfig> {
     serde_json::from_str(&text).with_context(|| format!("{}", p.display()))
 }
 
-fn write_json(path: &Path, v: &impl Serialize) -> anyhow::Result<()> {
-    crate::atomic::write(path, serde_json::to_string_pretty(v)?.as_bytes()).with_context(|| format!("{}", path.display()))
-}
 
 /// Replays the training-time interaction of `dir`'s run for steps `[0, upto)`: each interval
 /// between checkpoints is acted by that interval's first checkpoint, with the training-time
@@ -148,7 +145,7 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
             bail!("{}: the run was started with another configuration (see config.json)", dir.display());
         }
     }
-    write_json(&dir.join("config.json"), cfg)?;
+    crate::atomic::write_json(&dir.join("config.json"), cfg)?;
     let (obs_dim, act_dim) = (cfg.env.obs_dim(), cfg.env.act_dim());
     tch::manual_seed(cfg.seed as i64);
     let mut sac = Sac::new(cfg.sac.clone(), obs_dim as i64, act_dim as i64, device);
@@ -194,7 +191,7 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
             let (rm, rs) = mean_std(&report.returns);
             let (sm, ss) = mean_std(&report.scores());
             let info = CheckpointInfo { step, eval_episodes: cfg.eval_episodes, eval_return_mean: rm, eval_return_std: rs, eval_score_mean: sm, eval_score_std: ss, wall_seconds: wall };
-            write_json(&info_path(dir, step), &info)?;
+            crate::atomic::write_json(&info_path(dir, step), &info)?;
             replay.save(&dir.join("replay.safetensors"), step)?;
             let state = RunState { step, rng: rng.state(), optimizer_steps: sac.ac.optimizer_steps(), train_episodes, wall_seconds: wall };
             crate::checkpoint::save_with_state(&state_path, &sac.ac.state_tensors(), &state)?;

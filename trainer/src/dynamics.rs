@@ -114,6 +114,12 @@ impl EpochCheckpoint {
     pub fn remove(&self) {
         let _ = std::fs::remove_file(self.path());
     }
+
+    /// The epochs done by the checkpoint in `dir`, whatever its key (for progress reports).
+    pub fn saved_epochs(dir: &std::path::Path) -> anyhow::Result<Option<usize>> {
+        let c = EpochCheckpoint { dir: dir.to_path_buf(), key: serde_json::Value::Null };
+        Ok(checkpoint::read_state::<EpochState>(&c.path())?.map(|s| s.epochs))
+    }
 }
 
 /// One imagined step for a batch.

@@ -3,12 +3,13 @@
 pub mod actor;
 pub mod actor_critic;
 pub mod alloc_count;
-pub mod atomic;
+pub use ilq_sim::atomic;
 pub mod bc;
 pub mod behavior;
 pub mod bench;
 pub mod checkpoint;
 pub mod collect;
+pub mod coverage;
 pub mod dataset;
 pub mod diffusion;
 pub mod dynamics;

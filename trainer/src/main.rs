@@ -10,6 +10,7 @@ use clap::{Parser, Subcommand};
 use ilq_sim::EnvKind;
 use ilq_trainer::behavior::{self, BehaviorConfig};
 use ilq_trainer::collect::{self, CollectRequest, Level};
+use ilq_trainer::coverage;
 use ilq_trainer::dataset::D4rlData;
 use ilq_trainer::export::ExportedPolicy;
 use ilq_trainer::learner::{Algo, AlgoConfig};
@@ -129,6 +130,15 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Where each run folder is: its pre-training stage, or its step and the training time left.
+    Progress {
+        /// Run folders (`ilq train --out`).
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        /// One JSON object per run on stdout instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// Inspect D4RL-format files.
     Dataset {
         #[command(subcommand)]
@@ -150,6 +160,24 @@ enum DatasetCommand {
         /// The env (default: from metadata/env, the file name, or the dimensions).
         #[arg(long)]
         env: Option<String>,
+        /// One JSON object on the last line of stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// How much of a policy's closed-loop trace (`ilq-eval --trace`) lies outside the data's
+    /// states: per observation dimension, the fraction of steps outside the data's central range.
+    Coverage {
+        /// The dataset the policy learned from.
+        file: PathBuf,
+        /// The CSV that `ilq-eval --trace` wrote.
+        #[arg(long)]
+        trace: PathBuf,
+        /// The env (default: from metadata/env, the file name, or the dimensions).
+        #[arg(long)]
+        env: Option<String>,
+        /// The central range of each dimension is the data's [q, 1 - q] quantile interval.
+        #[arg(long, default_value_t = 0.001)]
+        quantile: f64,
         /// One JSON object on the last line of stdout.
         #[arg(long)]
         json: bool,
@@ -323,15 +351,39 @@ fn bench_cmd(prefix: &std::path::Path, env: Option<String>, rounds: usize, calls
     Ok(())
 }
 
+/// A D4RL file and its env: `--env`, or what the file says.
+fn read_dataset(file: &std::path::Path, env: Option<String>) -> anyhow::Result<(D4rlData, EnvKind)> {
+    let env: Option<EnvKind> = env.map(|e| e.parse()).transpose()?;
+    let data = D4rlData::read(file, env)?;
+    let kind = env.or_else(|| data.infer_env(file)).with_context(|| {
+        format!("{}: cannot tell hopper, halfcheetah or walker2d apart from the data; pass --env", file.display())
+    })?;
+    data.check_env(file, kind)?;
+    Ok((data, kind))
+}
+
 fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
     match cmd {
+        DatasetCommand::Coverage { file, trace, env, quantile, json } => {
+            anyhow::ensure!(quantile > 0.0 && quantile < 0.5, "--quantile {quantile}: expected a value in (0, 0.5)");
+            let (data, kind) = read_dataset(&file, env)?;
+            let t = coverage::Trace::read(&trace, data.obs_dim)?;
+            let c = coverage::coverage(&data.observations, &t, quantile);
+            let pct = |x: f64| 100.0 * x;
+            println!("{} against {} ({kind}): {} steps in {} episodes", trace.display(), file.display(), c.steps, c.first_outside.len());
+            println!("  outside the data's [{:.1}%, {:.1}%] range in some dimension: {:.1}% of the steps", pct(quantile), pct(1.0 - quantile), pct(c.outside_any));
+            for (d, ((lo, hi), out)) in c.lo.iter().zip(&c.hi).zip(&c.outside).enumerate() {
+                println!("  obs_{d:<2} range [{lo:>9.3}, {hi:>9.3}]  outside {:>5.1}%", pct(*out));
+            }
+            let first: Vec<String> = c.first_outside.iter().map(|f| f.map_or("never".into(), |s| s.to_string())).collect();
+            println!("  first step outside, per episode: {}", first.join(" "));
+            if json {
+                println!("{}", serde_json::to_string(&c)?);
+            }
+            Ok(())
+        }
         DatasetCommand::Info { file, env, json } => {
-            let env: Option<EnvKind> = env.map(|e| e.parse()).transpose()?;
-            let data = D4rlData::read(&file, env)?;
-            let kind = env.or_else(|| data.infer_env(&file)).with_context(|| {
-                format!("{}: cannot tell hopper, halfcheetah or walker2d apart from the data; pass --env", file.display())
-            })?;
-            data.check_env(&file, kind)?;
+            let (data, kind) = read_dataset(&file, env)?;
             let s = data.summary(&file, kind);
             println!("{} ({})", s.file, s.env);
             println!("  rows {}, q-learning transitions {}, episodes {} ({} terminals, {} timeouts)", s.rows, s.transitions, s.episodes, s.terminals, s.timeouts);
@@ -346,6 +398,18 @@ fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+fn progress_cmd(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
+    for run in runs {
+        let p = ilq_trainer::train::progress(run)?;
+        if json {
+            println!("{}", serde_json::json!({ "run": run, "progress": p }));
+        } else {
+            println!("{}: {p}", run.display());
+        }
+    }
+    Ok(())
 }
 
 fn info(json: bool, malloc_tuned: bool) -> anyhow::Result<()> {
@@ -390,6 +454,7 @@ fn main() -> ExitCode {
         Command::Behavior { command } => behavior_cmd(command),
         Command::Collect { env, level, out, transitions, seed, behavior, quiet } => collect_cmd(env, level, out, transitions, seed, behavior, quiet),
         Command::Dataset { command } => dataset_cmd(command),
+        Command::Progress { runs, json } => progress_cmd(&runs, json),
         Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
         Command::Report { runs, paper, out, plots } => report_cmd(&runs, &paper, &out, &plots),
         Command::Train { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet } => train_cmd(TrainArgs { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet }),

@@ -158,9 +158,6 @@ fn sha256_file(path: &Path) -> anyhow::Result<String> {
     Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
-fn write_json(path: &Path, v: &impl Serialize) -> anyhow::Result<()> {
-    crate::atomic::write(path, serde_json::to_string_pretty(v)?.as_bytes()).with_context(|| format!("{}", path.display()))
-}
 
 /// Whether `<stage>.safetensors` exists and `<stage>.key.json` matches `key`.
 fn stage_cached(dir: &Path, stage: &str, key: &StageKey) -> bool {
@@ -189,8 +186,8 @@ fn pretrained(dir: &Path, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequ
         let epochs = EpochCheckpoint { dir: dir.to_path_buf(), key: serde_json::to_value(&dyn_key)? };
         let report: DynamicsReport = dynamics.train(transitions, &mut TrainRng::new(req.seed ^ 0xd1ff_0000), req.progress, Some(&epochs))?;
         dynamics.save(&dir.join("dynamics.safetensors"))?;
-        write_json(&dir.join("dynamics.json"), &report)?;
-        write_json(&dir.join("dynamics.key.json"), &dyn_key)?;
+        crate::atomic::write_json(&dir.join("dynamics.json"), &report)?;
+        crate::atomic::write_json(&dir.join("dynamics.key.json"), &dyn_key)?;
         // Only now: a kill before the key is written resumes from the last epoch, not epoch 0.
         epochs.remove();
     }
@@ -226,7 +223,7 @@ fn pretrained(dir: &Path, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequ
     }
     let samples = Tensor::cat(&chunks, 0);
     checkpoint::save(&samples_path, &[("samples".to_string(), samples.shallow_clone())], &Default::default())?;
-    write_json(&dir.join("behavior_samples.key.json"), &samples_key)?;
+    crate::atomic::write_json(&dir.join("behavior_samples.key.json"), &samples_key)?;
     Ok((dynamics, samples))
 }
 
@@ -258,7 +255,7 @@ fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior,
     }
     bar.finish_and_clear();
     checkpoint::save(&dir.join("diffusion.safetensors"), &checkpoint::named(&diffusion.vs, ""), &[("final_loss".to_string(), last_loss.to_string())].into_iter().collect())?;
-    write_json(&dir.join("diffusion.key.json"), &key)?;
+    crate::atomic::write_json(&dir.join("diffusion.key.json"), &key)?;
     let _ = std::fs::remove_file(&partial);
     Ok(())
 }
@@ -349,7 +346,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
             );
         }
     } else {
-        write_json(&req.out.join("run.json"), &origin)?;
+        crate::atomic::write_json(&req.out.join("run.json"), &origin)?;
     }
     let header = format!("# ilq train --algo {algo} --config config.toml: the resolved configuration of this run\n");
     crate::atomic::write(&config_path, (header + &cfg.to_toml()).as_bytes())?;
@@ -426,12 +423,79 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     }
     bar.finish();
     let final_score = final_score(&scores);
-    write_json(&req.out.join("summary.json"), &serde_json::json!({
+    crate::atomic::write_json(&req.out.join("summary.json"), &serde_json::json!({
         "algorithm": algo.name(), "env": req.env.name(), "dataset": req.dataset.display().to_string(), "steps": step, "seed": req.seed,
         "final_score": final_score, "evaluations": scores.len(), "eval_scores": scores, "eval_seed": req.seed.wrapping_add(EVAL_SEED_OFFSET),
         "wall_seconds": wall_before + t0.elapsed().as_secs_f64(), "commit": crate::export::COMMIT,
     }))?;
     Ok(final_score)
+}
+
+/// Where a run folder is (`ilq progress`), read from its checkpoints' states.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(tag = "stage", rename_all = "kebab-case")]
+pub enum Progress {
+    /// No checkpoint yet.
+    Starting,
+    /// ILQ pre-training: epochs done of the dynamics ensemble (early stopping may end it sooner).
+    Dynamics { epochs: usize, max_epochs: usize },
+    /// ILQ pre-training: steps done of the behavior diffusion model.
+    Diffusion { step: usize, steps: usize },
+    /// Gradient steps done, and the training speed of the last logged interval.
+    Training { step: usize, steps: usize, steps_per_s: Option<f64> },
+    Finished { steps: usize, final_score: f64 },
+}
+
+impl std::fmt::Display for Progress {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        match self {
+            Progress::Starting => write!(f, "starting"),
+            Progress::Dynamics { epochs, max_epochs } => write!(f, "dynamics ensemble, epoch {epochs} of at most {max_epochs}"),
+            Progress::Diffusion { step, steps } => write!(f, "behavior diffusion model, step {step} of {steps}"),
+            Progress::Training { step, steps, steps_per_s } => {
+                write!(f, "step {step} of {steps}")?;
+                match steps_per_s {
+                    Some(sps) if *sps > 0.0 => write!(f, ", about {:.1} h of training left at {sps:.1} steps/s", (steps - step) as f64 / sps / 3600.0),
+                    _ => Ok(()),
+                }
+            }
+            Progress::Finished { steps, final_score } => write!(f, "finished {steps} steps, final score {final_score:.1}"),
+        }
+    }
+}
+
+/// Reads where the run in `dir` is.
+pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
+    let summary = dir.join("summary.json");
+    if let Ok(text) = std::fs::read_to_string(&summary) {
+        #[derive(Deserialize)]
+        struct Summary {
+            steps: usize,
+            final_score: f64,
+        }
+        let s: Summary = serde_json::from_str(&text).with_context(|| format!("{}: expected {{steps, final_score, ...}}", summary.display()))?;
+        return Ok(Progress::Finished { steps: s.steps, final_score: s.final_score });
+    }
+    let Some(origin) = RunOrigin::read(dir)? else { return Ok(Progress::Starting) };
+    let cfg = AlgoConfig::read(origin.algorithm, &dir.join("config.toml"))?;
+    if let Some(st) = checkpoint::read_state::<RunState>(&dir.join("state.safetensors"))? {
+        // The last logged interval's speed: the `steps_per_s` column of metrics.csv's last row.
+        let metrics = std::fs::read_to_string(dir.join("metrics.csv")).unwrap_or_default();
+        let mut lines = metrics.lines();
+        let col = lines.next().and_then(|h| h.split(',').position(|c| c == "steps_per_s"));
+        let steps_per_s = col.and_then(|c| lines.last()?.split(',').nth(c)?.parse().ok());
+        return Ok(Progress::Training { step: st.step, steps: cfg.run().steps, steps_per_s });
+    }
+    let pre = dir.join("pretrained");
+    if let AlgoConfig::Ilq(c) = &cfg {
+        if let Some(p) = checkpoint::read_state::<DiffusionProgress>(&pre.join("diffusion-partial.safetensors"))? {
+            return Ok(Progress::Diffusion { step: p.step, steps: c.diffusion.train_steps });
+        }
+        if let Some(epochs) = EpochCheckpoint::saved_epochs(&pre)? {
+            return Ok(Progress::Dynamics { epochs, max_epochs: c.dynamics.max_epochs });
+        }
+    }
+    Ok(Progress::Starting)
 }
 
 /// Evaluation episodes use seed + this, so they never share initial states with anything the

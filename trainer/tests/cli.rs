@@ -32,6 +32,21 @@ fn collect_random_then_dataset_info() {
     assert!(v["score_mean"].as_f64().unwrap().abs() < 5.0);
     // Asking for the wrong env is refused with both dimensions named.
     assert_refused(&["dataset", "info", file.to_str().unwrap(), "--env", "hopper"], "`observations` has shape [3000, 17], expected (N, 11)");
+
+    // `dataset coverage` of a two-step trace: a state of the data is inside its [min, max] range
+    // (q = 1e-4 of 3000 rows), one with every coordinate at 1e6 is outside.
+    let trace = dir.join("trace.csv");
+    let header: Vec<String> = ["episode".to_string(), "step".into()].into_iter().chain((0..17).map(|i| format!("obs_{i}"))).collect();
+    let row = |step: usize, v: f64| format!("0,{step},{}", vec![v.to_string(); 17].join(","));
+    let data = ilq_trainer::dataset::D4rlData::read(&file, None).unwrap();
+    let data_row = format!("0,0,{}", data.observations[17 * 10..17 * 11].iter().map(|&x| f64::from(x).to_string()).collect::<Vec<_>>().join(","));
+    std::fs::write(&trace, format!("{}\n{data_row}\n{}\n", header.join(","), row(1, 1e6))).unwrap();
+    let out = ilq(&["dataset", "coverage", file.to_str().unwrap(), "--trace", trace.to_str().unwrap(), "--quantile", "0.0001", "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
+    assert_eq!((v["steps"].as_u64(), v["outside_any"].as_f64()), (Some(2), Some(0.5)), "{v}");
+    assert_eq!(v["first_outside"], serde_json::json!([1]));
+    assert_refused(&["dataset", "coverage", file.to_str().unwrap(), "--trace", trace.to_str().unwrap(), "--quantile", "0.7"], "--quantile 0.7: expected a value in (0, 0.5)");
 }
 
 #[test]

@@ -9,7 +9,7 @@ use ilq_trainer::checkpoint::Tensors;
 use ilq_trainer::collect::{self, CollectRequest, Level};
 use ilq_trainer::learner::{Algo, AlgoConfig};
 use ilq_sim::backends::RuntimePolicy;
-use ilq_trainer::train::{self, RunOrigin, TrainRequest};
+use ilq_trainer::train::{self, Progress, RunOrigin, TrainRequest};
 
 /// Tiny networks and budgets: what is tested is the pipeline, not the learning.
 const TINY: &str = r#"
@@ -89,6 +89,7 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let straight = dir().join(format!("{algo}-straight"));
     let score = train::train(&request(algo, &straight, 200)).unwrap();
     assert!(score.is_finite());
+    assert_eq!(train::progress(&straight).unwrap(), Progress::Finished { steps: 200, final_score: score });
     for f in ["run.json", "config.toml", "metrics.csv", "state.safetensors", "summary.json", "policy.safetensors", "policy.onnx", "score.svg"].iter().chain(extra_files) {
         assert!(straight.join(f).is_file(), "{algo}: {f}");
     }
@@ -103,6 +104,8 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let resumed = dir().join(format!("{algo}-resumed"));
     let killed = TrainRequest { stop_after: Some(100), ..request(algo, &resumed, 200) };
     train::train(&killed).unwrap();
+    let p = train::progress(&resumed).unwrap();
+    assert!(matches!(p, Progress::Training { step: 100, steps: 200, steps_per_s: Some(s) } if s > 0.0), "{algo}: {p:?}");
     let metrics_path = resumed.join("metrics.csv");
     let logged = std::fs::read_to_string(&metrics_path).unwrap();
     assert_eq!(logged.lines().count(), 2);

@@ -60,18 +60,42 @@ impl EvalReport {
     }
 }
 
-/// The evaluation protocol every score here is measured with: a fresh env whose episode `i`
-/// starts from the `i`-th reset draw of `seed`. `ilq-eval --seed S` and the trainers'
-/// periodic evaluations both go through it, so their numbers are comparable.
-pub fn evaluate_seeded(kind: crate::EnvKind, mjcf_dir: &std::path::Path, seed: u64, policy: &mut dyn Policy, episodes: usize) -> Result<EvalReport, EvalError> {
+/// The env of the evaluation protocol every score here is measured with: episode `i` starts from
+/// the `i`-th reset draw of `seed`. `ilq-eval --seed S` and the trainers' periodic evaluations
+/// both use it, so their numbers are comparable.
+pub fn seeded_env(kind: crate::EnvKind, mjcf_dir: &std::path::Path, seed: u64) -> Result<Env, SimError> {
     let mut env = Env::new(kind, mjcf_dir, seed)?;
     env.reseed(seed);
-    evaluate(&mut env, policy, episodes)
+    Ok(env)
+}
+
+/// [`evaluate`] in a fresh [`seeded_env`].
+pub fn evaluate_seeded(kind: crate::EnvKind, mjcf_dir: &std::path::Path, seed: u64, policy: &mut dyn Policy, episodes: usize) -> Result<EvalReport, EvalError> {
+    evaluate(&mut seeded_env(kind, mjcf_dir, seed)?, policy, episodes)
+}
+
+/// One control step as [`evaluate_traced`] reports it.
+pub struct StepRecord<'a> {
+    pub episode: usize,
+    pub step: usize,
+    /// The observation the policy acted on.
+    pub obs: &'a [f64],
+    pub action: &'a [f64],
+    /// What the env returned for the action.
+    pub reward: f64,
+    pub terminated: bool,
+    /// Nanoseconds of the `Policy::act` call.
+    pub act_nanos: u64,
 }
 
 /// Runs `episodes` episodes from `env`'s seeded resets. The env's own seed decides the initial
 /// states, so two policies evaluated from envs with the same seed start from the same states.
 pub fn evaluate(env: &mut Env, policy: &mut dyn Policy, episodes: usize) -> Result<EvalReport, EvalError> {
+    evaluate_traced(env, policy, episodes, &mut |_| {})
+}
+
+/// [`evaluate`], calling `on_step` after every control step.
+pub fn evaluate_traced(env: &mut Env, policy: &mut dyn Policy, episodes: usize, on_step: &mut dyn FnMut(&StepRecord)) -> Result<EvalReport, EvalError> {
     let name = policy.name();
     let mut report = EvalReport {
         env: env.kind(),
@@ -89,7 +113,8 @@ pub fn evaluate(env: &mut Env, policy: &mut dyn Policy, episodes: usize) -> Resu
         loop {
             let t0 = Instant::now();
             let acted = policy.act(&obs, &mut action);
-            report.act_nanos.push(t0.elapsed().as_nanos() as u64);
+            let act_nanos = t0.elapsed().as_nanos() as u64;
+            report.act_nanos.push(act_nanos);
             acted.map_err(|error| EvalError::Policy { policy: name.clone(), episode, step: len, error })?;
             if action.iter().any(|a| !a.is_finite()) {
                 return Err(EvalError::NonFiniteAction { policy: name, episode, step: len, action });
@@ -97,6 +122,7 @@ pub fn evaluate(env: &mut Env, policy: &mut dyn Policy, episodes: usize) -> Resu
             let t1 = Instant::now();
             let step = env.step(&action)?;
             report.env_seconds += t1.elapsed().as_secs_f64();
+            on_step(&StepRecord { episode, step: len, obs: &obs, action: &action, reward: step.reward, terminated: step.terminated, act_nanos });
             obs.copy_from_slice(env.obs());
             ret += step.reward;
             len += 1;

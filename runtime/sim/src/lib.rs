@@ -2,6 +2,7 @@
 //! scores, and the closed-loop evaluator that runs a policy and times every control step.
 //! It never links libtorch.
 
+pub mod atomic;
 pub mod backends;
 pub mod env;
 pub mod error;

@@ -30,6 +30,35 @@ fn json_report_of_a_random_policy() {
     assert_eq!(last_json(&again)["returns"], v["returns"]);
 }
 
+#[test]
+fn trace_has_one_row_per_control_step_and_adds_up_to_the_returns() {
+    let dir = std::env::temp_dir().join(format!("ilq-eval-trace-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("trace.csv");
+    let out = ilq_eval(&["--policy", "random", "--env", "hopper", "--episodes", "3", "--seed", "4", "--json", "--trace", path.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v = last_json(&out);
+    let text = std::fs::read_to_string(&path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(header.len(), 2 + 11 + 3 + 3, "episode, step, 11 obs, 3 actions, reward, terminated, act_ns");
+    assert_eq!((header[2], header[13], header[16]), ("obs_0", "action_0", "reward"));
+    let rows: Vec<Vec<f64>> = lines.map(|l| l.split(',').map(|x| x.parse().unwrap()).collect()).collect();
+    let lengths: Vec<usize> = serde_json::from_value(v["lengths"].clone()).unwrap();
+    let returns: Vec<f64> = serde_json::from_value(v["returns"].clone()).unwrap();
+    assert_eq!(rows.len(), lengths.iter().sum::<usize>());
+    for (e, (&len, &ret)) in lengths.iter().zip(&returns).enumerate() {
+        let ep: Vec<&Vec<f64>> = rows.iter().filter(|r| r[0] == e as f64).collect();
+        assert_eq!(ep.len(), len, "episode {e}");
+        assert!(ep.iter().enumerate().all(|(t, r)| r[1] == t as f64), "steps count from 0");
+        assert!((ep.iter().map(|r| r[16]).sum::<f64>() - ret).abs() < 1e-9, "episode {e}: rewards add up to the return");
+        // A random hopper falls: only the last step of each episode is terminal.
+        assert_eq!(ep.iter().map(|r| r[17]).collect::<Vec<_>>(), [vec![0.0; len - 1], vec![1.0]].concat());
+        assert!(ep[0][2] > 1.2 && ep[0][2] < 1.3, "the first observation is a reset state (z about 1.25)");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 fn assert_refused(args: &[&str], expected: &str) {
     let out = ilq_eval(args);
     let stderr = String::from_utf8_lossy(&out.stderr);

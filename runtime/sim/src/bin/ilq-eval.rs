@@ -5,10 +5,9 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context};
 use clap::Parser;
-use ilq_sim::eval::mean_std;
 use ilq_sim::backends::{self, OnnxPolicy, RuntimePolicy};
+use ilq_sim::eval::{evaluate_traced, mean_std, seeded_env, StepRecord};
 use ilq_sim::policy::{UniformRandom, Zero};
-use ilq_sim::eval::evaluate_seeded;
 use ilq_sim::{EnvKind, Policy};
 
 /// Runs deterministic episodes of a policy and reports returns, D4RL normalized scores, env
@@ -38,6 +37,28 @@ struct Args {
     /// End with one JSON object on the last line of stdout.
     #[arg(long)]
     json: bool,
+    /// Also write every control step to this CSV file: episode, step, the observation the policy
+    /// acted on, its action, the reward, whether the episode terminated there, and the policy's
+    /// latency in nanoseconds.
+    #[arg(long)]
+    trace: Option<PathBuf>,
+}
+
+/// The CSV header of `--trace` for an env's dimensions.
+fn trace_header(kind: EnvKind) -> String {
+    let obs = (0..kind.obs_dim()).map(|i| format!("obs_{i}"));
+    let act = (0..kind.act_dim()).map(|i| format!("action_{i}"));
+    let cols: Vec<String> = ["episode".into(), "step".into()].into_iter().chain(obs).chain(act).chain(["reward".into(), "terminated".into(), "act_ns".into()]).collect();
+    cols.join(",") + "\n"
+}
+
+fn trace_row(out: &mut String, r: &StepRecord) {
+    use std::fmt::Write;
+    let _ = write!(out, "{},{}", r.episode, r.step);
+    for v in r.obs.iter().chain(r.action) {
+        let _ = write!(out, ",{v}");
+    }
+    let _ = writeln!(out, ",{},{},{}", r.reward, u8::from(r.terminated), r.act_nanos);
 }
 
 /// The policy and the name of the backend that runs it.
@@ -70,7 +91,17 @@ fn run(args: Args) -> anyhow::Result<()> {
     let kind: EnvKind = args.env.parse()?;
     let mjcf_dir = args.mjcf_dir.unwrap_or_else(ilq_sim::env::default_mjcf_dir);
     let (mut policy, backend) = policy_from_arg(&args.policy, &args.backend, kind, args.seed)?;
-    let report = evaluate_seeded(kind, &mjcf_dir, args.seed, policy.as_mut(), args.episodes).context("evaluation failed")?;
+    let mut env = seeded_env(kind, &mjcf_dir, args.seed)?;
+    let mut trace = args.trace.as_ref().map(|_| trace_header(kind));
+    let report = evaluate_traced(&mut env, policy.as_mut(), args.episodes, &mut |r| {
+        if let Some(t) = trace.as_mut() {
+            trace_row(t, r);
+        }
+    })
+    .context("evaluation failed")?;
+    if let (Some(path), Some(text)) = (&args.trace, &trace) {
+        ilq_sim::atomic::write(path, text.as_bytes()).with_context(|| format!("--trace {}: cannot write the trace", path.display()))?;
+    }
 
     let scores = report.scores();
     for (i, (r, (s, len))) in report.returns.iter().zip(scores.iter().zip(&report.lengths)).enumerate() {

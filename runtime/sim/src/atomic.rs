@@ -1,5 +1,5 @@
 //! Files are written to a temporary name in the same folder and renamed into place, so a crash or
-//! a kill never leaves a half-written checkpoint, dataset or export where a good one was.
+//! a kill never leaves a half-written checkpoint, dataset, export or trace where a good one was.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -29,4 +29,10 @@ pub fn write_with(path: &Path, fill: impl FnOnce(&mut std::fs::File) -> std::io:
         let _ = std::fs::remove_file(&tmp);
     }
     result
+}
+
+/// Writes `v` as pretty-printed JSON to `path` atomically; an error names the file.
+pub fn write_json(path: &Path, v: &impl serde::Serialize) -> std::io::Result<()> {
+    let text = serde_json::to_string_pretty(v).map_err(std::io::Error::other)?;
+    write(path, text.as_bytes()).map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))
 }
