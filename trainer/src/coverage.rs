@@ -10,30 +10,35 @@ use serde::Serialize;
 pub enum TraceError {
     #[error("{path}: {reason}")]
     Io { path: PathBuf, reason: String },
-    #[error("{path}: the header has no column `{column}` (expected an `ilq-eval --trace` file of an env with {obs_dim} observation dimensions)")]
-    Column { path: PathBuf, column: String, obs_dim: usize },
+    #[error("{path}: the header has no column `{column}` (expected an `ilq-eval --trace` file of this env)")]
+    Column { path: PathBuf, column: String },
     #[error("{path}: line {line}, column `{column}`: `{value}` is not a number")]
     Value { path: PathBuf, line: usize, column: String, value: String },
     #[error("{path}: no control steps after the header")]
     Empty { path: PathBuf },
 }
 
-/// The observations of a trace, row-major `[steps, obs_dim]`, and each step's episode.
+/// A trace: per step its episode, observation and action (row-major), reward and terminal flag.
 pub struct Trace {
     pub obs_dim: usize,
     pub obs: Vec<f64>,
+    pub act: Vec<f64>,
     pub episode: Vec<usize>,
+    pub reward: Vec<f64>,
+    pub terminated: Vec<bool>,
 }
 
 impl Trace {
-    pub fn read(path: &Path, obs_dim: usize) -> Result<Trace, TraceError> {
+    pub fn read(path: &Path, obs_dim: usize, act_dim: usize) -> Result<Trace, TraceError> {
         let text = std::fs::read_to_string(path).map_err(|e| TraceError::Io { path: path.into(), reason: e.to_string() })?;
         let mut lines = text.lines();
         let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-        let col = |name: String| header.iter().position(|h| *h == name).ok_or(TraceError::Column { path: path.into(), column: name, obs_dim });
-        let episode_col = col("episode".into())?;
+        let col = |name: String| header.iter().position(|h| *h == name).ok_or(TraceError::Column { path: path.into(), column: name });
+        let [episode_col, reward_col, terminated_col] = ["episode", "reward", "terminated"].map(|c| col(c.into()));
+        let (episode_col, reward_col, terminated_col) = (episode_col?, reward_col?, terminated_col?);
         let obs_cols = (0..obs_dim).map(|i| col(format!("obs_{i}"))).collect::<Result<Vec<_>, _>>()?;
-        let mut trace = Trace { obs_dim, obs: Vec::new(), episode: Vec::new() };
+        let act_cols = (0..act_dim).map(|i| col(format!("action_{i}"))).collect::<Result<Vec<_>, _>>()?;
+        let mut trace = Trace { obs_dim, obs: Vec::new(), act: Vec::new(), episode: Vec::new(), reward: Vec::new(), terminated: Vec::new() };
         for (i, line) in lines.enumerate() {
             let fields: Vec<&str> = line.split(',').collect();
             let value = |c: usize| {
@@ -44,6 +49,11 @@ impl Trace {
             for &c in &obs_cols {
                 trace.obs.push(value(c)?);
             }
+            for &c in &act_cols {
+                trace.act.push(value(c)?);
+            }
+            trace.reward.push(value(reward_col)?);
+            trace.terminated.push(value(terminated_col)? != 0.0);
         }
         if trace.episode.is_empty() {
             return Err(TraceError::Empty { path: path.into() });
@@ -122,7 +132,10 @@ mod tests {
             obs_dim: 2,
             // Episode 0: inside, below in dim 0, above in dim 1; episode 1: inside twice.
             obs: vec![500.0, 0.0, 5.0, 0.0, 500.0, 0.1, 10.0, 0.0, 990.0, 0.0],
+            act: vec![],
             episode: vec![0, 0, 0, 1, 1],
+            reward: vec![0.0; 5],
+            terminated: vec![false; 5],
         };
         let c = coverage(&data, &trace, 0.01);
         assert_eq!((c.lo, c.hi), (vec![10.0, 0.0], vec![990.0, 0.0]));
@@ -136,13 +149,19 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("ilq-coverage-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("t.csv");
-        std::fs::write(&path, "episode,step,obs_0,obs_1\n0,0,1.5,2\n0,1,x,2\n").unwrap();
-        let e = Trace::read(&path, 2).err().unwrap().to_string();
+        let header = "episode,step,obs_0,obs_1,action_0,reward,terminated,act_ns";
+        std::fs::write(&path, format!("{header}\n0,0,1.5,2,0.5,1,0,900\n0,1,x,2,0.5,1,1,900\n")).unwrap();
+        let e = Trace::read(&path, 2, 1).err().unwrap().to_string();
         assert!(e.ends_with("t.csv: line 3, column `obs_0`: `x` is not a number"), "{e}");
-        let e = Trace::read(&path, 3).err().unwrap().to_string();
+        let e = Trace::read(&path, 3, 1).err().unwrap().to_string();
         assert!(e.contains("the header has no column `obs_2`"), "{e}");
-        std::fs::write(&path, "episode,step,obs_0,obs_1\n").unwrap();
-        assert!(Trace::read(&path, 2).err().unwrap().to_string().contains("no control steps"));
+        let e = Trace::read(&path, 2, 2).err().unwrap().to_string();
+        assert!(e.contains("the header has no column `action_1`"), "{e}");
+        std::fs::write(&path, format!("{header}\n0,0,1.5,2,0.5,1,0,900\n0,1,1.5,2,0.25,3,1,900\n")).unwrap();
+        let t = Trace::read(&path, 2, 1).unwrap();
+        assert_eq!((t.act, t.reward, t.terminated), (vec![0.5, 0.25], vec![1.0, 3.0], vec![false, true]));
+        std::fs::write(&path, format!("{header}\n")).unwrap();
+        assert!(Trace::read(&path, 2, 1).err().unwrap().to_string().contains("no control steps"));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -91,6 +91,12 @@ pub fn reward_scale(episode_returns: &[f64]) -> Result<f64, String> {
     Ok(1000.0 / (hi - lo))
 }
 
+/// [`reward_scale`] of a dataset's episodes.
+pub fn dataset_reward_scale(raw: &crate::dataset::D4rlData) -> Result<f64, String> {
+    let returns: Vec<f64> = raw.episodes().into_iter().map(|(r, _)| raw.rewards[r].iter().map(|&x| x as f64).sum()).collect();
+    reward_scale(&returns)
+}
+
 /// Eq. 5: E[|tau - 1(u < 0)| u^2], u = Q(s, a) - V(s).
 pub fn expectile_loss(u: &Tensor, tau: f64) -> Tensor {
     let weight = (u.lt(0.0).to_kind(Kind::Float) * -1.0 + tau).abs();

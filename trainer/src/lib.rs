@@ -30,3 +30,4 @@ pub mod sac;
 pub mod system;
 pub mod td3bc;
 pub mod train;
+pub mod value_check;

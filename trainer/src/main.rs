@@ -139,6 +139,18 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Compare a run's Q-values with returns: min_j Q_j(s_t, a_t) of its latest critics along a
+    /// trace of its policy (`ilq-eval --policy RUN/policy --trace T`) against the discounted
+    /// return that followed in the trace.
+    ValueCheck {
+        /// The run folder (`ilq train --out`) of an algorithm with critics (ilq, td3bc, iql).
+        run: PathBuf,
+        #[arg(long)]
+        trace: PathBuf,
+        /// One JSON object on the last line of stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Inspect D4RL-format files.
     Dataset {
         #[command(subcommand)]
@@ -367,7 +379,7 @@ fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
         DatasetCommand::Coverage { file, trace, env, quantile, json } => {
             anyhow::ensure!(quantile > 0.0 && quantile < 0.5, "--quantile {quantile}: expected a value in (0, 0.5)");
             let (data, kind) = read_dataset(&file, env)?;
-            let t = coverage::Trace::read(&trace, data.obs_dim)?;
+            let t = coverage::Trace::read(&trace, data.obs_dim, data.act_dim)?;
             let c = coverage::coverage(&data.observations, &t, quantile);
             let pct = |x: f64| 100.0 * x;
             println!("{} against {} ({kind}): {} steps in {} episodes", trace.display(), file.display(), c.steps, c.first_outside.len());
@@ -398,6 +410,17 @@ fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+fn value_check_cmd(run: &std::path::Path, trace: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    let v = ilq_trainer::value_check::check(run, trace)?;
+    println!("{} on {}: {} episodes ({} ended in a fall), gamma {}", run.display(), trace.display(), v.episodes, v.terminated_episodes, v.gamma);
+    println!("  first steps: Q {:.1}, discounted return {:.1} (Q - return {:+.1})", v.q_start, v.return_start, v.q_start - v.return_start);
+    println!("  all steps:   Q {:.1}, discounted return {:.1} (Q - return {:+.1})", v.q_mean, v.return_mean, v.q_mean - v.return_mean);
+    if json {
+        println!("{}", serde_json::to_string(&v)?);
+    }
+    Ok(())
 }
 
 fn progress_cmd(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
@@ -455,6 +478,7 @@ fn main() -> ExitCode {
         Command::Collect { env, level, out, transitions, seed, behavior, quiet } => collect_cmd(env, level, out, transitions, seed, behavior, quiet),
         Command::Dataset { command } => dataset_cmd(command),
         Command::Progress { runs, json } => progress_cmd(&runs, json),
+        Command::ValueCheck { run, trace, json } => value_check_cmd(&run, &trace, json),
         Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
         Command::Report { runs, paper, out, plots } => report_cmd(&runs, &paper, &out, &plots),
         Command::Train { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet } => train_cmd(TrainArgs { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet }),

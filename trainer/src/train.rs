@@ -64,13 +64,18 @@ pub struct RunOrigin {
 }
 
 impl RunOrigin {
+    /// From `run.json`, or for a finished run started before run.json existed, from the same
+    /// fields of its `summary.json`.
     pub fn read(run_dir: &Path) -> anyhow::Result<Option<RunOrigin>> {
-        let path = run_dir.join("run.json");
-        match std::fs::read_to_string(&path) {
-            Ok(text) => Ok(Some(serde_json::from_str(&text).with_context(|| format!("{}: expected {{algorithm, dataset, env, seed}}", path.display()))?)),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(e).with_context(|| format!("{}", path.display())),
+        for name in ["run.json", "summary.json"] {
+            let path = run_dir.join(name);
+            match std::fs::read_to_string(&path) {
+                Ok(text) => return Ok(Some(serde_json::from_str(&text).with_context(|| format!("{}: expected {{algorithm, dataset, env, seed}}", path.display()))?)),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+                Err(e) => return Err(e).with_context(|| format!("{}", path.display())),
+            }
         }
+        Ok(None)
     }
 
     fn same_dataset(&self, other: &Path) -> bool {
@@ -357,8 +362,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
         bail!("{}: {} transitions, fewer than one batch of {}", req.dataset.display(), transitions.len(), cfg.batch_size());
     }
     if cfg.scale_rewards() {
-        let returns: Vec<f64> = raw.episodes().into_iter().map(|(r, _)| raw.rewards[r].iter().map(|&x| x as f64).sum()).collect();
-        let scale = crate::iql::reward_scale(&returns).map_err(|e| anyhow::anyhow!("{}: {e}", req.dataset.display()))? as f32;
+        let scale = crate::iql::dataset_reward_scale(&raw).map_err(|e| anyhow::anyhow!("{}: {e}", req.dataset.display()))? as f32;
         transitions.rew.iter_mut().for_each(|r| *r *= scale);
     }
     let norm = cfg.normalize_states().then(|| state_stats(&transitions));

@@ -36,10 +36,13 @@ fn collect_random_then_dataset_info() {
     // `dataset coverage` of a two-step trace: a state of the data is inside its [min, max] range
     // (q = 1e-4 of 3000 rows), one with every coordinate at 1e6 is outside.
     let trace = dir.join("trace.csv");
-    let header: Vec<String> = ["episode".to_string(), "step".into()].into_iter().chain((0..17).map(|i| format!("obs_{i}"))).collect();
-    let row = |step: usize, v: f64| format!("0,{step},{}", vec![v.to_string(); 17].join(","));
+    let obs_cols = (0..17).map(|i| format!("obs_{i}"));
+    let act_cols = (0..6).map(|i| format!("action_{i}"));
+    let header: Vec<String> = ["episode".to_string(), "step".into()].into_iter().chain(obs_cols).chain(act_cols).chain(["reward".into(), "terminated".into(), "act_ns".into()]).collect();
+    let rest = ",0,0,0,0,0,0,1.0,0,800";
+    let row = |step: usize, v: f64| format!("0,{step},{}{rest}", vec![v.to_string(); 17].join(","));
     let data = ilq_trainer::dataset::D4rlData::read(&file, None).unwrap();
-    let data_row = format!("0,0,{}", data.observations[17 * 10..17 * 11].iter().map(|&x| f64::from(x).to_string()).collect::<Vec<_>>().join(","));
+    let data_row = format!("0,0,{}{rest}", data.observations[17 * 10..17 * 11].iter().map(|&x| f64::from(x).to_string()).collect::<Vec<_>>().join(","));
     std::fs::write(&trace, format!("{}\n{data_row}\n{}\n", header.join(","), row(1, 1e6))).unwrap();
     let out = ilq(&["dataset", "coverage", file.to_str().unwrap(), "--trace", trace.to_str().unwrap(), "--quantile", "0.0001", "--json"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));

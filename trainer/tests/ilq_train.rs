@@ -10,6 +10,7 @@ use ilq_trainer::collect::{self, CollectRequest, Level};
 use ilq_trainer::learner::{Algo, AlgoConfig};
 use ilq_sim::backends::RuntimePolicy;
 use ilq_trainer::train::{self, Progress, RunOrigin, TrainRequest};
+use ilq_trainer::value_check;
 
 /// Tiny networks and budgets: what is tested is the pipeline, not the learning.
 const TINY: &str = r#"
@@ -100,6 +101,24 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let report = ilq_sim::eval::evaluate_seeded(EnvKind::Hopper, &ilq_sim::env::default_mjcf_dir(), 4 + train::EVAL_SEED_OFFSET, &mut policy, 2).unwrap();
     let score = ilq_sim::eval::mean_std(&report.scores()).0;
     assert!((score - logged).abs() < 1e-3, "{algo}: exported policy scores {score}, the run logged {logged}");
+    // `ilq value-check` of a trace of the exported policy: the critics' Q against the returns.
+    let mut csv = ilq_sim::eval::TraceCsv::new(EnvKind::Hopper);
+    let mut env = ilq_sim::eval::seeded_env(EnvKind::Hopper, &ilq_sim::env::default_mjcf_dir(), 4 + train::EVAL_SEED_OFFSET).unwrap();
+    let traced = ilq_sim::eval::evaluate_traced(&mut env, &mut policy, 2, &mut |r| csv.push(r)).unwrap();
+    assert_eq!(traced.returns, report.returns, "the same episodes");
+    let trace = straight.join("trace.csv");
+    std::fs::write(&trace, csv.as_str()).unwrap();
+    match (algo, value_check::check(&straight, &trace)) {
+        (Algo::Bc, Err(e)) => assert!(format!("{e:#}").contains("bc learns no critic"), "{e:#}"),
+        (_, Ok(v)) => {
+            assert_eq!((v.episodes, v.terminated_episodes), (2, traced.lengths.iter().filter(|&&l| l < 1000).count()), "{algo}");
+            assert!(v.q_start.is_finite() && v.q_mean.is_finite(), "{algo}: {v:?}");
+            // Rewards are positive while the hopper stands, so each discounted return lies
+            // between the first reward and the undiscounted return.
+            assert!(v.return_start > 0.0 && v.return_start <= ilq_sim::eval::mean_std(&traced.returns).0 + 1e-9, "{algo}: {v:?}");
+        }
+        (_, r) => panic!("{algo}: {r:?}"),
+    }
 
     let resumed = dir().join(format!("{algo}-resumed"));
     let killed = TrainRequest { stop_after: Some(100), ..request(algo, &resumed, 200) };

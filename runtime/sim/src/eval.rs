@@ -88,6 +88,35 @@ pub struct StepRecord<'a> {
     pub act_nanos: u64,
 }
 
+/// The CSV of `ilq-eval --trace`: `episode,step,obs_0..,action_0..,reward,terminated,act_ns`,
+/// one row per [`StepRecord`].
+pub struct TraceCsv {
+    text: String,
+}
+
+impl TraceCsv {
+    pub fn new(kind: crate::EnvKind) -> TraceCsv {
+        let obs = (0..kind.obs_dim()).map(|i| format!("obs_{i}"));
+        let act = (0..kind.act_dim()).map(|i| format!("action_{i}"));
+        let cols: Vec<String> = ["episode".into(), "step".into()].into_iter().chain(obs).chain(act).chain(["reward".into(), "terminated".into(), "act_ns".into()]).collect();
+        TraceCsv { text: cols.join(",") + "\n" }
+    }
+
+    pub fn push(&mut self, r: &StepRecord) {
+        use std::fmt::Write;
+        // Writing to a String cannot fail.
+        let _ = write!(self.text, "{},{}", r.episode, r.step);
+        for v in r.obs.iter().chain(r.action) {
+            let _ = write!(self.text, ",{v}");
+        }
+        let _ = writeln!(self.text, ",{},{},{}", r.reward, u8::from(r.terminated), r.act_nanos);
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.text
+    }
+}
+
 /// Runs `episodes` episodes from `env`'s seeded resets. The env's own seed decides the initial
 /// states, so two policies evaluated from envs with the same seed start from the same states.
 pub fn evaluate(env: &mut Env, policy: &mut dyn Policy, episodes: usize) -> Result<EvalReport, EvalError> {

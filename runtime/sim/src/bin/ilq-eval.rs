@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use anyhow::{bail, Context};
 use clap::Parser;
 use ilq_sim::backends::{self, OnnxPolicy, RuntimePolicy};
-use ilq_sim::eval::{evaluate_traced, mean_std, seeded_env, StepRecord};
+use ilq_sim::eval::{evaluate_traced, mean_std, seeded_env, TraceCsv};
 use ilq_sim::policy::{UniformRandom, Zero};
 use ilq_sim::{EnvKind, Policy};
 
@@ -44,23 +44,6 @@ struct Args {
     trace: Option<PathBuf>,
 }
 
-/// The CSV header of `--trace` for an env's dimensions.
-fn trace_header(kind: EnvKind) -> String {
-    let obs = (0..kind.obs_dim()).map(|i| format!("obs_{i}"));
-    let act = (0..kind.act_dim()).map(|i| format!("action_{i}"));
-    let cols: Vec<String> = ["episode".into(), "step".into()].into_iter().chain(obs).chain(act).chain(["reward".into(), "terminated".into(), "act_ns".into()]).collect();
-    cols.join(",") + "\n"
-}
-
-fn trace_row(out: &mut String, r: &StepRecord) {
-    use std::fmt::Write;
-    let _ = write!(out, "{},{}", r.episode, r.step);
-    for v in r.obs.iter().chain(r.action) {
-        let _ = write!(out, ",{v}");
-    }
-    let _ = writeln!(out, ",{},{},{}", r.reward, u8::from(r.terminated), r.act_nanos);
-}
-
 /// The policy and the name of the backend that runs it.
 fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow::Result<(Box<dyn Policy>, &'static str)> {
     match spec {
@@ -92,15 +75,15 @@ fn run(args: Args) -> anyhow::Result<()> {
     let mjcf_dir = args.mjcf_dir.unwrap_or_else(ilq_sim::env::default_mjcf_dir);
     let (mut policy, backend) = policy_from_arg(&args.policy, &args.backend, kind, args.seed)?;
     let mut env = seeded_env(kind, &mjcf_dir, args.seed)?;
-    let mut trace = args.trace.as_ref().map(|_| trace_header(kind));
+    let mut trace = args.trace.as_ref().map(|_| TraceCsv::new(kind));
     let report = evaluate_traced(&mut env, policy.as_mut(), args.episodes, &mut |r| {
         if let Some(t) = trace.as_mut() {
-            trace_row(t, r);
+            t.push(r);
         }
     })
     .context("evaluation failed")?;
     if let (Some(path), Some(text)) = (&args.trace, &trace) {
-        ilq_sim::atomic::write(path, text.as_bytes()).with_context(|| format!("--trace {}: cannot write the trace", path.display()))?;
+        ilq_sim::atomic::write(path, text.as_str().as_bytes()).with_context(|| format!("--trace {}: cannot write the trace", path.display()))?;
     }
 
     let scores = report.scores();
