@@ -469,6 +469,7 @@ fn info(json: bool, malloc_tuned: bool) -> anyhow::Result<()> {
 static ALLOC: ilq_trainer::alloc_count::Counting = ilq_trainer::alloc_count::Counting;
 
 fn main() -> ExitCode {
+    ilq_sim::sigpipe::restore_default();
     let malloc_tuned = malloc::tune();
     let cli = Cli::parse();
     system::set_threads(cli.threads);

@@ -52,6 +52,18 @@ fn collect_random_then_dataset_info() {
     assert_refused(&["dataset", "coverage", file.to_str().unwrap(), "--trace", trace.to_str().unwrap(), "--quantile", "0.7"], "--quantile 0.7: expected a value in (0, 0.5)");
 }
 
+/// Printing into a closed pipe (`ilq dataset info FILE | head`) used to panic in `println!`.
+#[test]
+fn a_closed_output_pipe_ends_the_process_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(["progress", "/nonexistent-run"]).stdout(writer).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(out.status.signal(), Some(13), "killed by SIGPIPE (13 on Linux), as Unix tools are");
+}
+
 #[test]
 fn bad_arguments_are_refused_clearly() {
     assert_refused(&["collect", "--env", "hopper", "--level", "good", "--out", "/tmp/x.hdf5"], "unknown level `good`");

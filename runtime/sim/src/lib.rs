@@ -10,6 +10,7 @@ pub mod eval;
 pub mod latency;
 pub mod policy;
 pub mod score;
+pub mod sigpipe;
 
 pub use env::{Env, EnvKind, Healthy, Step, MAX_EPISODE_STEPS};
 pub use error::SimError;

@@ -59,6 +59,18 @@ fn trace_has_one_row_per_control_step_and_adds_up_to_the_returns() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Printing into a closed pipe (`ilq-eval ... | head`) used to panic in `println!`.
+#[test]
+fn a_closed_output_pipe_ends_the_process_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = Command::new(env!("CARGO_BIN_EXE_ilq-eval")).args(["--policy", "zero", "--env", "hopper", "--episodes", "1"]).stdout(writer).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(out.status.signal(), Some(13), "killed by SIGPIPE (13 on Linux), as Unix tools are");
+}
+
 fn assert_refused(args: &[&str], expected: &str) {
     let out = ilq_eval(args);
     let stderr = String::from_utf8_lossy(&out.stderr);
