@@ -71,6 +71,30 @@ fn a_closed_output_pipe_ends_the_process_quietly() {
     assert_eq!(out.status.signal(), Some(13), "killed by SIGPIPE (13 on Linux), as Unix tools are");
 }
 
+/// Every policy published under models/ilq/ scores, through ilq-eval, what its run logged at
+/// its last evaluation (same initial states).
+#[test]
+fn published_ilq_policies_score_what_their_runs_logged() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let mut checked = 0;
+    for entry in std::fs::read_dir(root.join("models/ilq")).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_none_or(|e| e != "safetensors") {
+            continue;
+        }
+        let task = path.file_stem().unwrap().to_str().unwrap().to_string();
+        let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(root.join(format!("results/runs/{task}/ilq-seed0/summary.json"))).unwrap()).unwrap();
+        let logged = summary["eval_scores"].as_array().unwrap().last().unwrap().as_f64().unwrap();
+        let seed = summary["eval_seed"].to_string();
+        let out = ilq_eval(&["--policy", path.to_str().unwrap(), "--env", &task, "--seed", &seed, "--json"]);
+        assert!(out.status.success(), "{task}: {}", String::from_utf8_lossy(&out.stderr));
+        let score = last_json(&out)["score_mean"].as_f64().unwrap();
+        assert!((score - logged).abs() < 1e-3, "{task}: ilq-eval scores {score}, the run logged {logged}");
+        checked += 1;
+    }
+    assert!(checked >= 1, "models/ilq/ holds the published ILQ policies");
+}
+
 fn assert_refused(args: &[&str], expected: &str) {
     let out = ilq_eval(args);
     let stderr = String::from_utf8_lossy(&out.stderr);
