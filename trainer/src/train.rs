@@ -443,8 +443,10 @@ pub enum Progress {
     Starting,
     /// ILQ pre-training: epochs done of the dynamics ensemble (early stopping may end it sooner).
     Dynamics { epochs: usize, max_epochs: usize },
-    /// ILQ pre-training: steps done of the behavior diffusion model.
+    /// ILQ pre-training: steps done of the behavior diffusion model (its last checkpoint).
     Diffusion { step: usize, steps: usize },
+    /// ILQ pre-training: drawing the diffusion model's M samples per dataset state.
+    Samples,
     /// Gradient steps done, and the training speed of the last logged interval.
     Training { step: usize, steps: usize, steps_per_s: Option<f64> },
     Finished { steps: usize, final_score: f64 },
@@ -456,6 +458,7 @@ impl std::fmt::Display for Progress {
             Progress::Starting => write!(f, "starting"),
             Progress::Dynamics { epochs, max_epochs } => write!(f, "dynamics ensemble, epoch {epochs} of at most {max_epochs}"),
             Progress::Diffusion { step, steps } => write!(f, "behavior diffusion model, step {step} of {steps}"),
+            Progress::Samples => write!(f, "drawing the behavior samples"),
             Progress::Training { step, steps, steps_per_s } => {
                 write!(f, "step {step} of {steps}")?;
                 match steps_per_s {
@@ -497,6 +500,13 @@ pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
         }
         if let Some(epochs) = EpochCheckpoint::saved_epochs(&pre)? {
             return Ok(Progress::Dynamics { epochs, max_epochs: c.dynamics.max_epochs });
+        }
+        // Finished stages before the next one's first checkpoint.
+        if pre.join("diffusion.safetensors").is_file() {
+            return Ok(Progress::Samples);
+        }
+        if pre.join("dynamics.safetensors").is_file() {
+            return Ok(Progress::Diffusion { step: 0, steps: c.diffusion.train_steps });
         }
     }
     Ok(Progress::Starting)

@@ -171,6 +171,11 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
     for f in ["dynamics.safetensors", "dynamics.key.json", "diffusion.safetensors", "diffusion.key.json", "behavior_samples.key.json"] {
         std::fs::copy(straight.join("pretrained").join(f), restaged.join("pretrained").join(f)).unwrap();
     }
+    // Between finished stages and the next checkpoint, progress names the next stage.
+    assert_eq!(train::progress(&restaged).unwrap(), Progress::Starting, "no run.json yet");
+    std::fs::copy(straight.join("run.json"), restaged.join("run.json")).unwrap();
+    std::fs::copy(straight.join("config.toml"), restaged.join("config.toml")).unwrap();
+    assert_eq!(train::progress(&restaged).unwrap(), Progress::Samples);
     train::train(&request(Algo::Ilq, &restaged, 200)).unwrap();
     same_state(&straight, &restaged);
 }
