@@ -43,37 +43,23 @@ pub fn discounted_returns(rewards: &[f64], episode: &[usize], gamma: f64) -> Vec
     g
 }
 
-/// The twin critics saved as `critic.w{i}` `[2, in, out]` / `critic.b{i}` in a run checkpoint.
-fn critics(t: &Tensors, input: i64) -> anyhow::Result<(VarStore, Mlp)> {
-    let mut widths = Vec::new();
-    while let Some(w) = t.tensors.get(&format!("critic.w{}", widths.len())) {
-        widths.push(w.size());
-    }
-    if widths.is_empty() || widths[0].len() != 3 || widths[0][1] != input {
-        bail!("{}: expected twin critics `critic.w0` of shape [2, {input}, hidden], found {:?}", t.path.display(), widths.first());
-    }
-    let hidden: Vec<i64> = widths[..widths.len() - 1].iter().map(|s| s[2]).collect();
-    let vs = VarStore::new(Device::Cpu);
-    let net = Mlp::relu(&vs, input, &hidden, 1, Some(2));
-    t.load_into(&vs, "critic.")?;
-    Ok((vs, net))
-}
-
 /// Evaluates the critics of the run in `run_dir` (its latest checkpoint) on `trace_path`, a trace
 /// of that run's exported policy.
 pub fn check(run_dir: &Path, trace_path: &Path) -> anyhow::Result<ValueCheck> {
     let origin = RunOrigin::read(run_dir)?.with_context(|| format!("{}: no run.json or summary.json (not a run folder)", run_dir.display()))?;
     let cfg = AlgoConfig::read(origin.algorithm, &run_dir.join("config.toml"))?;
-    let gamma = match &cfg {
-        AlgoConfig::Ilq(c) => c.gamma,
-        AlgoConfig::Td3bc(c) => c.gamma,
-        AlgoConfig::Iql(c) => c.gamma,
+    let (gamma, hidden) = match &cfg {
+        AlgoConfig::Ilq(c) => (c.gamma, &c.hidden),
+        AlgoConfig::Td3bc(c) => (c.gamma, &c.hidden),
+        AlgoConfig::Iql(c) => (c.gamma, &c.hidden),
         AlgoConfig::Bc(_) => bail!("{}: bc learns no critic", run_dir.display()),
     };
     let (o, a) = (origin.env.obs_dim(), origin.env.act_dim());
     let trace = Trace::read(trace_path, o, a)?;
-    let state = Tensors::load(&run_dir.join("state.safetensors"))?;
-    let (_vs, net) = critics(&state, (o + a) as i64)?;
+    // The twin critics as the learners build them; loading checks every shape.
+    let vs = VarStore::new(Device::Cpu);
+    let net = Mlp::relu(&vs, (o + a) as i64, hidden, 1, Some(2));
+    Tensors::load(&run_dir.join("state.safetensors"))?.load_into(&vs, "critic.")?;
     // The critics see states as the policy does: normalised by the statistics it was exported with.
     let policy = Tensors::load(&run_dir.join("policy.safetensors"))?;
     let (mean, std) = (policy.get("obs_mean", &[o as i64])?, policy.get("obs_std", &[o as i64])?);
@@ -89,18 +75,16 @@ pub fn check(run_dir: &Path, trace_path: &Path) -> anyhow::Result<ValueCheck> {
     }
     let g = discounted_returns(&trace.reward, &trace.episode, gamma);
     let starts: Vec<usize> = (0..trace.steps()).filter(|&t| t == 0 || trace.episode[t - 1] != trace.episode[t]).collect();
-    let mean = |v: &[f64], idx: &mut dyn Iterator<Item = usize>| {
-        let (s, k) = idx.fold((0.0, 0usize), |(s, k), i| (s + v[i], k + 1));
-        s / k.max(1) as f64
-    };
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let at_starts = |v: &[f64]| mean(&starts.iter().map(|&t| v[t]).collect::<Vec<_>>());
     Ok(ValueCheck {
         gamma,
         episodes: starts.len(),
         terminated_episodes: trace.terminated.iter().filter(|&&d| d).count(),
-        q_start: mean(&q, &mut starts.iter().copied()),
-        return_start: mean(&g, &mut starts.iter().copied()),
-        q_mean: mean(&q, &mut (0..q.len())),
-        return_mean: mean(&g, &mut (0..g.len())),
+        q_start: at_starts(&q),
+        return_start: at_starts(&g),
+        q_mean: mean(&q),
+        return_mean: mean(&g),
     })
 }
 
