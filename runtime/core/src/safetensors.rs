@@ -190,6 +190,11 @@ impl<'a> SafeTensors<'a> {
         self.metadata.iter().find(|(k, _)| *k == key).map(|(_, v)| *v)
     }
 
+    /// Every `__metadata__` entry, in file order.
+    pub fn metadata_entries(&self) -> impl Iterator<Item = (&'a str, &'a str)> + '_ {
+        self.metadata.iter().copied()
+    }
+
     /// The f32 elements of `tensor`, viewed in place (the data must be 4-byte aligned in
     /// memory) and checked to be finite.
     pub fn f32s(&self, tensor: &str) -> Result<(&'a [f32], &TensorInfo), Error> {

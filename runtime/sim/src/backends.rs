@@ -1,6 +1,7 @@
 //! Exported policies (`ilq export`) as [`Policy`]s for the closed loop: the `ilq-core` runtime
 //! (no allocation per step) and ONNX Runtime (through `ort`, one intra-op thread).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -38,6 +39,14 @@ pub fn sibling(path: &Path, ext: &str) -> PathBuf {
             PathBuf::from(s)
         }
     }
+}
+
+/// The `__metadata__` of an exported policy file (what produced it: algorithm, step, dataset,
+/// commit, ...), read by the same parser as the runtime's.
+pub fn exported_metadata(path: &Path) -> Result<BTreeMap<String, String>, BackendError> {
+    let bytes = std::fs::read(path).map_err(|error| BackendError::Io { path: path.into(), error })?;
+    let st = ilq_core::SafeTensors::parse(&bytes).map_err(|error| BackendError::Core { path: path.into(), error })?;
+    Ok(st.metadata_entries().map(|(k, v)| (k.to_string(), v.to_string())).collect())
 }
 
 /// An exported policy run by `ilq-core`, owning the aligned bytes it borrows from.

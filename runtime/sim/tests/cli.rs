@@ -18,6 +18,7 @@ fn json_report_of_a_random_policy() {
     let v = last_json(&out);
     assert_eq!(v["env"], "hopper");
     assert_eq!(v["episodes"], 3);
+    assert!(v["metadata"].is_null(), "a built-in policy has no file to describe it: {}", v["metadata"]);
     for key in ["return_mean", "return_std", "score_mean", "score_std", "latency_p50_us", "latency_p99_us"] {
         assert!(v[key].as_f64().unwrap().is_finite(), "{key}");
     }
@@ -88,8 +89,11 @@ fn published_ilq_policies_score_what_their_runs_logged() {
         let seed = summary["eval_seed"].to_string();
         let out = ilq_eval(&["--policy", path.to_str().unwrap(), "--env", &task, "--seed", &seed, "--json"]);
         assert!(out.status.success(), "{task}: {}", String::from_utf8_lossy(&out.stderr));
-        let score = last_json(&out)["score_mean"].as_f64().unwrap();
+        let v = last_json(&out);
+        let score = v["score_mean"].as_f64().unwrap();
         assert!((score - logged).abs() < 1e-3, "{task}: ilq-eval scores {score}, the run logged {logged}");
+        let steps = summary["steps"].to_string();
+        assert_eq!((v["metadata"]["algorithm"].as_str(), v["metadata"]["step"].as_str()), (Some("ilq"), Some(steps.as_str())), "{task}: what ilq-eval says it ran");
         checked += 1;
     }
     assert!(checked >= 1, "models/ilq/ holds the published ILQ policies");

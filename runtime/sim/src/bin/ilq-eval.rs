@@ -1,5 +1,6 @@
 //! `ilq-eval`: closed-loop evaluation of a policy in a D4RL locomotion env.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -44,11 +45,19 @@ struct Args {
     trace: Option<PathBuf>,
 }
 
-/// The policy and the name of the backend that runs it.
-fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow::Result<(Box<dyn Policy>, &'static str)> {
+/// What `--policy` names: the policy, the backend that runs it, and (for an exported policy)
+/// the metadata of its `.safetensors` file, which the ONNX file's export wrote beside it.
+struct Loaded {
+    policy: Box<dyn Policy>,
+    backend: &'static str,
+    metadata: Option<BTreeMap<String, String>>,
+}
+
+fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow::Result<Loaded> {
+    let builtin = |policy: Box<dyn Policy>| Ok(Loaded { policy, backend: "builtin", metadata: None });
     match spec {
-        "random" => return Ok((Box::new(UniformRandom::new(seed ^ 0x9e37_79b9_7f4a_7c15)), "builtin")),
-        "zero" => return Ok((Box::new(Zero), "builtin")),
+        "random" => return builtin(Box::new(UniformRandom::new(seed ^ 0x9e37_79b9_7f4a_7c15))),
+        "zero" => return builtin(Box::new(Zero)),
         _ => {}
     }
     let ext = match backend {
@@ -60,11 +69,11 @@ fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow
     if !file.exists() {
         bail!("--policy `{spec}`: expected `random`, `zero` or an exported policy (PREFIX, PREFIX.safetensors or PREFIX.onnx), and {} does not exist", file.display());
     }
-    Ok(if backend == "onnx" {
-        (Box::new(OnnxPolicy::load(&file, env)?), "onnx")
-    } else {
-        (Box::new(RuntimePolicy::load(&file, env)?), "runtime")
-    })
+    let (policy, backend): (Box<dyn Policy>, _) =
+        if backend == "onnx" { (Box::new(OnnxPolicy::load(&file, env)?), "onnx") } else { (Box::new(RuntimePolicy::load(&file, env)?), "runtime") };
+    let weights = backends::sibling(&file, "safetensors");
+    let metadata = weights.exists().then(|| backends::exported_metadata(&weights)).transpose()?;
+    Ok(Loaded { policy, backend, metadata })
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
@@ -73,7 +82,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     }
     let kind: EnvKind = args.env.parse()?;
     let mjcf_dir = args.mjcf_dir.unwrap_or_else(ilq_sim::env::default_mjcf_dir);
-    let (mut policy, backend) = policy_from_arg(&args.policy, &args.backend, kind, args.seed)?;
+    let Loaded { mut policy, backend, metadata } = policy_from_arg(&args.policy, &args.backend, kind, args.seed)?;
     let mut env = seeded_env(kind, &mjcf_dir, args.seed)?;
     let mut trace = args.trace.as_ref().map(|_| TraceCsv::new(kind));
     let report = evaluate_traced(&mut env, policy.as_mut(), args.episodes, &mut |r| {
@@ -106,6 +115,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             "env": kind.name(),
             "policy": report.policy,
             "backend": backend,
+            "metadata": metadata,
             "episodes": args.episodes,
             "seed": args.seed,
             "returns": report.returns,
