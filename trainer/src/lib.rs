@@ -27,6 +27,7 @@ pub mod report;
 pub mod rng;
 pub mod run_lock;
 pub mod sac;
+pub mod stage_cache;
 pub mod system;
 pub mod td3bc;
 pub mod train;

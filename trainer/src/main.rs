@@ -15,7 +15,7 @@ use ilq_trainer::dataset::D4rlData;
 use ilq_trainer::export::ExportedPolicy;
 use ilq_trainer::learner::{Algo, AlgoConfig};
 use ilq_trainer::train::TrainRequest;
-use ilq_trainer::{malloc, system};
+use ilq_trainer::{malloc, stage_cache, system};
 use tch::{Kind, Tensor};
 
 #[derive(Parser)]
@@ -57,38 +57,7 @@ enum Command {
         quiet: bool,
     },
     /// Train offline on a D4RL-format dataset (resumes when OUT holds a run).
-    Train {
-        #[arg(long, required_unless_present = "resume")]
-        dataset: Option<PathBuf>,
-        #[arg(long, required_unless_present = "resume")]
-        env: Option<String>,
-        /// bc, td3bc, iql or ilq.
-        #[arg(long, default_value = "ilq", conflicts_with = "resume")]
-        algo: Algo,
-        /// A TOML file of the algorithm's config fields (for ILQ e.g.
-        /// trainer/configs/hopper-medium.toml; the paper defaults otherwise).
-        #[arg(long, conflicts_with = "resume")]
-        config: Option<PathBuf>,
-        /// Continue the run in this folder (a killed or --stop-after run) with the dataset, env,
-        /// seed and config it was started with; --steps may extend it.
-        #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["dataset", "env", "out", "seed"])]
-        resume: Option<PathBuf>,
-        /// Gradient steps (default: the config's run.steps, 1e6).
-        #[arg(long)]
-        steps: Option<usize>,
-        /// Stop at the first checkpoint at or after this step; the same command resumes.
-        #[arg(long)]
-        stop_after: Option<usize>,
-        /// [default: 0]
-        #[arg(long)]
-        seed: Option<u64>,
-        /// Run folder: run.json, config.toml, metrics.csv, state.*, pretrained/,
-        /// policy.{safetensors,onnx}, score.svg, q_values.svg.
-        #[arg(long, required_unless_present = "resume")]
-        out: Option<PathBuf>,
-        #[arg(long)]
-        quiet: bool,
-    },
+    Train(TrainArgs),
     /// The results table (into the report markers of OUT) and per-task score curves of every
     /// finished run under RUNS/<task>/<algo>-seed<S>/.
     Report {
@@ -282,21 +251,51 @@ fn collect_cmd(env: String, level: String, out: PathBuf, transitions: Option<usi
     Ok(())
 }
 
+#[derive(clap::Args)]
 struct TrainArgs {
+    #[arg(long, required_unless_present = "resume")]
     dataset: Option<PathBuf>,
+    #[arg(long, required_unless_present = "resume")]
     env: Option<String>,
+    /// bc, td3bc, iql or ilq.
+    #[arg(long, default_value = "ilq", conflicts_with = "resume")]
     algo: Algo,
+    /// A TOML file of the algorithm's config fields (for ILQ e.g.
+    /// trainer/configs/hopper-medium.toml; the paper defaults otherwise).
+    #[arg(long, conflicts_with = "resume")]
     config: Option<PathBuf>,
+    /// Continue the run in this folder (a killed or --stop-after run) with the dataset, env,
+    /// seed and config it was started with; --steps may extend it.
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["dataset", "env", "out", "seed"])]
     resume: Option<PathBuf>,
+    /// Gradient steps (default: the config's run.steps, 1e6).
+    #[arg(long)]
     steps: Option<usize>,
+    /// Stop at the first checkpoint at or after this step; the same command resumes.
+    #[arg(long)]
     stop_after: Option<usize>,
+    /// [default: 0]
+    #[arg(long)]
     seed: Option<u64>,
+    /// Run folder: run.json, config.toml, metrics.csv, state.*, pretrained/,
+    /// policy.{safetensors,onnx}, score.svg, q_values.svg.
+    #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
+    #[arg(long)]
     quiet: bool,
+    /// Cache of ILQ's pre-trained stages (dynamics ensemble, behavior diffusion model, its
+    /// samples) shared between run folders, so a second run on the same data and seed (an
+    /// ablation, another eta) reuses them [default: $ILQ_PRETRAINED_CACHE, else
+    /// $XDG_CACHE_HOME/ilq/pretrained, else ~/.cache/ilq/pretrained].
+    #[arg(long, value_name = "DIR")]
+    pretrained_cache: Option<PathBuf>,
+    /// Only the run folder's own pretrained/ is reused.
+    #[arg(long, conflicts_with = "pretrained_cache")]
+    no_pretrained_cache: bool,
 }
 
 fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
-    let TrainArgs { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet } = args;
+    let TrainArgs { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet, pretrained_cache, no_pretrained_cache } = args;
     let (dataset, env, cfg, seed, out) = match resume {
         Some(dir) => {
             let (origin, cfg) = ilq_trainer::train::resume_request(&dir, steps)?;
@@ -314,7 +313,7 @@ fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
             (dataset.expect("clap requires --dataset"), env, cfg, seed.unwrap_or(0), out.expect("clap requires --out"))
         }
     };
-    let req = TrainRequest { dataset, env, config: cfg, seed, out, mjcf_dir: ilq_sim::env::default_mjcf_dir(), device: system::default_device(), progress: !quiet, stop_after };
+    let req = TrainRequest { dataset, env, config: cfg, seed, out, mjcf_dir: ilq_sim::env::default_mjcf_dir(), device: system::default_device(), progress: !quiet, stop_after, pretrained_cache: if no_pretrained_cache { None } else { pretrained_cache.or_else(stage_cache::default_shared_root) } };
     let score = ilq_trainer::train::train(&req).with_context(|| format!("training in {}", req.out.display()))?;
     println!("{}: final D4RL score (mean of the last 10 evaluations) {score:.1}", req.out.display());
     Ok(())
@@ -482,7 +481,7 @@ fn main() -> ExitCode {
         Command::ValueCheck { run, trace, json } => value_check_cmd(&run, &trace, json),
         Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
         Command::Report { runs, paper, out, plots } => report_cmd(&runs, &paper, &out, &plots),
-        Command::Train { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet } => train_cmd(TrainArgs { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet }),
+        Command::Train(args) => train_cmd(args),
         Command::Bench { updates: true, rounds, calls, json, .. } => updates_cmd(rounds, calls, json),
         Command::Bench { policy, env, rounds, calls, json, .. } => bench_cmd(&policy.expect("clap requires --policy"), env, rounds, calls, json),
     };

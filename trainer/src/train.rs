@@ -12,7 +12,6 @@ use anyhow::{bail, Context};
 use ilq_sim::eval::mean_std;
 use ilq_sim::EnvKind;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use tch::{Device, Tensor};
 
 use crate::bc::Bc;
@@ -26,6 +25,7 @@ use crate::iql::Iql;
 use crate::learner::{Algo, AlgoConfig, Learner};
 use crate::rng::{RngState, TrainRng};
 use crate::sac::Batch;
+use crate::stage_cache::{self, StageKey, Stages};
 use crate::td3bc::Td3Bc;
 
 pub struct TrainRequest {
@@ -40,6 +40,9 @@ pub struct TrainRequest {
     /// Stop at the first checkpoint at or after this step, as if killed there (a later call
     /// resumes): splits a long run into sessions without changing it.
     pub stop_after: Option<usize>,
+    /// The cache of ILQ pre-training stages shared between run folders (`stage_cache`); `None`:
+    /// only the run's own `pretrained/`.
+    pub pretrained_cache: Option<PathBuf>,
 }
 
 /// Where a run is: saved with its checkpoint, in `state.safetensors`'s metadata.
@@ -95,14 +98,6 @@ pub fn resume_request(run_dir: &Path, steps: Option<usize>) -> anyhow::Result<(R
     Ok((origin, config))
 }
 
-/// What a cached pre-training stage (`pretrained/<stage>.key.json`) must match to be reused.
-#[derive(Clone, Serialize, Deserialize, PartialEq)]
-struct StageKey {
-    dataset_sha256: String,
-    seed: u64,
-    config: serde_json::Value,
-}
-
 /// A partially trained diffusion model: the state saved with `diffusion-partial.safetensors`.
 #[derive(Serialize, Deserialize)]
 struct DiffusionProgress {
@@ -148,33 +143,13 @@ impl Data {
     }
 }
 
-fn sha256_file(path: &Path) -> anyhow::Result<String> {
-    use std::io::Read;
-    let mut f = std::fs::File::open(path).with_context(|| format!("{}", path.display()))?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f.read(&mut buf)?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
-    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
-}
-
-
-/// Whether `<stage>.safetensors` exists and `<stage>.key.json` matches `key`.
-fn stage_cached(dir: &Path, stage: &str, key: &StageKey) -> bool {
-    dir.join(format!("{stage}.safetensors")).is_file()
-        && std::fs::read_to_string(dir.join(format!("{stage}.key.json"))).ok().and_then(|s| serde_json::from_str::<StageKey>(&s).ok()).is_some_and(|k| k == *key)
-}
-
 /// The frozen models of Algorithm 1 lines 3-4 and the behavior samples they give. Each stage
-/// (dynamics, diffusion model, samples) is reused from `dir` when its key matches, else
-/// trained and saved there; the diffusion model also checkpoints during training. Every stage
-/// seeds its own weights and random stream, so a reused stage changes nothing downstream.
-fn pretrained(dir: &Path, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow::Result<(Dynamics, Tensor)> {
+/// (dynamics, diffusion model, samples) is reused when its key matches (`stage_cache`), else
+/// trained into the run's folder and shared; the diffusion model also checkpoints during
+/// training. Every stage seeds its own weights and random stream, so a reused stage changes
+/// nothing downstream.
+fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow::Result<(Dynamics, Tensor)> {
+    let dir = stages.run.as_path();
     let (o, a) = (req.env.obs_dim() as i64, req.env.act_dim() as i64);
     let key = |config: serde_json::Value| StageKey { dataset_sha256: dataset_sha256.to_string(), seed: req.seed, config };
     std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
@@ -183,7 +158,7 @@ fn pretrained(dir: &Path, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequ
     tch::manual_seed(req.seed as i64 ^ 0x5a5a);
     let mut dynamics = Dynamics::new(cfg.dynamics.clone(), o, a, req.device);
     let dyn_key = key(serde_json::to_value(&cfg.dynamics)?);
-    if stage_cached(dir, "dynamics", &dyn_key) {
+    if stages.find(&stage_cache::DYNAMICS, &dyn_key) {
         dynamics.load(&dir.join("dynamics.safetensors"))?;
         eprintln!("reusing the pre-trained dynamics ensemble in {}", dir.display());
     } else {
@@ -195,23 +170,27 @@ fn pretrained(dir: &Path, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequ
         crate::atomic::write_json(&dir.join("dynamics.key.json"), &dyn_key)?;
         // Only now: a kill before the key is written resumes from the last epoch, not epoch 0.
         epochs.remove();
+        stages.share(&stage_cache::DYNAMICS, &dyn_key);
     }
 
     let samples_key = key(serde_json::json!({ "diffusion": &cfg.diffusion, "m_samples": cfg.m_samples }));
     let samples_path = dir.join("behavior_samples.safetensors");
-    if stage_cached(dir, "behavior_samples", &samples_key) {
+    let diff_key = key(serde_json::to_value(&cfg.diffusion)?);
+    if stages.find(&stage_cache::SAMPLES, &samples_key) {
+        // The samples are not committed: the run's folder keeps the model that redraws them.
+        stages.find(&stage_cache::DIFFUSION, &diff_key);
         let t = Tensors::load(&samples_path)?;
         eprintln!("reusing the behavior samples in {}", dir.display());
         return Ok((dynamics, t.get("samples", &[data.n as i64, cfg.m_samples as i64, a])?.to_device(req.device)));
     }
     tch::manual_seed(req.seed as i64 ^ 0x5a5b);
     let mut diffusion = DiffusionBehavior::new(cfg.diffusion.clone(), o, a, req.device);
-    let diff_key = key(serde_json::to_value(&cfg.diffusion)?);
-    if stage_cached(dir, "diffusion", &diff_key) {
+    if stages.find(&stage_cache::DIFFUSION, &diff_key) {
         Tensors::load(&dir.join("diffusion.safetensors"))?.load_into(&diffusion.vs, "")?;
         eprintln!("reusing the behavior diffusion model in {}", dir.display());
     } else {
-        train_diffusion(dir, diff_key, &mut diffusion, req, data)?;
+        train_diffusion(dir, diff_key.clone(), &mut diffusion, req, data)?;
+        stages.share(&stage_cache::DIFFUSION, &diff_key);
     }
 
     // The behavior model is frozen from here on: sample its M actions per state once.
@@ -229,6 +208,7 @@ fn pretrained(dir: &Path, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequ
     let samples = Tensor::cat(&chunks, 0);
     checkpoint::save(&samples_path, &[("samples".to_string(), samples.shallow_clone())], &Default::default())?;
     crate::atomic::write_json(&dir.join("behavior_samples.key.json"), &samples_key)?;
+    stages.share(&stage_cache::SAMPLES, &samples_key);
     Ok((dynamics, samples))
 }
 
@@ -300,7 +280,9 @@ fn learner(req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow
             Box::new(Iql::new(c.clone(), o, a, dev))
         }
         AlgoConfig::Ilq(c) => {
-            let (dynamics, behavior) = pretrained(&req.out.join("pretrained"), &sha256_file(&req.dataset)?, c, req, data, transitions)?;
+            let stages = Stages { run: req.out.join("pretrained"), shared: req.pretrained_cache.clone() };
+            let sha = stage_cache::sha256_file(&req.dataset)?;
+            let (dynamics, behavior) = pretrained(&stages, &sha, c, req, data, transitions)?;
             seeded();
             Box::new(IlqRun { ilq: Ilq::new(c.clone(), o, a, dev), dynamics, behavior, healthy: req.env.healthy() })
         }
@@ -395,6 +377,12 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     bar.set_position(step as u64);
     let t0 = Instant::now();
     let mut interval = (Instant::now(), step);
+    let summary_path = req.out.join("summary.json");
+    if step >= run.steps && summary_path.is_file() {
+        // Finished before: its summary (the commit and wall time that trained it) stays.
+        bar.finish();
+        return Ok(final_score(&scores));
+    }
     while step < run.steps {
         let idx = rng.indices(data.n, cfg.batch_size(), req.device);
         let stats = learner.update(step, &data.batch(&idx), &idx, &mut rng);
@@ -427,7 +415,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     }
     bar.finish();
     let final_score = final_score(&scores);
-    crate::atomic::write_json(&req.out.join("summary.json"), &serde_json::json!({
+    crate::atomic::write_json(&summary_path, &serde_json::json!({
         "algorithm": algo.name(), "env": req.env.name(), "dataset": req.dataset.display().to_string(), "steps": step, "seed": req.seed,
         "final_score": final_score, "evaluations": scores.len(), "eval_scores": scores, "eval_seed": req.seed.wrapping_add(EVAL_SEED_OFFSET),
         "wall_seconds": wall_before + t0.elapsed().as_secs_f64(), "commit": crate::export::COMMIT,

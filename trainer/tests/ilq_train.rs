@@ -65,7 +65,7 @@ fn config(algo: Algo) -> AlgoConfig {
 const RUN: &str = "[run]\neval_every = 100\neval_episodes = 2\n";
 
 fn request(algo: Algo, out: &Path, steps: usize) -> TrainRequest {
-    TrainRequest { dataset: dataset(), env: EnvKind::Hopper, config: config(algo).with_steps(steps), seed: 4, out: out.to_path_buf(), mjcf_dir: ilq_sim::env::default_mjcf_dir(), device: tch::Device::Cpu, progress: false, stop_after: None }
+    TrainRequest { dataset: dataset(), env: EnvKind::Hopper, config: config(algo).with_steps(steps), seed: 4, out: out.to_path_buf(), mjcf_dir: ilq_sim::env::default_mjcf_dir(), device: tch::Device::Cpu, progress: false, stop_after: None, pretrained_cache: None }
 }
 
 /// libtorch's seed and thread count are process-wide: runs in parallel tests would interleave.
@@ -91,6 +91,11 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let score = train::train(&request(algo, &straight, 200)).unwrap();
     assert!(score.is_finite());
     assert_eq!(train::progress(&straight).unwrap(), Progress::Finished { steps: 200, final_score: score });
+    // Running a finished run again used to rewrite its summary with this binary's commit.
+    let summary = std::fs::read(straight.join("summary.json")).unwrap();
+    std::fs::write(straight.join("summary.json"), [&summary[..], b" "].concat()).unwrap();
+    assert_eq!(train::train(&request(algo, &straight, 200)).unwrap(), score);
+    assert_eq!(std::fs::read(straight.join("summary.json")).unwrap(), [&summary[..], b" "].concat(), "{algo}: the summary stays as it was");
     for f in ["run.json", "config.toml", "metrics.csv", "state.safetensors", "summary.json", "policy.safetensors", "policy.onnx", "score.svg"].iter().chain(extra_files) {
         assert!(straight.join(f).is_file(), "{algo}: {f}");
     }
@@ -178,6 +183,38 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
     assert_eq!(train::progress(&restaged).unwrap(), Progress::Samples);
     train::train(&request(Algo::Ilq, &restaged, 200)).unwrap();
     same_state(&straight, &restaged);
+}
+
+/// A second ILQ run on the same data and seed, in another folder, takes the pre-trained stages
+/// from the shared cache instead of training them: an ablation (its OOD target is not part of
+/// any stage's key) gets hard links to the very files the first run trained.
+#[test]
+fn a_second_ilq_run_reuses_the_shared_pretrained_stages() {
+    use std::os::unix::fs::MetadataExt;
+    let _serial = LIBTORCH.lock().unwrap_or_else(|e| e.into_inner());
+    tch::set_num_threads(1);
+    let cache = dir().join("shared-pretrained");
+    let (first, second) = (dir().join("ilq-shared-first"), dir().join("ilq-shared-ablation"));
+    train::train(&TrainRequest { pretrained_cache: Some(cache.clone()), ..request(Algo::Ilq, &first, 100) }).unwrap();
+    let stages_in = |cache: &Path| {
+        let mut names: Vec<String> = std::fs::read_dir(cache).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().split('-').next().unwrap().to_string()).collect();
+        names.sort();
+        names
+    };
+    assert_eq!(stages_in(&cache), ["behavior_samples", "diffusion", "dynamics"], "one folder per stage");
+    let mut ablation = TrainRequest { pretrained_cache: Some(cache.clone()), ..request(Algo::Ilq, &second, 100) };
+    if let AlgoConfig::Ilq(c) = &mut ablation.config {
+        c.ood_target = ilq_trainer::ilq::OodTarget::LimitationOnly;
+    }
+    assert!(train::train(&ablation).unwrap().is_finite());
+    for f in ["dynamics.safetensors", "dynamics.json", "diffusion.safetensors", "behavior_samples.safetensors"] {
+        let inode = |run: &Path| std::fs::metadata(run.join("pretrained").join(f)).unwrap().ino();
+        assert_eq!(inode(&first), inode(&second), "{f}: linked from the cache, not trained again");
+    }
+    // A run whose stages predate the cache shares them when it resumes.
+    let later = dir().join("shared-pretrained-later");
+    train::train(&TrainRequest { pretrained_cache: Some(later.clone()), ..request(Algo::Ilq, &first, 200) }).unwrap();
+    assert_eq!(stages_in(&later), ["behavior_samples", "diffusion", "dynamics"]);
 }
 
 #[test]
