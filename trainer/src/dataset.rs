@@ -125,17 +125,17 @@ impl Reader<'_> {
             ([n], None) => (*n, 1),
             ([n, 1], None) => (*n, 1),
             ([n, w], Some(want)) if *w == want => (*n, *w),
-            ([n, w], Some(want)) if want == 0 => (*n, *w),
+            ([n, w], Some(0)) => (*n, *w),
             (_, None) => return Err(shape_err(self.path, key, shape, "(N,)".into())),
             (_, Some(want)) => {
                 let expected = if want == 0 { "(N, D)".to_string() } else { format!("(N, {want})") };
                 return Err(shape_err(self.path, key, shape, expected));
             }
         };
-        if let Some(rows) = rows {
-            if n != rows {
-                return Err(shape_err(self.path, key, shape, format!("{rows} rows like `observations`")));
-            }
+        if let Some(rows) = rows
+            && n != rows
+        {
+            return Err(shape_err(self.path, key, shape, format!("{rows} rows like `observations`")));
         }
         let values: Vec<T> = ds.read_raw().map_err(|e| self.read_err(key, e))?;
         if let Some(i) = values.iter().position(|v| !(*v).into().is_finite()) {
@@ -170,10 +170,10 @@ impl Reader<'_> {
                 let key = format!("{prefix}/{name}");
                 if let Ok(sub) = g.group(&name) {
                     stack.push((key, sub));
-                } else if let Ok(ds) = g.dataset(&name) {
-                    if let Some(v) = scalar_text(&ds) {
-                        out.insert(key, v);
-                    }
+                } else if let Ok(ds) = g.dataset(&name)
+                    && let Some(v) = scalar_text(&ds)
+                {
+                    out.insert(key, v);
                 }
             }
         }

@@ -316,7 +316,7 @@ mod tests {
     fn imagined_falls_are_terminal_as_the_env_says() {
         use ilq_sim::EnvKind;
         // Hopper observations [z, angle, 9 more]: healthy; too low; tilted; a joint at 150; NaN.
-        let mut rows = vec![[1.2, 0.05, 0.0]; 5];
+        let mut rows = [[1.2, 0.05, 0.0]; 5];
         rows[1][0] = 0.6;
         rows[2][1] = -0.3;
         rows[3][2] = 150.0;

@@ -135,6 +135,8 @@ impl std::fmt::Display for Algo {
 }
 
 /// One algorithm's complete configuration.
+// One value per run: the size of ILQ's variant costs nothing worth a Box.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug, PartialEq)]
 pub enum AlgoConfig {
     Bc(BcConfig),

@@ -147,7 +147,7 @@ impl Td3Bc {
         let q_sa = q(&self.critic, &b.obs, &b.act);
         let critic_loss = (&q_sa - y.unsqueeze(0)).square().mean_dim(1, false, Kind::Float).sum(Kind::Float);
         self.critic_opt.backward_step(&critic_loss);
-        if step % self.cfg.policy_freq == 0 {
+        if step.is_multiple_of(self.cfg.policy_freq) {
             let (actor, critic, opt, alpha) = (&self.actor, &self.critic, &mut self.actor_opt, self.cfg.alpha);
             let loss = without_weight_grads(&self.critic_vs, || {
                 let pi = actor.forward(&b.obs).tanh();
