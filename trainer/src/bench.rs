@@ -166,11 +166,13 @@ pub struct UpdateRow {
 
 /// ms per gradient step of ILQ (batch 256, M samples, 7-member dynamics, 3x256 twin critics and
 /// actor), of SAC with the same network sizes, of the behavior-policy SAC (2x256, rlkit's) and of
-/// the baselines BC, TD3+BC and IQL with their papers' sizes, interleaved in rounds, on random
-/// data of the halfcheetah/walker2d sizes (17 observations, 6 actions); and one GEMM of the
-/// largest shape ILQ multiplies, the machine's reference throughput.
+/// the baselines BC, TD3+BC and IQL with their papers' sizes and of ILQ's behavior diffusion model
+/// (its longest pre-training stage), interleaved in rounds, on random data of the
+/// halfcheetah/walker2d sizes (17 observations, 6 actions); and one GEMM of the largest shape ILQ
+/// multiplies, the machine's reference throughput.
 pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: usize) -> Vec<UpdateRow> {
     use crate::bc::{Bc, BcConfig};
+    use crate::diffusion::{DiffusionBehavior, DiffusionConfig};
     use crate::dynamics::{Dynamics, DynamicsConfig};
     use crate::ilq::{Ilq, IlqConfig, IlqRun};
     use crate::iql::{Iql, IqlConfig};
@@ -197,11 +199,13 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
         ("iql", Box::new(Iql::new(IqlConfig::default(), o, a, device))),
     ];
     let mut sacs = [("sac", Sac::new(SacConfig { hidden: cfg.hidden.clone(), ..SacConfig::default() }, o, a, device)), ("sac-2x256", Sac::new(SacConfig::default(), o, a, device))];
+    let mut diffusion = DiffusionBehavior::new(DiffusionConfig::default(), o, a, device);
     // The machine's reference: one GEMM of the limitation value's shape (2560 x 256 by 256 x 256).
     let gemm = (rng.normal(&[2560, 256], device), rng.normal(&[256, 256], device));
-    // One timed step of algorithm `i` (learners, then the SACs, then the GEMM), synchronised by
-    // reading a scalar back.
-    let names: Vec<&'static str> = learners.iter().map(|(n, _)| *n).chain(sacs.iter().map(|(n, _)| *n)).chain(["gemm-2560x256x256"]).collect();
+    // One timed step of algorithm `i` (learners, then the SACs, the diffusion model, the GEMM),
+    // synchronised by reading a scalar back.
+    let names: Vec<&'static str> = learners.iter().map(|(n, _)| *n).chain(sacs.iter().map(|(n, _)| *n)).chain(["diffusion-behavior", "gemm-2560x256x256"]).collect();
+    let diffusion_at = learners.len() + sacs.len();
     let count = names.len();
     let mut step = |i: usize, k: usize, rng: &mut TrainRng| -> f64 {
         let t0 = Instant::now();
@@ -209,6 +213,8 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
             l.update(k, &b, &idx, rng).swap_remove(0)
         } else if let Some((_, s)) = sacs.get_mut(i - learners.len()) {
             s.update(&b, rng).critic_loss
+        } else if i == diffusion_at {
+            tch::Tensor::from(diffusion.train_step(&b.obs, &b.act, rng))
         } else {
             gemm.0.matmul(&gemm.1).sum(tch::Kind::Float)
         };

@@ -340,7 +340,9 @@ fn updates_cmd(rounds: usize, calls: usize, json: bool) -> anyhow::Result<()> {
     for r in &rows {
         println!("{:>9}: p50 {:.2} ms/step, p90 {:.2} ms ({} threads, {} steps)", r.algorithm, r.p50_ms, r.p90_ms, r.threads, r.steps);
     }
-    println!("ilq / sac (same sizes): {:.2}", rows[0].p50_ms / rows[1].p50_ms);
+    let p50 = |name: &str| rows.iter().find(|r| r.algorithm == name).map(|r| r.p50_ms).expect("bench::updates times ilq and sac");
+    // It divided by the second row, which is BC's, since the baselines joined the bench.
+    println!("ilq / sac (same sizes): {:.2}", p50("ilq") / p50("sac"));
     if json {
         println!("{}", serde_json::to_string(&rows)?);
     }

@@ -72,3 +72,17 @@ fn bad_arguments_are_refused_clearly() {
     assert_refused(&["dataset", "info", "/nonexistent.hdf5"], "/nonexistent.hdf5: no such file");
     assert_refused(&["behavior", "train", "--env", "hopper", "--out", "/tmp/x", "--checkpoint-every", "0"], "--checkpoint-every must be at least 1");
 }
+
+/// `ilq bench --updates` times one step of everything results/updates.md compares.
+#[test]
+fn bench_updates_times_every_algorithm() {
+    let out = ilq(&["--threads", "1", "bench", "--updates", "--rounds", "1", "--calls", "1", "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rows: Vec<serde_json::Value> = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
+    let names: Vec<&str> = rows.iter().map(|r| r["algorithm"].as_str().unwrap()).collect();
+    assert_eq!(names, ["ilq", "bc", "td3bc", "iql", "sac", "sac-2x256", "diffusion-behavior", "gemm-2560x256x256"]);
+    assert!(rows.iter().all(|r| r["p50_ms"].as_f64().unwrap() > 0.0 && r["threads"] == 1), "{rows:?}");
+    let p50 = |i: usize| rows[i]["p50_ms"].as_f64().unwrap();
+    let ratio: f64 = String::from_utf8_lossy(&out.stdout).lines().find_map(|l| l.strip_prefix("ilq / sac (same sizes): ")).unwrap().parse().unwrap();
+    assert!((ratio - p50(0) / p50(4)).abs() < 0.01, "the ratio printed is ILQ's step over SAC's: {ratio}");
+}
