@@ -4,6 +4,11 @@ fn main() {
     build_rpath::bake(&["DEP_TCH_LIBTORCH_LIB", "MUJOCO_DYNAMIC_LINK_DIR", "ILQ_HDF5_LIB_DIR"]);
     onnx_bindings();
     commit();
+    // The default cache of ILQ's pre-trained stages: this checkout's .cache/pretrained.
+    println!("cargo::rerun-if-env-changed=ILQ_PRETRAINED_CACHE");
+    if let Ok(dir) = std::env::var("ILQ_PRETRAINED_CACHE") {
+        println!("cargo::rustc-env=ILQ_DEFAULT_PRETRAINED_CACHE={dir}");
+    }
 }
 
 /// Rust types for ONNX's protobuf schema, compiled from the onnx.proto that tools/setup unpacks

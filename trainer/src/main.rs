@@ -285,8 +285,8 @@ struct TrainArgs {
     quiet: bool,
     /// Cache of ILQ's pre-trained stages (dynamics ensemble, behavior diffusion model, its
     /// samples) shared between run folders, so a second run on the same data and seed (an
-    /// ablation, another eta) reuses them [default: $ILQ_PRETRAINED_CACHE, else
-    /// $XDG_CACHE_HOME/ilq/pretrained, else ~/.cache/ilq/pretrained].
+    /// ablation, another eta) reuses them [default: $ILQ_PRETRAINED_CACHE, else this
+    /// checkout's .cache/pretrained].
     #[arg(long, value_name = "DIR")]
     pretrained_cache: Option<PathBuf>,
     /// Only the run folder's own pretrained/ is reused.

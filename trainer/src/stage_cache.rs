@@ -1,8 +1,8 @@
 //! ILQ's frozen pre-training stages (dynamics ensemble, diffusion behavior model, its behavior
 //! samples) are reused instead of retrained when their key (dataset SHA-256, seed, the stage's
 //! config) matches: from the run's own `pretrained/` folder (a resumed run), or from a cache
-//! shared by every run on this machine (a second run on the same data: an ablation, another eta
-//! or delta). A stage is its files plus `<stage>.key.json`, which is written last: a stage
+//! shared by the run folders of this checkout (a second run on the same data: an ablation,
+//! another eta or delta). A stage is its files plus `<stage>.key.json`, which is written last: a stage
 //! without its key is incomplete and never reused.
 
 use std::path::{Path, PathBuf};
@@ -35,12 +35,13 @@ impl Stage {
 }
 
 /// The shared cache of `ilq train` when `--pretrained-cache` does not name one:
-/// `$ILQ_PRETRAINED_CACHE`, else `$XDG_CACHE_HOME/ilq/pretrained`, else `~/.cache/ilq/pretrained`.
+/// `$ILQ_PRETRAINED_CACHE`, else this checkout's `.cache/pretrained` (set at build time by
+/// `.cargo/config.toml`, so nothing lands outside the checkout).
 pub fn default_shared_root() -> Option<PathBuf> {
-    let var = |k| std::env::var_os(k).filter(|v| !v.is_empty()).map(PathBuf::from);
-    var("ILQ_PRETRAINED_CACHE")
-        .or_else(|| var("XDG_CACHE_HOME").map(|d| d.join("ilq/pretrained")))
-        .or_else(|| var("HOME").map(|d| d.join(".cache/ilq/pretrained")))
+    std::env::var_os("ILQ_PRETRAINED_CACHE")
+        .filter(|v| !v.is_empty())
+        .map(PathBuf::from)
+        .or_else(|| option_env!("ILQ_DEFAULT_PRETRAINED_CACHE").map(PathBuf::from))
 }
 
 /// The stages of one run: its `pretrained/` folder, and the shared cache if there is one.
