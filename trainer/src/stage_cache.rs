@@ -91,7 +91,7 @@ impl Stages {
     }
 }
 
-/// Whether `dir` holds `stage`'s main file and a key equal to `key`.
+/// Whether `dir` holds all of `stage`'s files and a key equal to `key`.
 fn holds(dir: &Path, stage: &Stage, key: &StageKey) -> bool {
     stage.files.iter().all(|f| dir.join(f).is_file())
         && std::fs::read_to_string(dir.join(stage.key_file())).ok().and_then(|s| serde_json::from_str::<StageKey>(&s).ok()).is_some_and(|k| k == *key)

@@ -335,6 +335,11 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     } else {
         crate::atomic::write_json(&req.out.join("run.json"), &origin)?;
     }
+    // Finished before: nothing to load or train, and its summary (the commit and wall time that
+    // trained it) stays as it is.
+    if let Some(st) = saved_state.as_ref().filter(|st| st.step >= run.steps && req.out.join("summary.json").is_file()) {
+        return Ok(final_score(&st.eval_scores));
+    }
     let header = format!("# ilq train --algo {algo} --config config.toml: the resolved configuration of this run\n");
     crate::atomic::write(&config_path, (header + &cfg.to_toml()).as_bytes())?;
 
@@ -377,12 +382,6 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     bar.set_position(step as u64);
     let t0 = Instant::now();
     let mut interval = (Instant::now(), step);
-    let summary_path = req.out.join("summary.json");
-    if step >= run.steps && summary_path.is_file() {
-        // Finished before: its summary (the commit and wall time that trained it) stays.
-        bar.finish();
-        return Ok(final_score(&scores));
-    }
     while step < run.steps {
         let idx = rng.indices(data.n, cfg.batch_size(), req.device);
         let stats = learner.update(step, &data.batch(&idx), &idx, &mut rng);
@@ -415,7 +414,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     }
     bar.finish();
     let final_score = final_score(&scores);
-    crate::atomic::write_json(&summary_path, &serde_json::json!({
+    crate::atomic::write_json(&req.out.join("summary.json"), &serde_json::json!({
         "algorithm": algo.name(), "env": req.env.name(), "dataset": req.dataset.display().to_string(), "steps": step, "seed": req.seed,
         "final_score": final_score, "evaluations": scores.len(), "eval_scores": scores, "eval_seed": req.seed.wrapping_add(EVAL_SEED_OFFSET),
         "wall_seconds": wall_before + t0.elapsed().as_secs_f64(), "commit": crate::export::COMMIT,
@@ -489,7 +488,11 @@ pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
         if let Some(epochs) = EpochCheckpoint::saved_epochs(&pre)? {
             return Ok(Progress::Dynamics { epochs, max_epochs: c.dynamics.max_epochs });
         }
-        // Finished stages before the next one's first checkpoint.
+        // Finished stages before the next one's first checkpoint. The samples' key is written
+        // once they are drawn: from then on the run trains towards its first checkpoint.
+        if pre.join("behavior_samples.key.json").is_file() && pre.join("behavior_samples.safetensors").is_file() {
+            return Ok(Progress::Training { step: 0, steps: cfg.run().steps, steps_per_s: None });
+        }
         if pre.join("diffusion.safetensors").is_file() {
             return Ok(Progress::Samples);
         }

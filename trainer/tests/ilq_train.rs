@@ -181,6 +181,14 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
     std::fs::copy(straight.join("run.json"), restaged.join("run.json")).unwrap();
     std::fs::copy(straight.join("config.toml"), restaged.join("config.toml")).unwrap();
     assert_eq!(train::progress(&restaged).unwrap(), Progress::Samples);
+    // Once the samples are drawn, the run trains towards its first checkpoint (progress used to
+    // say "drawing the behavior samples" until then).
+    let drawn = dir().join("ilq-drawn");
+    std::fs::create_dir_all(drawn.join("pretrained")).unwrap();
+    for f in ["run.json", "config.toml", "pretrained/behavior_samples.key.json", "pretrained/behavior_samples.safetensors"] {
+        std::fs::copy(straight.join(f), drawn.join(f)).unwrap();
+    }
+    assert_eq!(train::progress(&drawn).unwrap(), Progress::Training { step: 0, steps: 200, steps_per_s: None });
     train::train(&request(Algo::Ilq, &restaged, 200)).unwrap();
     same_state(&straight, &restaged);
 }
