@@ -105,6 +105,10 @@ struct DiffusionProgress {
     step: usize,
     rng: RngState,
     optimizer_steps: Vec<i64>,
+    /// The speed since this process took up the stage, for `ilq progress`'s time left
+    /// (checkpoints written before it was added lack it).
+    #[serde(default)]
+    steps_per_s: Option<f64>,
 }
 
 /// Diffusion training checkpoints this often (it is the longest pre-training stage).
@@ -228,13 +232,15 @@ fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior,
     let bar = crate::progress::bar(cfg.train_steps as u64, req.progress);
     bar.set_position(step as u64);
     let mut last_loss = f64::NAN;
+    let (t0, first_step) = (std::time::Instant::now(), step);
     while step < cfg.train_steps {
         let idx = rng.indices(data.n, cfg.batch_size, req.device);
         last_loss = diffusion.train_step(&data.obs.index_select(0, &idx), &data.act.index_select(0, &idx), &mut rng);
         step += 1;
         bar.inc(1);
         if step % DIFFUSION_CHECKPOINT_EVERY == 0 && step < cfg.train_steps {
-            let progress = DiffusionProgress { key: key.clone(), step, rng: rng.state(), optimizer_steps: diffusion.optimizer_steps() };
+            let steps_per_s = Some((step - first_step) as f64 / t0.elapsed().as_secs_f64());
+            let progress = DiffusionProgress { key: key.clone(), step, rng: rng.state(), optimizer_steps: diffusion.optimizer_steps(), steps_per_s };
             checkpoint::save_with_state(&partial, &diffusion.state_tensors(), &progress)?;
         }
     }
@@ -430,8 +436,9 @@ pub enum Progress {
     Starting,
     /// ILQ pre-training: epochs done of the dynamics ensemble (early stopping may end it sooner).
     Dynamics { epochs: usize, max_epochs: usize },
-    /// ILQ pre-training: steps done of the behavior diffusion model (its last checkpoint).
-    Diffusion { step: usize, steps: usize },
+    /// ILQ pre-training: steps done of the behavior diffusion model (its last checkpoint), and
+    /// the speed up to it.
+    Diffusion { step: usize, steps: usize, steps_per_s: Option<f64> },
     /// ILQ pre-training: drawing the diffusion model's M samples per dataset state.
     Samples,
     /// Gradient steps done, and the training speed of the last logged interval.
@@ -444,17 +451,24 @@ impl std::fmt::Display for Progress {
         match self {
             Progress::Starting => write!(f, "starting"),
             Progress::Dynamics { epochs, max_epochs } => write!(f, "dynamics ensemble, epoch {epochs} of at most {max_epochs}"),
-            Progress::Diffusion { step, steps } => write!(f, "behavior diffusion model, step {step} of {steps}"),
+            Progress::Diffusion { step, steps, steps_per_s } => {
+                write!(f, "behavior diffusion model, step {step} of {steps}")?;
+                time_left(f, "pre-training", steps - step, *steps_per_s)
+            }
             Progress::Samples => write!(f, "drawing the behavior samples"),
             Progress::Training { step, steps, steps_per_s } => {
                 write!(f, "step {step} of {steps}")?;
-                match steps_per_s {
-                    Some(sps) if *sps > 0.0 => write!(f, ", about {:.1} h of training left at {sps:.1} steps/s", (steps - step) as f64 / sps / 3600.0),
-                    _ => Ok(()),
-                }
+                time_left(f, "training", steps - step, *steps_per_s)
             }
             Progress::Finished { steps, final_score } => write!(f, "finished {steps} steps, final score {final_score:.1}"),
         }
+    }
+}
+
+fn time_left(f: &mut std::fmt::Formatter, stage: &str, steps_left: usize, steps_per_s: Option<f64>) -> std::fmt::Result {
+    match steps_per_s {
+        Some(sps) if sps > 0.0 => write!(f, ", about {:.1} h of {stage} left at {sps:.1} steps/s", steps_left as f64 / sps / 3600.0),
+        _ => Ok(()),
     }
 }
 
@@ -483,7 +497,7 @@ pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
     let pre = dir.join("pretrained");
     if let AlgoConfig::Ilq(c) = &cfg {
         if let Some(p) = checkpoint::read_state::<DiffusionProgress>(&pre.join("diffusion-partial.safetensors"))? {
-            return Ok(Progress::Diffusion { step: p.step, steps: c.diffusion.train_steps });
+            return Ok(Progress::Diffusion { step: p.step, steps: c.diffusion.train_steps, steps_per_s: p.steps_per_s });
         }
         if let Some(epochs) = EpochCheckpoint::saved_epochs(&pre)? {
             return Ok(Progress::Dynamics { epochs, max_epochs: c.dynamics.max_epochs });
@@ -497,7 +511,7 @@ pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
             return Ok(Progress::Samples);
         }
         if pre.join("dynamics.safetensors").is_file() {
-            return Ok(Progress::Diffusion { step: 0, steps: c.diffusion.train_steps });
+            return Ok(Progress::Diffusion { step: 0, steps: c.diffusion.train_steps, steps_per_s: None });
         }
     }
     Ok(Progress::Starting)

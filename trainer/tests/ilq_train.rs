@@ -193,6 +193,18 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
     same_state(&straight, &restaged);
 }
 
+/// `ilq progress` gives the time left of the stage a run is in, at the speed its checkpoint
+/// recorded (the diffusion stage used to give none).
+#[test]
+fn progress_gives_the_time_left_of_the_diffusion_stage_and_of_training() {
+    let diffusion = Progress::Diffusion { step: 120_000, steps: 300_000, steps_per_s: Some(50.0) };
+    assert_eq!(diffusion.to_string(), "behavior diffusion model, step 120000 of 300000, about 1.0 h of pre-training left at 50.0 steps/s");
+    let training = Progress::Training { step: 30_000, steps: 100_000, steps_per_s: Some(9.0) };
+    assert_eq!(training.to_string(), "step 30000 of 100000, about 2.2 h of training left at 9.0 steps/s");
+    let unknown = Progress::Diffusion { step: 0, steps: 300_000, steps_per_s: None };
+    assert_eq!(unknown.to_string(), "behavior diffusion model, step 0 of 300000");
+}
+
 /// A second ILQ run on the same data and seed, in another folder, takes the pre-trained stages
 /// from the shared cache instead of training them: an ablation (its OOD target is not part of
 /// any stage's key) gets hard links to the very files the first run trained.
