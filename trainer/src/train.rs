@@ -111,8 +111,15 @@ struct DiffusionProgress {
     steps_per_s: Option<f64>,
 }
 
-/// Diffusion training checkpoints this often (it is the longest pre-training stage).
-const DIFFUSION_CHECKPOINT_EVERY: usize = 20_000;
+/// When the diffusion stage checkpoints (it is the longest pre-training stage).
+#[derive(Clone, Copy)]
+struct DiffusionCheckpoints {
+    every: usize,
+    /// Return at the first checkpoint at or after this step, as if killed there (the resume test).
+    stop_after: Option<usize>,
+}
+
+const DIFFUSION_CHECKPOINTS: DiffusionCheckpoints = DiffusionCheckpoints { every: 20_000, stop_after: None };
 
 /// The dataset on the device, as Q-learning transitions (states normalised if the algorithm
 /// does).
@@ -193,7 +200,7 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
         Tensors::load(&dir.join("diffusion.safetensors"))?.load_into(&diffusion.vs, "")?;
         eprintln!("reusing the behavior diffusion model in {}", dir.display());
     } else {
-        train_diffusion(dir, diff_key.clone(), &mut diffusion, req, data)?;
+        train_diffusion(dir, diff_key.clone(), &mut diffusion, data, (req.seed, req.device, req.progress), DIFFUSION_CHECKPOINTS)?;
         stages.share(&stage_cache::DIFFUSION, &diff_key);
     }
 
@@ -217,10 +224,10 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
 }
 
 /// Eq. 8's training of the behavior model, resumable from `diffusion-partial.*`.
-fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior, req: &TrainRequest, data: &Data) -> anyhow::Result<()> {
+fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior, data: &Data, (seed, device, progress): (u64, Device, bool), checkpoints: DiffusionCheckpoints) -> anyhow::Result<()> {
     let cfg = diffusion.cfg.clone();
     let partial = dir.join("diffusion-partial.safetensors");
-    let mut rng = TrainRng::new(req.seed ^ 0xd1ff_0001);
+    let mut rng = TrainRng::new(seed ^ 0xd1ff_0001);
     let mut step = 0;
     if let Some(p) = checkpoint::read_state::<DiffusionProgress>(&partial)?.filter(|p| p.key == key) {
         diffusion.load_state(&Tensors::load(&partial)?, &p.optimizer_steps)?;
@@ -229,19 +236,23 @@ fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior,
         eprintln!("resuming the behavior diffusion model at step {step}");
     }
     eprintln!("pre-training the behavior diffusion model ({} steps) ...", cfg.train_steps);
-    let bar = crate::progress::bar(cfg.train_steps as u64, req.progress);
+    let bar = crate::progress::bar(cfg.train_steps as u64, progress);
     bar.set_position(step as u64);
     let mut last_loss = f64::NAN;
     let (t0, first_step) = (std::time::Instant::now(), step);
     while step < cfg.train_steps {
-        let idx = rng.indices(data.n, cfg.batch_size, req.device);
+        let idx = rng.indices(data.n, cfg.batch_size, device);
         last_loss = diffusion.train_step(&data.obs.index_select(0, &idx), &data.act.index_select(0, &idx), &mut rng);
         step += 1;
         bar.inc(1);
-        if step % DIFFUSION_CHECKPOINT_EVERY == 0 && step < cfg.train_steps {
+        if step % checkpoints.every == 0 && step < cfg.train_steps {
             let steps_per_s = Some((step - first_step) as f64 / t0.elapsed().as_secs_f64());
             let progress = DiffusionProgress { key: key.clone(), step, rng: rng.state(), optimizer_steps: diffusion.optimizer_steps(), steps_per_s };
             checkpoint::save_with_state(&partial, &diffusion.state_tensors(), &progress)?;
+            if checkpoints.stop_after.is_some_and(|s| step >= s) {
+                bar.finish_and_clear();
+                return Ok(());
+            }
         }
     }
     bar.finish_and_clear();
@@ -520,3 +531,52 @@ pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
 /// Evaluation episodes use seed + this, so they never share initial states with anything the
 /// training seed drew; `ilq-eval --seed <seed + this>` reproduces the logged scores.
 pub const EVAL_SEED_OFFSET: u64 = 1_000_003;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::diffusion::DiffusionConfig;
+
+    /// A diffusion stage killed at a checkpoint resumes from it to exactly the model of an
+    /// uninterrupted one, and the checkpoint records its step and speed for `ilq progress`
+    /// (the stage checkpoints every 20,000 steps, so no run of the other tests ever wrote one).
+    #[test]
+    fn a_killed_diffusion_stage_resumes_exactly() {
+        tch::set_num_threads(1);
+        let n = 64;
+        let wave = |k: usize, f: f32| (0..n * k).map(|i| (i as f32 * f).sin()).collect::<Vec<f32>>();
+        let t = Transitions { obs_dim: 3, act_dim: 2, obs: wave(3, 0.37), act: wave(2, 0.71), rew: vec![0.0; n], next_obs: wave(3, 0.53), done: vec![0.0; n] };
+        let data = Data::new(&t, None, Device::Cpu);
+        let cfg = DiffusionConfig { hidden: 16, batch_size: 8, train_steps: 50, ..DiffusionConfig::default() };
+        let key = StageKey { dataset_sha256: "test".into(), seed: 3, config: serde_json::to_value(&cfg).unwrap() };
+        let root = std::env::temp_dir().join(format!("ilq-diffusion-resume-{}", std::process::id()));
+        let (straight_dir, killed_dir) = (root.join("straight"), root.join("killed"));
+        for d in [&straight_dir, &killed_dir] {
+            std::fs::create_dir_all(d).unwrap();
+        }
+        let mut straight = DiffusionBehavior::new(cfg.clone(), 3, 2, Device::Cpu);
+        let mut killed = DiffusionBehavior::new(cfg.clone(), 3, 2, Device::Cpu);
+        killed.vs.copy(&straight.vs).unwrap();
+        let every = |stop_after| DiffusionCheckpoints { every: 20, stop_after };
+        train_diffusion(&straight_dir, key.clone(), &mut straight, &data, (3, Device::Cpu, false), every(None)).unwrap();
+        assert!(!straight_dir.join("diffusion-partial.safetensors").exists(), "a finished stage leaves no partial checkpoint");
+
+        train_diffusion(&killed_dir, key.clone(), &mut killed, &data, (3, Device::Cpu, false), every(Some(30))).unwrap();
+        let partial = killed_dir.join("diffusion-partial.safetensors");
+        let p: DiffusionProgress = checkpoint::read_state(&partial).unwrap().expect("a partial checkpoint");
+        assert_eq!(p.step, 40);
+        assert!(p.steps_per_s.is_some_and(|s| s > 0.0), "{:?}", p.steps_per_s);
+        assert!(!killed_dir.join("diffusion.safetensors").exists());
+
+        // A fresh process: new weights, which the checkpoint replaces.
+        let mut resumed = DiffusionBehavior::new(cfg, 3, 2, Device::Cpu);
+        train_diffusion(&killed_dir, key, &mut resumed, &data, (3, Device::Cpu, false), every(None)).unwrap();
+        assert!(!partial.exists());
+        let (a, b) = (Tensors::load(&straight_dir.join("diffusion.safetensors")).unwrap(), Tensors::load(&killed_dir.join("diffusion.safetensors")).unwrap());
+        assert_eq!(a.tensors.len(), b.tensors.len());
+        for (name, x) in &a.tensors {
+            assert!(x.equal(&b.tensors[name]), "{name} differs after the resume");
+        }
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+}
