@@ -473,6 +473,9 @@ fn main() -> ExitCode {
     ilq_sim::sigpipe::restore_default();
     let malloc_tuned = malloc::tune();
     let cli = Cli::parse();
+    if matches!(cli.command, Command::Collect { .. }) {
+        collect::pin_cpu_kernels();
+    }
     system::set_threads(cli.threads);
     let result = match cli.command {
         Command::Info { json } => info(json, malloc_tuned),

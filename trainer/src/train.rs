@@ -64,6 +64,10 @@ pub struct RunOrigin {
     pub dataset: PathBuf,
     pub env: EnvKind,
     pub seed: u64,
+    /// The dataset file's bytes: a resume on a file regenerated or replaced since is refused
+    /// (runs started before it was recorded lack it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dataset_sha256: Option<String>,
 }
 
 impl RunOrigin {
@@ -280,7 +284,7 @@ fn state_stats(t: &Transitions) -> (Vec<f32>, Vec<f32>) {
 
 /// The learner `req.config` names, its frozen pre-trained parts built first for ILQ. Each
 /// network initialisation starts from libtorch's generator seeded with `--seed`.
-fn learner(req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow::Result<Box<dyn Learner>> {
+fn learner(req: &TrainRequest, dataset_sha256: &str, data: &Data, transitions: &Transitions) -> anyhow::Result<Box<dyn Learner>> {
     let (o, a, dev) = (req.env.obs_dim() as i64, req.env.act_dim() as i64, req.device);
     let seeded = || tch::manual_seed(req.seed as i64);
     Ok(match &req.config {
@@ -298,8 +302,7 @@ fn learner(req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow
         }
         AlgoConfig::Ilq(c) => {
             let stages = Stages { run: req.out.join("pretrained"), shared: req.pretrained_cache.clone() };
-            let sha = stage_cache::sha256_file(&req.dataset)?;
-            let (dynamics, behavior) = pretrained(&stages, &sha, c, req, data, transitions)?;
+            let (dynamics, behavior) = pretrained(&stages, dataset_sha256, c, req, data, transitions)?;
             seeded();
             Box::new(IlqRun { ilq: Ilq::new(c.clone(), o, a, dev), dynamics, behavior, healthy: req.env.healthy() })
         }
@@ -341,12 +344,20 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
             bail!("{}: the run was started with another configuration (see config.toml)", req.out.display());
         }
     }
-    let origin = RunOrigin { algorithm: algo, dataset: req.dataset.clone(), env: req.env, seed: req.seed };
+    let dataset_sha256 = stage_cache::sha256_file(&req.dataset).with_context(|| "the --dataset file".to_string())?;
+    let origin = RunOrigin { algorithm: algo, dataset: req.dataset.clone(), env: req.env, seed: req.seed, dataset_sha256: Some(dataset_sha256.clone()) };
     if let Some(saved) = RunOrigin::read(&req.out)? {
         if !saved.same_dataset(&req.dataset) || saved.algorithm != algo || saved.env != req.env || saved.seed != req.seed {
             bail!(
                 "{}: the run was started with --algo {} --dataset {} --env {} --seed {}, not --algo {algo} --dataset {} --env {} --seed {}",
                 req.out.display(), saved.algorithm, saved.dataset.display(), saved.env, saved.seed, req.dataset.display(), req.env, req.seed
+            );
+        }
+        // A regenerated file used to be taken silently: its ILQ stage checkpoints started over.
+        if let Some(started) = saved.dataset_sha256.as_ref().filter(|s| **s != dataset_sha256) {
+            bail!(
+                "{}: the run was started on {} with sha256 {started}, and that file now has sha256 {dataset_sha256} (regenerated or replaced since): put back the file it was started on, or train into another --out",
+                req.out.display(), req.dataset.display()
             );
         }
     } else {
@@ -371,7 +382,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     }
     let norm = cfg.normalize_states().then(|| state_stats(&transitions));
     let data = Data::new(&transitions, norm.as_ref(), req.device);
-    let mut learner = learner(req, &data, &transitions)?;
+    let mut learner = learner(req, &dataset_sha256, &data, &transitions)?;
     let names = learner.stat_names();
 
     let mut rng = TrainRng::new(req.seed);
@@ -432,7 +443,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     bar.finish();
     let final_score = final_score(&scores);
     crate::atomic::write_json(&req.out.join("summary.json"), &serde_json::json!({
-        "algorithm": algo.name(), "env": req.env.name(), "dataset": req.dataset.display().to_string(), "steps": step, "seed": req.seed,
+        "algorithm": algo.name(), "env": req.env.name(), "dataset": req.dataset.display().to_string(), "dataset_sha256": dataset_sha256, "steps": step, "seed": req.seed,
         "final_score": final_score, "evaluations": scores.len(), "eval_scores": scores, "eval_seed": req.seed.wrapping_add(EVAL_SEED_OFFSET),
         "wall_seconds": wall_before + t0.elapsed().as_secs_f64(), "commit": crate::export::COMMIT,
     }))?;

@@ -86,3 +86,30 @@ fn bench_updates_times_every_algorithm() {
     let ratio: f64 = String::from_utf8_lossy(&out.stdout).lines().find_map(|l| l.strip_prefix("ilq / sac (same sizes): ")).unwrap().parse().unwrap();
     assert!((ratio - p50(0) / p50(4)).abs() < 0.01, "the ratio printed is ILQ's step over SAC's: {ratio}");
 }
+
+/// A regenerated dataset is the same file whichever kernels the CPU would give MKL and ATen.
+/// It used to depend on them: the next session's machine regenerated hopper-medium-expert with
+/// another sha256, and the ILQ run's dynamics checkpoint (keyed by it) started over at epoch 0.
+/// The variables stand in for another CPU: on an AVX-512 machine, MKL_CBWR=AVX2 alone changed
+/// the bytes (on an AVX2 one the first two coincide anyway).
+#[test]
+fn a_regenerated_dataset_has_the_same_bytes_on_any_cpu() {
+    let dir = std::env::temp_dir().join(format!("ilq-cli-cpu-{}", std::process::id()));
+    let behavior = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/behavior/hopper");
+    let cpus: [&[(&str, &str)]; 3] = [&[], &[("MKL_CBWR", "AVX2")], &[("ATEN_CPU_CAPABILITY", "avx2"), ("MKL_CBWR", "AVX")]];
+    let files: Vec<Vec<u8>> = cpus
+        .iter()
+        .enumerate()
+        .map(|(i, vars)| {
+            let file = dir.join(format!("hopper-medium-{i}.hdf5"));
+            let args = ["collect", "--env", "hopper", "--level", "medium", "--transitions", "2000", "--behavior", behavior, "--out", file.to_str().unwrap(), "--quiet"];
+            let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args).envs(vars.iter().copied()).output().unwrap();
+            assert!(out.status.success(), "{vars:?}: {}", String::from_utf8_lossy(&out.stderr));
+            std::fs::read(&file).unwrap()
+        })
+        .collect();
+    for (vars, bytes) in cpus.iter().zip(&files).skip(1) {
+        assert!(bytes == &files[0], "{vars:?} gave other bytes than the CPU's own kernels");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

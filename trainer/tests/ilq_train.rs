@@ -139,7 +139,8 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     std::fs::write(&metrics_path, format!("{logged}{last}\n")).unwrap();
     // `--resume RUN_DIR`: everything else comes from the run folder.
     let (origin, config) = train::resume_request(&resumed, None).unwrap();
-    assert_eq!(origin, RunOrigin { algorithm: algo, dataset: dataset(), env: EnvKind::Hopper, seed: 4 });
+    let dataset_sha256 = ilq_trainer::stage_cache::sha256_file(&dataset()).ok();
+    assert_eq!(origin, RunOrigin { algorithm: algo, dataset: dataset(), env: EnvKind::Hopper, seed: 4, dataset_sha256 });
     train::train(&TrainRequest { dataset: origin.dataset, env: origin.env, config, seed: origin.seed, ..request(algo, &resumed, 1) }).unwrap();
     same_state(&straight, &resumed);
     assert_eq!(std::fs::read_to_string(resumed.join("metrics.csv")).unwrap().lines().count(), 3);
@@ -250,4 +251,28 @@ fn td3bc_runs_and_resumes_exactly() {
 #[test]
 fn iql_runs_and_resumes_exactly() {
     runs_and_resumes_exactly(Algo::Iql, &["q_values.svg"]);
+}
+
+/// A run resumed on a dataset file whose bytes changed since it started is refused, and its
+/// checkpoint stays as it was. A file regenerated on another machine used to be taken: the ILQ
+/// run's pre-training checkpoints, keyed by its sha256, started over and were overwritten.
+#[test]
+fn a_resume_on_a_regenerated_dataset_is_refused() {
+    let _serial = LIBTORCH.lock().unwrap_or_else(|e| e.into_inner());
+    tch::set_num_threads(1);
+    let file = dir().join("regenerated-hopper-random-v2.hdf5");
+    std::fs::copy(dataset(), &file).unwrap();
+    let out = dir().join("bc-regenerated");
+    let req = || TrainRequest { dataset: file.clone(), stop_after: Some(100), ..request(Algo::Bc, &out, 200) };
+    train::train(&req()).unwrap();
+    let state = std::fs::read(out.join("state.safetensors")).unwrap();
+    let other = CollectRequest { env: EnvKind::Hopper, level: Level::Random, behavior_dir: PathBuf::new(), transitions: Some(3000), seed: 2, mjcf_dir: ilq_sim::env::default_mjcf_dir(), progress: false };
+    collect::collect(&other).unwrap().write(&file).unwrap();
+    let e = format!("{:#}", train::train(&req()).unwrap_err());
+    assert!(e.contains("that file now has sha256") && e.contains("put back the file it was started on"), "{e}");
+    assert_eq!(std::fs::read(out.join("state.safetensors")).unwrap(), state, "the checkpoint is untouched");
+    // The file it started on resumes it.
+    std::fs::copy(dataset(), &file).unwrap();
+    train::train(&req()).unwrap();
+    assert!(matches!(train::progress(&out).unwrap(), Progress::Finished { steps: 200, .. }));
 }
