@@ -63,8 +63,8 @@ impl FromStr for Level {
 /// Makes a regenerated dataset's bytes the same on every x86 CPU. MKL (libtorch's GEMM) and
 /// ATen pick their kernels by the CPU's instruction set, and AVX2 and AVX-512 sums differ in the
 /// last bits: the same command gave another file, with another sha256, on the next session's
-/// machine, and an ILQ run's pre-training checkpoints (keyed by it) started over. Costs about a
-/// third of the collection speed. Call it before libtorch's first operation; it overrides the
+/// machine, and an ILQ run's pre-training checkpoints (keyed by it) started over. Collection is
+/// 20-45% slower for it. Call it before libtorch's first operation; it overrides the
 /// caller's `MKL_CBWR` and `ATEN_CPU_CAPABILITY`, since the bytes are what a dataset is.
 pub fn pin_cpu_kernels() {
     // SAFETY: called at the start of `main`, before any other thread exists.
