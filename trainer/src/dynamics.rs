@@ -90,6 +90,19 @@ struct EpochState {
     best: Vec<f64>,
     rng: crate::rng::RngState,
     optimizer_steps: i64,
+    /// The speed since this process took up the stage, for `ilq progress`'s time left
+    /// (checkpoints written before it was added lack it).
+    #[serde(default)]
+    seconds_per_epoch: Option<f64>,
+}
+
+/// Where a checkpointed dynamics stage is, for progress reports.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpochProgress {
+    pub epochs: usize,
+    /// Epochs in a row without improvement (early stopping at `patience`).
+    pub stale: usize,
+    pub seconds_per_epoch: Option<f64>,
 }
 
 impl EpochCheckpoint {
@@ -115,10 +128,10 @@ impl EpochCheckpoint {
         let _ = std::fs::remove_file(self.path());
     }
 
-    /// The epochs done by the checkpoint in `dir`, whatever its key (for progress reports).
-    pub fn saved_epochs(dir: &std::path::Path) -> anyhow::Result<Option<usize>> {
+    /// Where the checkpoint in `dir` is, whatever its key.
+    pub fn saved_progress(dir: &std::path::Path) -> anyhow::Result<Option<EpochProgress>> {
         let c = EpochCheckpoint { dir: dir.to_path_buf(), key: serde_json::Value::Null };
-        Ok(checkpoint::read_state::<EpochState>(&c.path())?.map(|s| s.epochs))
+        Ok(checkpoint::read_state::<EpochState>(&c.path())?.map(|s| EpochProgress { epochs: s.epochs, stale: s.stale, seconds_per_epoch: s.seconds_per_epoch }))
     }
 }
 
@@ -253,6 +266,7 @@ impl Dynamics {
         let bs = self.cfg.batch_size as i64;
         let bar = crate::progress::bar(self.cfg.max_epochs as u64, progress);
         bar.set_position(epochs as u64);
+        let (t0, first_epoch) = (std::time::Instant::now(), epochs);
         while stale < self.cfg.patience && epochs < self.cfg.max_epochs {
             // Shuffle each member's bootstrap rows.
             let order = rng.permutation(m, dev);
@@ -291,7 +305,8 @@ impl Dynamics {
                 let mut tensors = checkpoint::named(&self.vs, "");
                 tensors.extend(checkpoint::named(&self.vs, "best.").into_iter().zip(&best_state).map(|((n, _), t)| (n, t.shallow_clone())));
                 tensors.extend(opt.state("adam"));
-                c.save(&tensors, &EpochState { key: c.key.clone(), epochs, stale, best: best.clone(), rng: rng.state(), optimizer_steps: opt.steps_taken() })?;
+                let seconds_per_epoch = Some(t0.elapsed().as_secs_f64() / (epochs - first_epoch) as f64);
+                c.save(&tensors, &EpochState { key: c.key.clone(), epochs, stale, best: best.clone(), rng: rng.state(), optimizer_steps: opt.steps_taken(), seconds_per_epoch })?;
             }
         }
         bar.finish_and_clear();
@@ -400,9 +415,14 @@ mod tests {
     fn training_killed_after_an_epoch_resumes_exactly() {
         tch::set_num_threads(1);
         let cfg = |max_epochs| DynamicsConfig { members: 3, elites: 2, hidden: 16, hidden_layers: 1, max_epochs, patience: 100, weight_decay: vec![2.5e-5, 1e-4], ..Default::default() };
-        let train = |max_epochs, dir: &std::path::Path, init_seed| {
-            tch::manual_seed(init_seed);
+        // The initial weights are copied, not re-drawn from libtorch's global generator: tests
+        // in parallel draw from it too (this test failed now and then for it).
+        let init = Dynamics::new(cfg(4), 3, 2, Device::Cpu);
+        let train = |max_epochs, dir: &std::path::Path, same_init: bool| {
             let mut model = Dynamics::new(cfg(max_epochs), 3, 2, Device::Cpu);
+            if same_init {
+                model.vs.copy(&init.vs).unwrap();
+            }
             let ckpt = EpochCheckpoint { dir: dir.to_path_buf(), key: serde_json::json!("k") };
             let report = model.train(&data(600, 2), &mut TrainRng::new(5), false, Some(&ckpt)).unwrap();
             (model, report)
@@ -411,12 +431,14 @@ mod tests {
         let (straight_dir, killed_dir) = (root.join("straight"), root.join("killed"));
         std::fs::create_dir_all(&straight_dir).unwrap();
         std::fs::create_dir_all(&killed_dir).unwrap();
-        let (straight, a) = train(4, &straight_dir, 3);
+        let (straight, a) = train(4, &straight_dir, true);
         // A 2-epoch run leaves the checkpoint of its last epoch, as a run killed there would;
         // the resumed run starts from other initial weights, so only the checkpoint can make it
         // end where the straight run does.
-        train(2, &killed_dir, 3);
-        let (resumed, b) = train(4, &killed_dir, 99);
+        train(2, &killed_dir, true);
+        let p = EpochCheckpoint::saved_progress(&killed_dir).unwrap().expect("the checkpoint of epoch 2");
+        assert!(p.epochs == 2 && p.seconds_per_epoch.is_some_and(|s| s > 0.0), "{p:?}");
+        let (resumed, b) = train(4, &killed_dir, false);
         assert_eq!((a.epochs, &a.holdout_mse), (b.epochs, &b.holdout_mse));
         for ((n, x), (_, y)) in checkpoint::named(&straight.vs, "").iter().zip(checkpoint::named(&resumed.vs, "")) {
             assert_eq!((x - y).abs().max().double_value(&[]), 0.0, "{n}");

@@ -456,8 +456,9 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
 pub enum Progress {
     /// No checkpoint yet.
     Starting,
-    /// ILQ pre-training: epochs done of the dynamics ensemble (early stopping may end it sooner).
-    Dynamics { epochs: usize, max_epochs: usize },
+    /// ILQ pre-training: epochs done of the dynamics ensemble, and those in a row without
+    /// improvement (early stopping at `patience` may end it before `max_epochs`), and the speed.
+    Dynamics { epochs: usize, max_epochs: usize, stale: usize, patience: usize, seconds_per_epoch: Option<f64> },
     /// ILQ pre-training: steps done of the behavior diffusion model (its last checkpoint), and
     /// the speed up to it.
     Diffusion { step: usize, steps: usize, steps_per_s: Option<f64> },
@@ -472,7 +473,13 @@ impl std::fmt::Display for Progress {
     fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
         match self {
             Progress::Starting => write!(f, "starting"),
-            Progress::Dynamics { epochs, max_epochs } => write!(f, "dynamics ensemble, epoch {epochs} of at most {max_epochs}"),
+            Progress::Dynamics { epochs, max_epochs, stale, patience, seconds_per_epoch } => {
+                write!(f, "dynamics ensemble, epoch {epochs} of at most {max_epochs}, {stale} in a row without improvement ({patience} stop it)")?;
+                match seconds_per_epoch {
+                    Some(s) if *s > 0.0 => write!(f, ", at most {:.1} h of it left at {:.1} min/epoch", max_epochs.saturating_sub(*epochs) as f64 * s / 3600.0, s / 60.0),
+                    _ => Ok(()),
+                }
+            }
             Progress::Diffusion { step, steps, steps_per_s } => {
                 write!(f, "behavior diffusion model, step {step} of {steps}")?;
                 time_left(f, "pre-training", steps - step, *steps_per_s)
@@ -521,8 +528,8 @@ pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
         if let Some(p) = checkpoint::read_state::<DiffusionProgress>(&pre.join("diffusion-partial.safetensors"))? {
             return Ok(Progress::Diffusion { step: p.step, steps: c.diffusion.train_steps, steps_per_s: p.steps_per_s });
         }
-        if let Some(epochs) = EpochCheckpoint::saved_epochs(&pre)? {
-            return Ok(Progress::Dynamics { epochs, max_epochs: c.dynamics.max_epochs });
+        if let Some(p) = EpochCheckpoint::saved_progress(&pre)? {
+            return Ok(Progress::Dynamics { epochs: p.epochs, max_epochs: c.dynamics.max_epochs, stale: p.stale, patience: c.dynamics.patience, seconds_per_epoch: p.seconds_per_epoch });
         }
         // Finished stages before the next one's first checkpoint. The samples' key is written
         // once they are drawn: from then on the run trains towards its first checkpoint.

@@ -195,13 +195,15 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
 }
 
 /// `ilq progress` gives the time left of the stage a run is in, at the speed its checkpoint
-/// recorded (the diffusion stage used to give none).
+/// recorded (the diffusion and dynamics stages used to give none).
 #[test]
-fn progress_gives_the_time_left_of_the_diffusion_stage_and_of_training() {
+fn progress_gives_the_time_left_of_every_stage() {
     let diffusion = Progress::Diffusion { step: 120_000, steps: 300_000, steps_per_s: Some(50.0) };
     assert_eq!(diffusion.to_string(), "behavior diffusion model, step 120000 of 300000, about 1.0 h of pre-training left at 50.0 steps/s");
     let training = Progress::Training { step: 30_000, steps: 100_000, steps_per_s: Some(9.0) };
     assert_eq!(training.to_string(), "step 30000 of 100000, about 2.2 h of training left at 9.0 steps/s");
+    let dynamics = Progress::Dynamics { epochs: 16, max_epochs: 40, stale: 2, patience: 5, seconds_per_epoch: Some(300.0) };
+    assert_eq!(dynamics.to_string(), "dynamics ensemble, epoch 16 of at most 40, 2 in a row without improvement (5 stop it), at most 2.0 h of it left at 5.0 min/epoch");
     let unknown = Progress::Diffusion { step: 0, steps: 300_000, steps_per_s: None };
     assert_eq!(unknown.to_string(), "behavior diffusion model, step 0 of 300000");
 }
