@@ -344,7 +344,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
             bail!("{}: the run was started with another configuration (see config.toml)", req.out.display());
         }
     }
-    let dataset_sha256 = stage_cache::sha256_file(&req.dataset).with_context(|| "the --dataset file".to_string())?;
+    let dataset_sha256 = stage_cache::sha256_file(&req.dataset).context("the --dataset file")?;
     let origin = RunOrigin { algorithm: algo, dataset: req.dataset.clone(), env: req.env, seed: req.seed, dataset_sha256: Some(dataset_sha256.clone()) };
     if let Some(saved) = RunOrigin::read(&req.out)? {
         if !saved.same_dataset(&req.dataset) || saved.algorithm != algo || saved.env != req.env || saved.seed != req.seed {
