@@ -79,6 +79,24 @@ impl Transitions {
     pub fn is_empty(&self) -> bool {
         self.rew.is_empty()
     }
+
+    /// The per-dimension mean and std + 1e-3 of the states (TD3+BC's normalisation, which BC
+    /// shares). Summed in f64 in row order, so the result is the same on any CPU: an exported
+    /// policy's `obs_mean`/`obs_std` identify the data it was trained on.
+    pub fn state_stats(&self) -> (Vec<f32>, Vec<f32>) {
+        let (o, n) = (self.obs_dim, self.len() as f64);
+        let mut mean = vec![0.0f64; o];
+        let mut sq = vec![0.0f64; o];
+        for row in self.obs.chunks_exact(o) {
+            for (j, &x) in row.iter().enumerate() {
+                mean[j] += x as f64;
+                sq[j] += (x as f64) * (x as f64);
+            }
+        }
+        let mean: Vec<f64> = mean.iter().map(|s| s / n).collect();
+        let std = sq.iter().zip(&mean).map(|(s, m)| ((s / n - m * m).max(0.0).sqrt() + 1e-3) as f32).collect();
+        (mean.into_iter().map(|m| m as f32).collect(), std)
+    }
 }
 
 fn shape_err(path: &Path, key: &str, got: Vec<usize>, expected: String) -> DatasetError {

@@ -398,7 +398,9 @@ fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
         DatasetCommand::Info { file, env, json } => {
             let (data, kind) = read_dataset(&file, env)?;
             let s = data.summary(&file, kind);
+            let sha256 = ilq_trainer::stage_cache::sha256_file(&file).with_context(|| format!("{}", file.display()))?;
             println!("{} ({})", s.file, s.env);
+            println!("  sha256 {sha256} (runs record it in run.json)");
             println!("  rows {}, q-learning transitions {}, episodes {} ({} terminals, {} timeouts)", s.rows, s.transitions, s.episodes, s.terminals, s.timeouts);
             println!("  episode return {:.1} ± {:.1} (min {:.1}, max {:.1})", s.return_mean, s.return_std, s.return_min, s.return_max);
             println!("  D4RL normalized score {:.1} ± {:.1}", s.score_mean, s.score_std);
@@ -406,7 +408,13 @@ fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
                 println!("  {k}: {v}");
             }
             if json {
-                println!("{}", serde_json::to_string(&s)?);
+                // The state statistics BC and TD3+BC normalize with, as they export them.
+                let (obs_mean, obs_std) = data.qlearning().state_stats();
+                let mut v = serde_json::to_value(&s)?;
+                v["sha256"] = sha256.into();
+                v["obs_mean"] = obs_mean.into();
+                v["obs_std"] = obs_std.into();
+                println!("{v}");
             }
             Ok(())
         }

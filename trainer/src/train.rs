@@ -266,22 +266,6 @@ fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior,
     Ok(())
 }
 
-/// The per-dimension mean and std + 1e-3 of the dataset's states (TD3+BC's normalisation).
-fn state_stats(t: &Transitions) -> (Vec<f32>, Vec<f32>) {
-    let (o, n) = (t.obs_dim, t.len() as f64);
-    let mut mean = vec![0.0f64; o];
-    let mut sq = vec![0.0f64; o];
-    for row in t.obs.chunks_exact(o) {
-        for (j, &x) in row.iter().enumerate() {
-            mean[j] += x as f64;
-            sq[j] += (x as f64) * (x as f64);
-        }
-    }
-    let mean: Vec<f64> = mean.iter().map(|s| s / n).collect();
-    let std = sq.iter().zip(&mean).map(|(s, m)| ((s / n - m * m).max(0.0).sqrt() + 1e-3) as f32).collect();
-    (mean.into_iter().map(|m| m as f32).collect(), std)
-}
-
 /// The learner `req.config` names, its frozen pre-trained parts built first for ILQ. Each
 /// network initialisation starts from libtorch's generator seeded with `--seed`.
 fn learner(req: &TrainRequest, dataset_sha256: &str, data: &Data, transitions: &Transitions) -> anyhow::Result<Box<dyn Learner>> {
@@ -380,7 +364,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
         let scale = crate::iql::dataset_reward_scale(&raw).map_err(|e| anyhow::anyhow!("{}: {e}", req.dataset.display()))? as f32;
         transitions.rew.iter_mut().for_each(|r| *r *= scale);
     }
-    let norm = cfg.normalize_states().then(|| state_stats(&transitions));
+    let norm = cfg.normalize_states().then(|| transitions.state_stats());
     let data = Data::new(&transitions, norm.as_ref(), req.device);
     let mut learner = learner(req, &dataset_sha256, &data, &transitions)?;
     let names = learner.stat_names();

@@ -27,6 +27,9 @@ fn collect_random_then_dataset_info() {
     let v: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
     assert_eq!(v["env"], "walker2d", "from metadata/env: walker2d and halfcheetah share dimensions");
     assert_eq!(v["rows"], 3000);
+    assert_eq!(v["sha256"].as_str(), Some(ilq_trainer::stage_cache::sha256_file(&file).unwrap().as_str()));
+    let (mean, std) = ilq_trainer::dataset::D4rlData::read(&file, None).unwrap().qlearning().state_stats();
+    assert_eq!((v["obs_mean"].clone(), v["obs_std"].clone()), (serde_json::json!(mean), serde_json::json!(std)));
     assert!(v["episodes"].as_u64().unwrap() > 10);
     // Uniform actions make Walker2d fall at once: D4RL's random level scores about 0.
     assert!(v["score_mean"].as_f64().unwrap().abs() < 5.0);

@@ -99,6 +99,15 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     for f in ["run.json", "config.toml", "metrics.csv", "state.safetensors", "summary.json", "policy.safetensors", "policy.onnx", "score.svg"].iter().chain(extra_files) {
         assert!(straight.join(f).is_file(), "{algo}: {f}");
     }
+    // The exported state statistics are those of the file, so they identify the data of a run
+    // that recorded no hash (tools/check-run-data); a policy that does not normalize exports 0, 1.
+    let exported = Tensors::load(&straight.join("policy.safetensors")).unwrap();
+    let values = |name: &str| Vec::<f32>::try_from(&exported.tensors[name]).unwrap();
+    let (mean, std) = match algo {
+        Algo::Bc | Algo::Td3bc => ilq_trainer::dataset::D4rlData::read(&dataset(), None).unwrap().qlearning().state_stats(),
+        Algo::Iql | Algo::Ilq => (vec![0.0; 11], vec![1.0; 11]),
+    };
+    assert_eq!((values("obs_mean"), values("obs_std")), (mean, std), "{algo}");
     let metrics = std::fs::read_to_string(straight.join("metrics.csv")).unwrap();
     assert_eq!(metrics.lines().count(), 3, "header + a row per evaluation:\n{metrics}");
     let logged: f64 = metrics.lines().last().unwrap().rsplit(',').next().unwrap().parse().unwrap();
