@@ -191,7 +191,7 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
     };
     let idx = tch::Tensor::arange(n, (tch::Kind::Int64, device));
     let cfg = IlqConfig { m_samples, ..IlqConfig::default() };
-    let ilq = IlqRun { ilq: Ilq::new(cfg.clone(), o, a, device), dynamics: Dynamics::new(DynamicsConfig::default(), o, a, device), behavior: rng.uniform(&[n, m_samples as i64, a], -1.0, 1.0, device), healthy: ilq_sim::EnvKind::Walker2d.healthy() };
+    let ilq = IlqRun { ilq: Ilq::new(cfg.clone(), o, a, device), dynamics: Dynamics::new(DynamicsConfig::default(), o, a, device), behavior: crate::ilq::Behavior::Stored(rng.uniform(&[n, m_samples as i64, a], -1.0, 1.0, device)), healthy: ilq_sim::EnvKind::Walker2d.healthy() };
     let mut learners: Vec<(&'static str, Box<dyn Learner>)> = vec![
         ("ilq", Box::new(ilq)),
         ("bc", Box::new(Bc::new(BcConfig::default(), o, a, device))),

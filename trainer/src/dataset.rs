@@ -69,6 +69,9 @@ pub struct Transitions {
     pub next_obs: Vec<f32>,
     /// 1.0 where the transition is terminal (timeouts are not).
     pub done: Vec<f32>,
+    /// Whether `next_obs` of a terminal row is the state the env ended in (from the file's
+    /// `next_observations`), not the next row, which after a terminal is the next episode's reset.
+    pub terminal_successors: bool,
 }
 
 impl Transitions {
@@ -78,6 +81,32 @@ impl Transitions {
 
     pub fn is_empty(&self) -> bool {
         self.rew.is_empty()
+    }
+
+    /// The rows a model of the dynamics may learn from: all of them when terminal rows carry
+    /// their true successor, else all but the terminal rows (as MOPO's loaders do). A terminal
+    /// row's next row is a reset: learnt as a successor, it teaches the model that a falling
+    /// state leads back to the standing start pose, so imagined falls stop being terminal.
+    pub fn for_dynamics(&self) -> std::borrow::Cow<'_, Transitions> {
+        if self.terminal_successors || self.done.iter().all(|&d| d == 0.0) {
+            return std::borrow::Cow::Borrowed(self);
+        }
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let mut t = Transitions { obs_dim: o, act_dim: a, terminal_successors: true, ..Default::default() };
+        for i in (0..self.len()).filter(|&i| self.done[i] == 0.0) {
+            t.obs.extend_from_slice(&self.obs[i * o..(i + 1) * o]);
+            t.next_obs.extend_from_slice(&self.next_obs[i * o..(i + 1) * o]);
+            t.act.extend_from_slice(&self.act[i * a..(i + 1) * a]);
+            t.rew.push(self.rew[i]);
+            t.done.push(0.0);
+        }
+        std::borrow::Cow::Owned(t)
+    }
+
+    /// What [`Self::for_dynamics`] does with terminal rows: the dynamics stage's key records it,
+    /// so a model fitted to other targets is never reused.
+    pub fn dynamics_targets(&self) -> &'static str {
+        if self.terminal_successors { "next_observations" } else { "non-terminal rows" }
     }
 
     /// The per-dimension mean and std + 1e-3 of the states (TD3+BC's normalisation, which BC
@@ -324,18 +353,21 @@ impl D4rlData {
         out
     }
 
-    /// `d4rl.qlearning_dataset`: next_obs = obs[i+1], the timed-out last step of each episode is
-    /// dropped (its successor is another episode's start), done = terminals, and the final row
-    /// is dropped (it has no successor).
+    /// The rows of `d4rl.qlearning_dataset`: the timed-out last step of each episode is dropped
+    /// (its successor is another episode's start), done = terminals, and the final row is
+    /// dropped. next_obs is the file's `next_observations` where it has them (D4RL's -v2 files
+    /// and ours), else obs[i+1] as `qlearning_dataset` takes it; the two differ only on terminal
+    /// rows, where obs[i+1] is the next episode's reset.
     pub fn qlearning(&self) -> Transitions {
         let (o, a) = (self.obs_dim, self.act_dim);
-        let mut t = Transitions { obs_dim: o, act_dim: a, ..Default::default() };
+        let successors = self.next_observations.as_deref().unwrap_or(&self.observations[o.min(self.observations.len())..]);
+        let mut t = Transitions { obs_dim: o, act_dim: a, terminal_successors: self.next_observations.is_some(), ..Default::default() };
         for i in 0..self.len().saturating_sub(1) {
             if self.timeouts[i] {
                 continue;
             }
             t.obs.extend_from_slice(&self.observations[i * o..(i + 1) * o]);
-            t.next_obs.extend_from_slice(&self.observations[(i + 1) * o..(i + 2) * o]);
+            t.next_obs.extend_from_slice(&successors[i * o..(i + 1) * o]);
             t.act.extend_from_slice(&self.actions[i * a..(i + 1) * a]);
             t.rew.push(self.rewards[i]);
             t.done.push(self.terminals[i] as u8 as f32);
@@ -373,6 +405,9 @@ pub struct Summary {
     pub score_mean: f64,
     pub score_std: f64,
     pub has_next_observations: bool,
+    /// Rows inside an episode (neither terminal nor timed out) whose `next_observations` is not
+    /// the next row's observation; 0 in a consistent file, `None` without `next_observations`.
+    pub next_observations_mismatches: Option<usize>,
     pub metadata: BTreeMap<String, String>,
 }
 
@@ -402,6 +437,12 @@ impl D4rlData {
             score_mean,
             score_std,
             has_next_observations: self.next_observations.is_some(),
+            next_observations_mismatches: self.next_observations.as_ref().map(|next| {
+                let o = self.obs_dim;
+                (0..self.len().saturating_sub(1))
+                    .filter(|&i| !self.terminals[i] && !self.timeouts[i] && next[i * o..(i + 1) * o] != self.observations[(i + 1) * o..(i + 2) * o])
+                    .count()
+            }),
             metadata: self.metadata.clone(),
         }
     }

@@ -340,6 +340,15 @@ impl Dynamics {
         })
     }
 
+    /// Each elite's mean next state `[elites, B, obs]` (no sampling).
+    pub fn elite_mean_next_obs(&self, obs: &Tensor, act: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let (mean, _) = self.forward(&self.inputs(obs, act));
+            let elites = Tensor::from_slice(&self.elites).to_device(self.device());
+            obs.unsqueeze(0) + mean.index_select(0, &elites).narrow(-1, 1, self.obs_dim)
+        })
+    }
+
     pub fn save(&self, path: &std::path::Path) -> Result<(), CheckpointError> {
         let elites = self.elites.iter().map(|e| e.to_string()).collect::<Vec<_>>().join(",");
         checkpoint::save(path, &checkpoint::named(&self.vs, ""), &[("elites".to_string(), elites)].into_iter().collect())
@@ -372,7 +381,7 @@ mod tests {
         let next = &s + (s.matmul(&am) + a.matmul(&bm)) * 0.1 + rng.normal(&[n as i64, 3], Device::Cpu) * 0.01;
         let r = s.select(1, 0) - a.select(1, 0).square() + rng.normal(&[n as i64], Device::Cpu) * 0.01;
         let v = |t: &Tensor| Vec::<f32>::try_from(t.reshape([-1])).unwrap();
-        Transitions { obs_dim: 3, act_dim: 2, obs: v(&s), act: v(&a), rew: v(&r), next_obs: v(&next), done: vec![0.0; n] }
+        Transitions { obs_dim: 3, act_dim: 2, obs: v(&s), act: v(&a), rew: v(&r), next_obs: v(&next), done: vec![0.0; n], terminal_successors: true }
     }
 
     #[test]

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use crate::actor_critic::{q, ActorCritic};
-use crate::diffusion::DiffusionConfig;
+use crate::diffusion::{DiffusionBehavior, DiffusionConfig};
 use crate::checkpoint::{CheckpointError, Tensors};
 use crate::dynamics::{Dynamics, DynamicsConfig};
 use crate::learner::{first_failure, Learner, RunConfig};
@@ -33,6 +33,16 @@ pub enum OodTarget {
     LimitationOnly,
     /// Without limitation: y_img + delta.
     ImaginationOnly,
+}
+
+/// Where the M behavior actions of the limitation value (Eq. 15) come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BehaviorSamples {
+    /// Drawn once per dataset state after pre-training and reused at every step.
+    Stored,
+    /// Drawn afresh from the diffusion model at every step, as Algorithm 1 (line 9) does.
+    Fresh,
 }
 
 /// Every ILQ hyperparameter, with the paper's defaults (Table 5); per-task values (eta, delta,
@@ -68,6 +78,13 @@ pub struct IlqConfig {
     pub reward_penalty: f64,
     /// The OOD target (ablations).
     pub ood_target: OodTarget,
+    /// OOD actions drawn from the policy per state (1; the paper does not say; MCQ draws 10).
+    pub ood_actions: usize,
+    /// Whether OOD actions are drawn at the batch's next states s' too (false; the paper does
+    /// not say; MCQ does). Needs fresh behavior samples: none are stored for s'.
+    pub ood_next_states: bool,
+    /// Where the behavior actions of Eq. 15 come from (stored).
+    pub behavior_samples: BehaviorSamples,
     /// Cosine learning-rate schedule (the paper: Adroit only).
     pub cosine_schedule: bool,
     pub run: RunConfig,
@@ -92,6 +109,9 @@ impl Default for IlqConfig {
             batch_size: 256,
             reward_penalty: 0.0,
             ood_target: OodTarget::ImaginationLimited,
+            ood_actions: 1,
+            ood_next_states: false,
+            behavior_samples: BehaviorSamples::Stored,
             cosine_schedule: false,
             run: RunConfig::default(),
             dynamics: DynamicsConfig::default(),
@@ -112,6 +132,11 @@ impl IlqConfig {
             (self.tau > 0.0 && self.tau <= 1.0, format!("tau = {}: expected a value in (0, 1]", self.tau)),
             (self.batch_size >= 1, "batch_size = 0: expected at least 1".into()),
             (self.reward_penalty >= 0.0, format!("reward_penalty = {}: expected a value >= 0", self.reward_penalty)),
+            (self.ood_actions >= 1, "ood_actions = 0: expected at least 1 OOD action per state".into()),
+            (
+                !self.ood_next_states || self.behavior_samples == BehaviorSamples::Fresh,
+                "ood_next_states = true needs behavior_samples = \"fresh\": behavior actions are stored for the dataset states only".into(),
+            ),
         ])
     }
 }
@@ -155,6 +180,27 @@ pub fn critic_loss(q_in: &Tensor, y_in: &Tensor, q_ood: &Tensor, y_ood: &Tensor,
     mse(q_in, y_in) * eta + mse(q_ood, y_ood) * (1.0 - eta)
 }
 
+/// The behavior actions of Eq. 15, as a run holds them.
+pub enum Behavior {
+    /// `[N, M, act]`: M samples for each dataset state, drawn once.
+    Stored(Tensor),
+    /// The frozen diffusion model, sampled at every step.
+    Fresh(DiffusionBehavior),
+}
+
+impl Behavior {
+    /// `[S, M, act]` for `states` `[S, obs]`, which are the dataset rows `idx` when stored.
+    fn actions(&self, states: &Tensor, idx: &Tensor, m: usize, rng: &mut TrainRng) -> Tensor {
+        match self {
+            Behavior::Stored(t) => t.index_select(0, idx),
+            Behavior::Fresh(d) => {
+                let n = states.size()[0];
+                d.sample(&states.repeat_interleave_self_int(m as i64, 0, None), rng).view([n, m as i64, -1])
+            }
+        }
+    }
+}
+
 /// What one gradient step measured (left on the device until logged).
 pub struct IlqStats {
     pub critic_loss: Tensor,
@@ -163,8 +209,13 @@ pub struct IlqStats {
     /// Mean Q of in-sample and of OOD actions.
     pub q_in: Tensor,
     pub q_ood: Tensor,
+    /// Batch means of the in-sample target (Eq. 12) and of the OOD target (Eq. 13).
+    pub y_in: Tensor,
+    pub y_ood: Tensor,
     pub y_img: Tensor,
     pub y_lmt: Tensor,
+    /// The fraction of OOD rows where y_img < y_lmt: the imagined side of the min binds.
+    pub img_binds: Tensor,
     /// min and max of y_img - y_lmt over the batch (the paper's appendix figure).
     pub gap_min: Tensor,
     pub gap_max: Tensor,
@@ -195,39 +246,43 @@ impl Ilq {
         }
     }
 
-    /// One iteration of Algorithm 1 (lines 7-12) on a minibatch, with `behavior` `[B, M, act]`
-    /// holding the diffusion model's samples for the batch states (precomputed: the model is
-    /// frozen after pre-training).
+    /// One iteration of Algorithm 1 (lines 7-12) on the minibatch `b` of dataset rows `idx`.
     /// `healthy` is the env's termination test for imagined states (`None`: never terminates).
-    pub fn update(&mut self, step: usize, b: &Batch, behavior: &Tensor, dynamics: &Dynamics, healthy: Option<Healthy>, rng: &mut TrainRng) -> IlqStats {
+    pub fn update(&mut self, step: usize, b: &Batch, idx: &Tensor, behavior: &Behavior, dynamics: &Dynamics, healthy: Option<Healthy>, rng: &mut TrainRng) -> IlqStats {
         self.schedule(step);
         let n = b.obs.size()[0];
         let alpha = self.alpha();
         let alpha_v = alpha.double_value(&[0]);
         let (cfg, ac) = (&self.cfg, &mut self.ac);
-        let (y_in, a_oos, y_img, y_lmt, y_ood) = tch::no_grad(|| {
+        let (y_in, s_ood, a_oos, y_img, y_lmt, y_ood) = tch::no_grad(|| {
             // Eq. 12.
             let (a2, logp2) = ac.actor.sample(&b.next_obs, &ac.noise(n, rng));
             let q2 = q(&ac.target.net, &b.next_obs, &a2).amin(&[0i64][..], false);
             let y_in = bellman_target(&b.rew, &b.done, &q2, &logp2, alpha_v, cfg.gamma);
-            // OOD actions from the current policy.
-            let (a_oos, _) = ac.actor.sample(&b.obs, &ac.noise(n, rng));
+            // OOD actions from the current policy: ood_actions per state, at s (and s').
+            let states = if cfg.ood_next_states { Tensor::cat(&[&b.obs, &b.next_obs], 0) } else { b.obs.shallow_clone() };
+            let k = cfg.ood_actions as i64;
+            let s_ood = if k > 1 { states.repeat_interleave_self_int(k, 0, None) } else { states.shallow_clone() };
+            let rows = s_ood.size()[0];
+            let (a_oos, _) = ac.actor.sample(&s_ood, &ac.noise(rows, rng));
             // Eq. 14: one imagined step through the dynamics model, reward penalised as MOPO.
-            let img = dynamics.step(&b.obs, &a_oos, rng);
+            let img = dynamics.step(&s_ood, &a_oos, rng);
             let r_hat = img.reward - img.uncertainty * cfg.reward_penalty;
-            let (a3, logp3) = ac.actor.sample(&img.next_obs, &ac.noise(n, rng));
+            let (a3, logp3) = ac.actor.sample(&img.next_obs, &ac.noise(rows, rng));
             let q3 = q(&ac.target.net, &img.next_obs, &a3).amin(&[0i64][..], false);
             let y_img = bellman_target(&r_hat, &imagined_terminal(healthy, &img.next_obs), &q3, &logp3, alpha_v, cfg.gamma);
-            // Eq. 15 over the M behavior samples of each state.
-            let m = behavior.size()[1];
-            let obs_m = b.obs.unsqueeze(1).expand([n, m, -1], false);
-            let y_lmt = limitation_value(&q(&ac.target.net, &obs_m, behavior));
+            // Eq. 15 over the M behavior samples of each state, shared by its OOD actions.
+            let m = cfg.m_samples;
+            let behavior = behavior.actions(&states, idx, m, rng);
+            let obs_m = states.unsqueeze(1).expand([states.size()[0], m as i64, -1], false);
+            let y_lmt = limitation_value(&q(&ac.target.net, &obs_m, &behavior));
+            let y_lmt = if k > 1 { y_lmt.repeat_interleave_self_int(k, 0, None) } else { y_lmt };
             let y_ood = ood_target(&y_img, &y_lmt, cfg.delta, cfg.ood_target);
-            (y_in, a_oos, y_img, y_lmt, y_ood)
+            (y_in, s_ood, a_oos, y_img, y_lmt, y_ood)
         });
         // Eq. 11.
         let q_in = q(&ac.critic, &b.obs, &b.act);
-        let q_ood = q(&ac.critic, &b.obs, &a_oos);
+        let q_ood = q(&ac.critic, &s_ood, &a_oos);
         let critic_loss = critic_loss(&q_in, &y_in, &q_ood, &y_ood, cfg.eta);
         ac.critic_opt.backward_step(&critic_loss);
         // Eq. 16.
@@ -243,8 +298,11 @@ impl Ilq {
             alpha,
             q_in: q_in.detach().mean(Kind::Float),
             q_ood: q_ood.detach().mean(Kind::Float),
+            y_in: y_in.mean(Kind::Float),
+            y_ood: y_ood.mean(Kind::Float),
             y_img: y_img.mean(Kind::Float),
             y_lmt: y_lmt.mean(Kind::Float),
+            img_binds: y_img.lt_tensor(&y_lmt).to_kind(Kind::Float).mean(Kind::Float),
             gap_min: gap.min(),
             gap_max: gap.max(),
         }
@@ -252,22 +310,22 @@ impl Ilq {
 }
 
 /// ILQ with its frozen pre-trained parts, as `ilq train` runs it: the dynamics ensemble and the
-/// diffusion model's M samples `[N, M, act]` for every dataset state; `healthy` is the env's.
+/// behavior actions; `healthy` is the env's.
 pub struct IlqRun {
     pub ilq: Ilq,
     pub dynamics: Dynamics,
-    pub behavior: Tensor,
+    pub behavior: Behavior,
     pub healthy: Option<Healthy>,
 }
 
 impl Learner for IlqRun {
     fn stat_names(&self) -> &'static [&'static str] {
-        &["critic_loss", "actor_loss", "q_in", "q_ood", "y_img", "y_lmt", "gap_min", "gap_max", "alpha"]
+        &["critic_loss", "actor_loss", "q_in", "q_ood", "y_in", "y_ood", "y_img", "y_lmt", "img_binds", "gap_min", "gap_max", "alpha"]
     }
 
     fn update(&mut self, step: usize, b: &Batch, idx: &Tensor, rng: &mut TrainRng) -> Vec<Tensor> {
-        let s = self.ilq.update(step, b, &self.behavior.index_select(0, idx), &self.dynamics, self.healthy, rng);
-        vec![s.critic_loss, s.actor_loss, s.q_in, s.q_ood, s.y_img, s.y_lmt, s.gap_min, s.gap_max, s.alpha.view([])]
+        let s = self.ilq.update(step, b, idx, &self.behavior, &self.dynamics, self.healthy, rng);
+        vec![s.critic_loss, s.actor_loss, s.q_in, s.q_ood, s.y_in, s.y_ood, s.y_img, s.y_lmt, s.img_binds, s.gap_min, s.gap_max, s.alpha.view([])]
     }
 
     fn actor_layers(&self) -> Vec<(Tensor, Tensor)> {
@@ -401,11 +459,30 @@ mod tests {
     }
 
     #[test]
+    fn ood_at_next_states_needs_fresh_behavior_samples() {
+        let e = from_toml("ood_next_states = true").unwrap_err();
+        assert!(e.contains("needs behavior_samples = \"fresh\""), "{e}");
+        let c = from_toml("ood_next_states = true\nbehavior_samples = \"fresh\"\nood_actions = 10").unwrap();
+        assert_eq!((c.ood_actions, c.ood_next_states, c.behavior_samples), (10, true, BehaviorSamples::Fresh));
+        assert!(from_toml("ood_actions = 0").unwrap_err().contains("ood_actions = 0"));
+    }
+
+    /// MCQ's choices (10 OOD actions at s and s', fresh behavior samples) and the stored
+    /// default both train; the binding fraction is a fraction.
+    #[test]
     fn updates_run_on_a_tiny_batch() {
+        for (k, next, fresh) in [(1, false, false), (3, true, true), (2, false, true)] {
+            updates_run(k, next, fresh);
+        }
+    }
+
+    fn updates_run(ood_actions: usize, ood_next_states: bool, fresh: bool) {
         tch::manual_seed(0);
         tch::set_num_threads(1);
         let (o, a, n, m) = (3, 2, 32, 4);
-        let cfg = IlqConfig { hidden: vec![16, 16], m_samples: m, ..Default::default() };
+        let behavior_samples = if fresh { BehaviorSamples::Fresh } else { BehaviorSamples::Stored };
+        let cfg = IlqConfig { hidden: vec![16, 16], m_samples: m, ood_actions, ood_next_states, behavior_samples, ..Default::default() };
+        cfg.validate().unwrap();
         let mut ilq = Ilq::new(cfg, o, a, Device::Cpu);
         let dynamics = Dynamics::new(DynamicsConfig { members: 3, elites: 2, hidden: 8, hidden_layers: 1, ..Default::default() }, o, a, Device::Cpu);
         let mut rng = TrainRng::new(0);
@@ -416,12 +493,19 @@ mod tests {
             next_obs: rng.normal(&[n, o], Device::Cpu),
             done: Tensor::zeros([n], (Kind::Float, Device::Cpu)),
         };
-        let behavior = rng.uniform(&[n, m as i64, a], -1.0, 1.0, Device::Cpu);
+        let behavior = if fresh {
+            Behavior::Fresh(DiffusionBehavior::new(DiffusionConfig { hidden: 8, ..Default::default() }, o, a, Device::Cpu))
+        } else {
+            Behavior::Stored(rng.uniform(&[n, m as i64, a], -1.0, 1.0, Device::Cpu))
+        };
+        let idx = Tensor::arange(n, (Kind::Int64, Device::Cpu));
         let before = ilq.ac.critic_vars()[0].1.copy();
         for step in 0..5 {
-            let s = ilq.update(step, &b, &behavior, &dynamics, None, &mut rng);
+            let s = ilq.update(step, &b, &idx, &behavior, &dynamics, None, &mut rng);
             assert!(s.critic_loss.double_value(&[]).is_finite() && s.actor_loss.double_value(&[]).is_finite());
             assert!(s.gap_min.double_value(&[]) <= s.gap_max.double_value(&[]));
+            assert!((0.0..=1.0).contains(&s.img_binds.double_value(&[])));
+            assert!(s.y_in.double_value(&[]).is_finite() && s.y_ood.double_value(&[]).is_finite());
         }
         let after = &ilq.ac.critic_vars()[0].1;
         assert!((after - before).abs().max().double_value(&[]) > 0.0, "the critics learn");

@@ -120,6 +120,31 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Whether an ILQ run's dynamics ensemble sees falls: on its dataset's terminal rows, how
+    /// often the predicted next state fails the env's healthy test as the true one does, and on
+    /// other rows how often it fails wrongly.
+    FallCheck {
+        /// The run folder (`ilq train --out`) of an ILQ run with a trained dynamics stage.
+        run: PathBuf,
+        /// One JSON object on the last line of stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// How much an ILQ run's limitation value (Eq. 15) changes with the behavior samples it is
+    /// taken over: one draw against fresh ones, with the run's latest target critics.
+    LimitationCheck {
+        /// The run folder (`ilq train --out`) of an ILQ run with a checkpoint.
+        run: PathBuf,
+        /// Dataset states, evenly spaced.
+        #[arg(long, default_value_t = 50_000)]
+        states: usize,
+        /// Fresh draws compared with the first.
+        #[arg(long, default_value_t = 4)]
+        draws: usize,
+        /// One JSON object on the last line of stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Inspect D4RL-format files.
     Dataset {
         #[command(subcommand)]
@@ -404,6 +429,11 @@ fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
             println!("  rows {}, q-learning transitions {}, episodes {} ({} terminals, {} timeouts)", s.rows, s.transitions, s.episodes, s.terminals, s.timeouts);
             println!("  episode return {:.1} ± {:.1} (min {:.1}, max {:.1})", s.return_mean, s.return_std, s.return_min, s.return_max);
             println!("  D4RL normalized score {:.1} ± {:.1}", s.score_mean, s.score_std);
+            match s.next_observations_mismatches {
+                Some(0) => println!("  next_observations: the next row's observation inside every episode"),
+                Some(k) => println!("  next_observations: {k} rows inside an episode differ from the next row's observation"),
+                None => println!("  no next_observations: terminal rows have no known successor (the dynamics ensemble leaves them out)"),
+            }
             for (k, v) in &s.metadata {
                 println!("  {k}: {v}");
             }
@@ -428,6 +458,42 @@ fn value_check_cmd(run: &std::path::Path, trace: &std::path::Path, json: bool) -
     println!("  all steps:   Q {:.1}, discounted return {:.1} (Q - return {:+.1})", v.q_mean, v.return_mean, v.q_mean - v.return_mean);
     if json {
         println!("{}", serde_json::to_string(&v)?);
+    }
+    Ok(())
+}
+
+fn fall_check_cmd(run: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    let (origin, cfg) = ilq_trainer::train::resume_request(run, None)?;
+    let AlgoConfig::Ilq(cfg) = cfg else { anyhow::bail!("{}: an {} run has no dynamics ensemble (expected an ilq run)", run.display(), origin.algorithm) };
+    let (o, a, dev) = (origin.env.obs_dim() as i64, origin.env.act_dim() as i64, system::default_device());
+    let model = run.join("pretrained/dynamics.safetensors");
+    let mut dynamics = ilq_trainer::dynamics::Dynamics::new(cfg.dynamics, o, a, dev);
+    dynamics.load(&model).with_context(|| format!("{}: the dynamics stage is not trained yet or not readable", run.display()))?;
+    let t = D4rlData::read(&origin.dataset, Some(origin.env))?.qlearning();
+    anyhow::ensure!(t.terminal_successors, "{}: the file has no next_observations, so the true successors of its terminal rows are not known", origin.dataset.display());
+    let Some(c) = ilq_trainer::fall_check::check(&dynamics, &t, origin.env.healthy(), origin.seed, dev) else {
+        println!("{}: {} never terminates, nothing can fall", run.display(), origin.env);
+        return Ok(());
+    };
+    let pct = |x: f64| 100.0 * x;
+    let elites: Vec<String> = c.elite_mean_fails.iter().map(|&f| format!("{:.1}%", pct(f))).collect();
+    println!("{} ({}, {}): {} terminal rows, {:.1}% of their successors fail the healthy test", run.display(), origin.dataset.display(), origin.env, c.terminal_rows, pct(c.successor_fails));
+    println!("  predicted to fail it: elites' means {}, sampled {:.1}%", elites.join(" "), pct(c.sampled_fails));
+    println!("  obs_0 (height) median: successor {:.3}, predicted {:.3}", c.successor_obs0_median, c.predicted_obs0_median);
+    println!("  false falls on {} other rows: sampled {:.2}%", c.other_rows, pct(c.other_sampled_fails));
+    if json {
+        println!("{}", serde_json::to_string(&c)?);
+    }
+    Ok(())
+}
+
+fn limitation_check_cmd(run: &std::path::Path, states: usize, draws: usize, json: bool) -> anyhow::Result<()> {
+    let c = ilq_trainer::limitation_check::check(run, states, draws, system::default_device())?;
+    println!("{}: y_lmt over {} states, M = {}, one draw against {} fresh ones (delta {})", run.display(), c.states, c.m_samples, c.draws, c.delta);
+    println!("  mean y_lmt {:.2}; |difference| mean {:.3}, median {:.3}, p90 {:.3}; std across draws {:.3}", c.y_lmt_mean, c.abs_diff_mean, c.abs_diff_p50, c.abs_diff_p90, c.std_across_draws);
+    println!("  first draw minus the mean of the fresh ones: {:+.3} (|delta| = {})", c.first_minus_fresh_mean, c.delta.abs());
+    if json {
+        println!("{}", serde_json::to_string(&c)?);
     }
     Ok(())
 }
@@ -492,6 +558,8 @@ fn main() -> ExitCode {
         Command::Dataset { command } => dataset_cmd(command),
         Command::Progress { runs, json } => progress_cmd(&runs, json),
         Command::ValueCheck { run, trace, json } => value_check_cmd(&run, &trace, json),
+        Command::FallCheck { run, json } => fall_check_cmd(&run, json),
+        Command::LimitationCheck { run, states, draws, json } => limitation_check_cmd(&run, states, draws, json),
         Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
         Command::Report { runs, paper, out, plots } => report_cmd(&runs, &paper, &out, &plots),
         Command::Train(args) => train_cmd(args),

@@ -155,7 +155,7 @@ pub fn report(root: &Path, paper: &PaperScores, plots_dir: &Path) -> anyhow::Res
             }
         }
         let refs: Vec<(&str, Vec<(f64, f64)>)> = lines.iter().map(|(n, c)| (n.as_str(), c.clone())).collect();
-        crate::plots::chart(&plots_dir.join(format!("{task}.svg")), &format!("{task} (regenerated): D4RL normalized score"), "score", &refs)?;
+        crate::plots::chart(&plots_dir.join(format!("{task}.svg")), &[(&format!("{task} (regenerated): D4RL normalized score"), "score", &refs)])?;
     }
     md.push_str("\n| task | algorithm | seed | steps | final score | wall h | ms/step (wall, with evaluations) | run | commit |\n|---|---|---|---|---|---|---|---|---|\n");
     md.push_str(&runs_md);

@@ -20,7 +20,7 @@ use crate::dataset::{D4rlData, Transitions};
 use crate::diffusion::DiffusionBehavior;
 use crate::dynamics::{Dynamics, DynamicsReport, EpochCheckpoint};
 use crate::export::ExportedPolicy;
-use crate::ilq::{Ilq, IlqConfig, IlqRun};
+use crate::ilq::{Behavior, BehaviorSamples, Ilq, IlqConfig, IlqRun};
 use crate::iql::Iql;
 use crate::learner::{Algo, AlgoConfig, Learner};
 use crate::rng::{RngState, TrainRng};
@@ -163,7 +163,7 @@ impl Data {
 /// trained into the run's folder and shared; the diffusion model also checkpoints during
 /// training. Every stage seeds its own weights and random stream, so a reused stage changes
 /// nothing downstream.
-fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow::Result<(Dynamics, Tensor)> {
+fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow::Result<(Dynamics, Behavior)> {
     let dir = stages.run.as_path();
     let (o, a) = (req.env.obs_dim() as i64, req.env.act_dim() as i64);
     let key = |config: serde_json::Value| StageKey { dataset_sha256: dataset_sha256.to_string(), seed: req.seed, config };
@@ -172,14 +172,17 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
     // Weight initialisation draws from libtorch's global generator: seed it first.
     tch::manual_seed(req.seed as i64 ^ 0x5a5a);
     let mut dynamics = Dynamics::new(cfg.dynamics.clone(), o, a, req.device);
-    let dyn_key = key(serde_json::to_value(&cfg.dynamics)?);
+    // The targets are part of the key: ensembles fitted before 2026-12-16 learnt the resets after
+    // terminal rows as successors and are not reused.
+    let dyn_key = key(serde_json::json!({ "model": &cfg.dynamics, "targets": transitions.dynamics_targets() }));
     if stages.find(&stage_cache::DYNAMICS, &dyn_key) {
         dynamics.load(&dir.join("dynamics.safetensors"))?;
         eprintln!("reusing the pre-trained dynamics ensemble in {}", dir.display());
     } else {
-        eprintln!("pre-training the dynamics ensemble ({} transitions) ...", data.n);
+        let rows = transitions.for_dynamics();
+        eprintln!("pre-training the dynamics ensemble ({} transitions, successors from {}) ...", rows.len(), transitions.dynamics_targets());
         let epochs = EpochCheckpoint { dir: dir.to_path_buf(), key: serde_json::to_value(&dyn_key)? };
-        let report: DynamicsReport = dynamics.train(transitions, &mut TrainRng::new(req.seed ^ 0xd1ff_0000), req.progress, Some(&epochs))?;
+        let report: DynamicsReport = dynamics.train(&rows, &mut TrainRng::new(req.seed ^ 0xd1ff_0000), req.progress, Some(&epochs))?;
         dynamics.save(&dir.join("dynamics.safetensors"))?;
         crate::atomic::write_json(&dir.join("dynamics.json"), &report)?;
         crate::atomic::write_json(&dir.join("dynamics.key.json"), &dyn_key)?;
@@ -191,12 +194,13 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
     let samples_key = key(serde_json::json!({ "diffusion": &cfg.diffusion, "m_samples": cfg.m_samples }));
     let samples_path = dir.join("behavior_samples.safetensors");
     let diff_key = key(serde_json::to_value(&cfg.diffusion)?);
-    if stages.find(&stage_cache::SAMPLES, &samples_key) {
+    let stored = cfg.behavior_samples == BehaviorSamples::Stored;
+    if stored && stages.find(&stage_cache::SAMPLES, &samples_key) {
         // The samples are not committed: the run's folder keeps the model that redraws them.
         stages.find(&stage_cache::DIFFUSION, &diff_key);
         let t = Tensors::load(&samples_path)?;
         eprintln!("reusing the behavior samples in {}", dir.display());
-        return Ok((dynamics, t.get("samples", &[data.n as i64, cfg.m_samples as i64, a])?.to_device(req.device)));
+        return Ok((dynamics, Behavior::Stored(t.get("samples", &[data.n as i64, cfg.m_samples as i64, a])?.to_device(req.device))));
     }
     tch::manual_seed(req.seed as i64 ^ 0x5a5b);
     let mut diffusion = DiffusionBehavior::new(cfg.diffusion.clone(), o, a, req.device);
@@ -206,6 +210,9 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
     } else {
         train_diffusion(dir, diff_key.clone(), &mut diffusion, data, (req.seed, req.device, req.progress), DIFFUSION_CHECKPOINTS)?;
         stages.share(&stage_cache::DIFFUSION, &diff_key);
+    }
+    if !stored {
+        return Ok((dynamics, Behavior::Fresh(diffusion)));
     }
 
     // The behavior model is frozen from here on: sample its M actions per state once.
@@ -224,7 +231,7 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
     checkpoint::save(&samples_path, &[("samples".to_string(), samples.shallow_clone())], &Default::default())?;
     crate::atomic::write_json(&dir.join("behavior_samples.key.json"), &samples_key)?;
     stages.share(&stage_cache::SAMPLES, &samples_key);
-    Ok((dynamics, samples))
+    Ok((dynamics, Behavior::Stored(samples)))
 }
 
 /// Eq. 8's training of the behavior model, resumable from `diffusion-partial.*`.
@@ -547,7 +554,7 @@ mod tests {
         tch::set_num_threads(1);
         let n = 64;
         let wave = |k: usize, f: f32| (0..n * k).map(|i| (i as f32 * f).sin()).collect::<Vec<f32>>();
-        let t = Transitions { obs_dim: 3, act_dim: 2, obs: wave(3, 0.37), act: wave(2, 0.71), rew: vec![0.0; n], next_obs: wave(3, 0.53), done: vec![0.0; n] };
+        let t = Transitions { obs_dim: 3, act_dim: 2, obs: wave(3, 0.37), act: wave(2, 0.71), rew: vec![0.0; n], next_obs: wave(3, 0.53), done: vec![0.0; n], terminal_successors: true };
         let data = Data::new(&t, None, Device::Cpu);
         let cfg = DiffusionConfig { hidden: 16, batch_size: 8, train_steps: 50, ..DiffusionConfig::default() };
         let key = StageKey { dataset_sha256: "test".into(), seed: 3, config: serde_json::to_value(&cfg).unwrap() };

@@ -37,7 +37,9 @@ fn sample() -> D4rlData {
     D4rlData {
         obs_dim: o,
         act_dim: a,
-        next_observations: Some(obs.iter().map(|v| v + 1.0).collect()),
+        // The env's successors: the next row, except after the termination at row 2, whose
+        // successor is the state it fell into (50.xx), while row 3 is episode B's reset.
+        next_observations: Some((0..n * o).map(|i| if i / o == 2 { 50.0 + (i % o) as f32 / 100.0 } else { (i / o + 1) as f32 + (i % o) as f32 / 100.0 }).collect()),
         observations: obs,
         actions: act,
         rewards: (0..n).map(|i| i as f32 * 0.5).collect(),
@@ -77,17 +79,52 @@ fn qlearning_dataset_semantics() {
     assert_eq!(t.len(), kept.len());
     for (j, &i) in kept.iter().enumerate() {
         assert_eq!(t.obs[j * 11], i as f32, "obs of transition {j}");
-        assert_eq!(t.next_obs[j * 11], (i + 1) as f32, "next_obs = obs[i+1] (not next_observations)");
+        assert_eq!(t.next_obs[j * 11], if i == 2 { 50.0 } else { (i + 1) as f32 }, "next_obs = next_observations[i]");
         assert_eq!(t.act[j * 3], -(i as f32));
         assert_eq!(t.rew[j], i as f32 * 0.5);
         assert_eq!(t.done[j], if i == 2 { 1.0 } else { 0.0 }, "done = terminals only");
     }
+    assert!(t.terminal_successors);
     let eps = d.episodes();
     assert_eq!(eps, vec![(0..3, true), (3..6, true), (6..8, false)]);
     let s = d.summary(Path::new("x"), EnvKind::Hopper);
     assert_eq!((s.episodes, s.terminals, s.timeouts, s.transitions), (2, 1, 1, 6));
+    assert_eq!(s.next_observations_mismatches, Some(0), "only the terminal row 2 differs from its next row");
+    let mut broken = d.clone();
+    broken.next_observations.as_mut().unwrap()[11 * 4] = -7.0;
+    assert_eq!(broken.summary(Path::new("x"), EnvKind::Hopper).next_observations_mismatches, Some(1));
     // Returns of the complete episodes: 0+0.5+1 and 1.5+2+2.5.
     assert!((s.return_mean - 3.75).abs() < 1e-9 && (s.return_min - 1.5).abs() < 1e-9);
+}
+
+/// The dynamics ensemble once learnt that a fall leads back to the standing start pose:
+/// `qlearning` took next_obs = obs[i+1] on terminal rows too, which after a termination is the
+/// next episode's reset, and the model was fitted to it.
+#[test]
+fn a_terminal_rows_successor_is_never_the_next_episodes_reset() {
+    let d = sample();
+    // With next_observations the terminal row keeps its true successor, for the critics and
+    // the dynamics alike.
+    let t = d.qlearning();
+    let model = t.for_dynamics();
+    assert_eq!(*model, t);
+    assert_eq!(model.next_obs[2 * 11..3 * 11], d.next_observations.as_ref().unwrap()[2 * 11..3 * 11]);
+    assert_eq!(t.dynamics_targets(), "next_observations");
+    // Without them (old D4RL files) obs[i+1] is all there is: the critics keep the row (done
+    // masks its successor), the dynamics leave it out.
+    let mut old = d.clone();
+    old.next_observations = None;
+    let t = old.qlearning();
+    assert!(!t.terminal_successors);
+    assert_eq!(t.next_obs[2 * 11], 3.0, "obs[i+1], the reset of episode B");
+    let model = t.for_dynamics();
+    let firsts: Vec<f32> = model.obs.chunks(11).map(|r| r[0]).collect();
+    assert_eq!(firsts, vec![0.0, 1.0, 3.0, 4.0, 6.0], "every row but the terminal one");
+    assert!(model.done.iter().all(|&x| x == 0.0));
+    assert_eq!(model.next_obs.chunks(11).map(|r| r[0]).collect::<Vec<_>>(), vec![1.0, 2.0, 4.0, 5.0, 7.0]);
+    assert_eq!(model.rew, vec![0.0, 0.5, 1.5, 2.0, 3.0]);
+    assert_eq!(model.act.chunks(3).map(|r| r[0]).collect::<Vec<_>>(), vec![-0.0, -1.0, -3.0, -4.0, -6.0]);
+    assert_eq!(t.dynamics_targets(), "non-terminal rows");
 }
 
 fn python_with_h5py() -> Option<PathBuf> {

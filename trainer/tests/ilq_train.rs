@@ -287,3 +287,57 @@ fn a_resume_on_a_regenerated_dataset_is_refused() {
     train::train(&req()).unwrap();
     assert!(matches!(train::progress(&out).unwrap(), Progress::Finished { steps: 200, .. }));
 }
+
+/// Dynamics ensembles trained before 2026-12-16 learnt the reset after each terminal row as its
+/// successor; their stage key (the model config alone) must not match any more, so such an
+/// ensemble is trained again rather than reused, while the diffusion stage is reused.
+#[test]
+fn a_dynamics_stage_fitted_to_resets_is_trained_again() {
+    let _serial = LIBTORCH.lock().unwrap_or_else(|e| e.into_inner());
+    tch::set_num_threads(1);
+    let (first, old) = (dir().join("ilq-keys-first"), dir().join("ilq-keys-old"));
+    train::train(&request(Algo::Ilq, &first, 100)).unwrap();
+    let key: serde_json::Value = serde_json::from_slice(&std::fs::read(first.join("pretrained/dynamics.key.json")).unwrap()).unwrap();
+    assert_eq!(key["config"]["targets"], "next_observations", "{key}");
+    // The key as the old trainer wrote it: the model config alone.
+    let mut stale = key.clone();
+    stale["config"] = key["config"]["model"].clone();
+    std::fs::create_dir_all(old.join("pretrained")).unwrap();
+    std::fs::write(old.join("pretrained/dynamics.key.json"), stale.to_string()).unwrap();
+    for f in ["dynamics.safetensors", "dynamics.json", "diffusion.safetensors", "diffusion.key.json"] {
+        std::fs::copy(first.join("pretrained").join(f), old.join("pretrained").join(f)).unwrap();
+    }
+    let diffusion = std::fs::metadata(old.join("pretrained/diffusion.safetensors")).unwrap().modified().unwrap();
+    train::train(&request(Algo::Ilq, &old, 100)).unwrap();
+    let now: serde_json::Value = serde_json::from_slice(&std::fs::read(old.join("pretrained/dynamics.key.json")).unwrap()).unwrap();
+    assert_eq!(now, key, "the dynamics stage was trained again under the new key");
+    assert_eq!(std::fs::metadata(old.join("pretrained/diffusion.safetensors")).unwrap().modified().unwrap(), diffusion, "the diffusion stage is reused");
+    same_state(&first, &old);
+}
+
+/// `ilq fall-check` and `ilq limitation-check` on a tiny run: on collected hopper data every
+/// terminal row's successor has fallen (the reset that follows it in the file has not), and the
+/// limitation value is measured over the requested states and draws.
+#[test]
+fn fall_and_limitation_checks_read_a_run() {
+    let _serial = LIBTORCH.lock().unwrap_or_else(|e| e.into_inner());
+    tch::set_num_threads(1);
+    let run = dir().join("ilq-checks");
+    train::train(&request(Algo::Ilq, &run, 100)).unwrap();
+    let data = ilq_trainer::dataset::D4rlData::read(&dataset(), None).unwrap().qlearning();
+    let cfg = match config(Algo::Ilq) { AlgoConfig::Ilq(c) => c, _ => unreachable!() };
+    let mut dynamics = ilq_trainer::dynamics::Dynamics::new(cfg.dynamics.clone(), 11, 3, tch::Device::Cpu);
+    dynamics.load(&run.join("pretrained/dynamics.safetensors")).unwrap();
+    let c = ilq_trainer::fall_check::check(&dynamics, &data, EnvKind::Hopper.healthy(), 0, tch::Device::Cpu).unwrap();
+    assert!(c.terminal_rows > 10, "{c:?}");
+    assert_eq!(c.successor_fails, 1.0, "true successors fall: {c:?}");
+    assert_eq!(c.elite_mean_fails.len(), 2);
+    assert!(c.other_rows > 0 && (0.0..=1.0).contains(&c.other_sampled_fails));
+    assert!(ilq_trainer::fall_check::check(&dynamics, &data, None, 0, tch::Device::Cpu).is_none(), "nothing falls without a healthy test");
+
+    let l = ilq_trainer::limitation_check::check(&run, 200, 2, tch::Device::Cpu).unwrap();
+    assert_eq!((l.states, l.m_samples, l.draws, l.delta), (200, 4, 2, -0.5));
+    assert!(l.abs_diff_p50 <= l.abs_diff_p90 && l.abs_diff_mean > 0.0 && l.std_across_draws > 0.0, "{l:?}");
+    let e = ilq_trainer::limitation_check::check(&dir().join("bc-straight-none"), 200, 2, tch::Device::Cpu).unwrap_err();
+    assert!(format!("{e:#}").contains("no run.json"), "{e:#}");
+}
