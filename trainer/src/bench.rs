@@ -190,10 +190,24 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
         done: tch::Tensor::zeros([n], (tch::Kind::Float, device)),
     };
     let idx = tch::Tensor::arange(n, (tch::Kind::Int64, device));
-    let cfg = IlqConfig { m_samples, ..IlqConfig::default() };
-    let ilq = IlqRun { ilq: Ilq::new(cfg.clone(), o, a, device), dynamics: Dynamics::new(DynamicsConfig::default(), o, a, device), behavior: crate::ilq::Behavior::Stored(rng.uniform(&[n, m_samples as i64, a], -1.0, 1.0, device)), healthy: ilq_sim::EnvKind::Walker2d.healthy() };
+    use crate::ilq::{Behavior, BehaviorSamples, FrozenPrecision};
+    let cfg = IlqConfig { m_samples, frozen_precision: FrozenPrecision::F32, ..IlqConfig::default() };
+    let bf16 = |c: &IlqConfig| IlqConfig { frozen_precision: FrozenPrecision::Bf16, ..c.clone() };
+    let stored = |rng: &mut TrainRng| Behavior::Stored(rng.uniform(&[n, m_samples as i64, a], -1.0, 1.0, device));
+    let ilq = |cfg: IlqConfig, behavior: Behavior| IlqRun { ilq: Ilq::new(cfg, o, a, device), dynamics: Dynamics::new(DynamicsConfig::default(), o, a, device), behavior, healthy: ilq_sim::EnvKind::Walker2d.healthy() };
+    // The OOD sampling choices the paper leaves open: 10 actions per state (stored behavior
+    // samples), and MCQ's 10 at s and s' with fresh behavior samples.
+    let ood10 = IlqConfig { ood_actions: 10, ..cfg.clone() };
+    let mcq = IlqConfig { ood_actions: 10, ood_next_states: true, behavior_samples: BehaviorSamples::Fresh, ..cfg.clone() };
+    let fresh = || Behavior::Fresh(DiffusionBehavior::new(DiffusionConfig::default(), o, a, device));
+    // The same steps with their no-grad forward passes in bf16 ("-bf16").
     let mut learners: Vec<(&'static str, Box<dyn Learner>)> = vec![
-        ("ilq", Box::new(ilq)),
+        ("ilq", Box::new(ilq(cfg.clone(), stored(&mut rng)))),
+        ("ilq-bf16", Box::new(ilq(bf16(&cfg), stored(&mut rng)))),
+        ("ilq-ood10", Box::new(ilq(ood10.clone(), stored(&mut rng)))),
+        ("ilq-ood10-bf16", Box::new(ilq(bf16(&ood10), stored(&mut rng)))),
+        ("ilq-ood10-next-fresh", Box::new(ilq(mcq.clone(), fresh()))),
+        ("ilq-ood10-next-fresh-bf16", Box::new(ilq(bf16(&mcq), fresh()))),
         ("bc", Box::new(Bc::new(BcConfig::default(), o, a, device))),
         ("td3bc", Box::new(Td3Bc::new(Td3BcConfig::default(), o, a, device))),
         ("iql", Box::new(Iql::new(IqlConfig::default(), o, a, device))),

@@ -19,6 +19,7 @@ use crate::diffusion::{DiffusionBehavior, DiffusionConfig};
 use crate::checkpoint::{CheckpointError, Tensors};
 use crate::dynamics::{Dynamics, DynamicsConfig};
 use crate::learner::{first_failure, Learner, RunConfig};
+use crate::nets::{frozen, Precision};
 use crate::rng::TrainRng;
 use crate::sac::Batch;
 use ilq_sim::Healthy;
@@ -43,6 +44,27 @@ pub enum BehaviorSamples {
     Stored,
     /// Drawn afresh from the diffusion model at every step, as Algorithm 1 (line 9) does.
     Fresh,
+}
+
+/// The arithmetic of the update's no-grad forward passes (targets, the imagined step, the
+/// limitation value, fresh behavior samples); the critics and the actor always learn in f32.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FrozenPrecision {
+    /// bf16 where the CPU computes it fast (`system::fast_bf16`), f32 elsewhere.
+    Auto,
+    F32,
+    Bf16,
+}
+
+impl FrozenPrecision {
+    pub fn resolve(self, device: Device) -> Precision {
+        match self {
+            FrozenPrecision::Auto if crate::system::fast_bf16(device) => Precision::Bf16,
+            FrozenPrecision::Auto | FrozenPrecision::F32 => Precision::F32,
+            FrozenPrecision::Bf16 => Precision::Bf16,
+        }
+    }
 }
 
 /// Every ILQ hyperparameter, with the paper's defaults (Table 5); per-task values (eta, delta,
@@ -85,6 +107,8 @@ pub struct IlqConfig {
     pub ood_next_states: bool,
     /// Where the behavior actions of Eq. 15 come from (stored).
     pub behavior_samples: BehaviorSamples,
+    /// The precision of the no-grad forward passes (auto: bf16 on CPUs with AVX512-BF16).
+    pub frozen_precision: FrozenPrecision,
     /// Cosine learning-rate schedule (the paper: Adroit only).
     pub cosine_schedule: bool,
     pub run: RunConfig,
@@ -112,6 +136,7 @@ impl Default for IlqConfig {
             ood_actions: 1,
             ood_next_states: false,
             behavior_samples: BehaviorSamples::Stored,
+            frozen_precision: FrozenPrecision::Auto,
             cosine_schedule: false,
             run: RunConfig::default(),
             dynamics: DynamicsConfig::default(),
@@ -180,6 +205,17 @@ pub fn critic_loss(q_in: &Tensor, y_in: &Tensor, q_ood: &Tensor, y_ood: &Tensor,
     mse(q_in, y_in) * eta + mse(q_ood, y_ood) * (1.0 - eta)
 }
 
+/// What Eqs. 12-15 give for a minibatch: the in-sample target per row, and per OOD row its
+/// state, action, imagined and limitation values and OOD target.
+pub struct Targets {
+    pub y_in: Tensor,
+    pub s_ood: Tensor,
+    pub a_oos: Tensor,
+    pub y_img: Tensor,
+    pub y_lmt: Tensor,
+    pub y_ood: Tensor,
+}
+
 /// The behavior actions of Eq. 15, as a run holds them.
 pub enum Behavior {
     /// `[N, M, act]`: M samples for each dataset state, drawn once.
@@ -224,12 +260,15 @@ pub struct IlqStats {
 pub struct Ilq {
     pub cfg: IlqConfig,
     pub ac: ActorCritic,
+    /// `cfg.frozen_precision` on this device.
+    pub precision: Precision,
 }
 
 impl Ilq {
     pub fn new(cfg: IlqConfig, obs_dim: i64, act_dim: i64, device: Device) -> Ilq {
         let ac = ActorCritic::new(obs_dim, act_dim, &cfg.hidden, (cfg.actor_lr, cfg.critic_lr, cfg.alpha_lr), device);
-        Ilq { cfg, ac }
+        let precision = cfg.frozen_precision.resolve(device);
+        Ilq { cfg, ac, precision }
     }
 
     /// The temperature, or 0 without the entropy term.
@@ -248,13 +287,14 @@ impl Ilq {
 
     /// One iteration of Algorithm 1 (lines 7-12) on the minibatch `b` of dataset rows `idx`.
     /// `healthy` is the env's termination test for imagined states (`None`: never terminates).
-    pub fn update(&mut self, step: usize, b: &Batch, idx: &Tensor, behavior: &Behavior, dynamics: &Dynamics, healthy: Option<Healthy>, rng: &mut TrainRng) -> IlqStats {
-        self.schedule(step);
+    /// The targets of one iteration of Algorithm 1 (Eqs. 12-15) on the minibatch `b` of dataset
+    /// rows `idx`, with the no-grad forward passes in `precision`.
+    /// `healthy` is the env's termination test for imagined states (`None`: never terminates).
+    pub fn targets(&self, b: &Batch, idx: &Tensor, behavior: &Behavior, dynamics: &Dynamics, healthy: Option<Healthy>, precision: Precision, rng: &mut TrainRng) -> Targets {
         let n = b.obs.size()[0];
-        let alpha = self.alpha();
-        let alpha_v = alpha.double_value(&[0]);
-        let (cfg, ac) = (&self.cfg, &mut self.ac);
-        let (y_in, s_ood, a_oos, y_img, y_lmt, y_ood) = tch::no_grad(|| {
+        let alpha_v = self.alpha().double_value(&[0]);
+        let (cfg, ac) = (&self.cfg, &self.ac);
+        frozen(precision, || {
             // Eq. 12.
             let (a2, logp2) = ac.actor.sample(&b.next_obs, &ac.noise(n, rng));
             let q2 = q(&ac.target.net, &b.next_obs, &a2).amin(&[0i64][..], false);
@@ -278,8 +318,16 @@ impl Ilq {
             let y_lmt = limitation_value(&q(&ac.target.net, &obs_m, &behavior));
             let y_lmt = if k > 1 { y_lmt.repeat_interleave_self_int(k, 0, None) } else { y_lmt };
             let y_ood = ood_target(&y_img, &y_lmt, cfg.delta, cfg.ood_target);
-            (y_in, s_ood, a_oos, y_img, y_lmt, y_ood)
-        });
+            Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood }
+        })
+    }
+
+    /// One iteration of Algorithm 1 (lines 7-12) on the minibatch `b` of dataset rows `idx`.
+    pub fn update(&mut self, step: usize, b: &Batch, idx: &Tensor, behavior: &Behavior, dynamics: &Dynamics, healthy: Option<Healthy>, rng: &mut TrainRng) -> IlqStats {
+        self.schedule(step);
+        let alpha = self.alpha();
+        let Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood } = self.targets(b, idx, behavior, dynamics, healthy, self.precision, rng);
+        let (cfg, ac) = (&self.cfg, &mut self.ac);
         // Eq. 11.
         let q_in = q(&ac.critic, &b.obs, &b.act);
         let q_ood = q(&ac.critic, &s_ood, &a_oos);

@@ -23,6 +23,7 @@ pub mod malloc;
 pub mod nets;
 pub mod optim;
 pub mod plots;
+pub mod precision_check;
 pub mod progress;
 pub mod replay;
 pub mod report;

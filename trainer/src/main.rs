@@ -145,6 +145,17 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// What bf16 forward passes change in an ILQ run's targets: Eqs. 12-15 on dataset
+    /// minibatches in f32 and in bf16, with the run's latest networks and the same draws.
+    PrecisionCheck {
+        /// The run folder (`ilq train --out`) of an ILQ run with a checkpoint.
+        run: PathBuf,
+        #[arg(long, default_value_t = 40)]
+        batches: usize,
+        /// One JSON object on the last line of stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Inspect D4RL-format files.
     Dataset {
         #[command(subcommand)]
@@ -498,6 +509,19 @@ fn limitation_check_cmd(run: &std::path::Path, states: usize, draws: usize, json
     Ok(())
 }
 
+fn precision_check_cmd(run: &std::path::Path, batches: usize, json: bool) -> anyhow::Result<()> {
+    let c = ilq_trainer::precision_check::check(run, batches, system::default_device())?;
+    println!("{}: ILQ targets on {} rows, bf16 against f32 (delta {})", run.display(), c.rows, c.delta);
+    for (name, d) in [("y_in", &c.y_in), ("y_img", &c.y_img), ("y_lmt", &c.y_lmt), ("y_ood", &c.y_ood)] {
+        println!("  {name:<5} mean {:.3} (f32) {:.3} (bf16); |bf16 - f32| mean {:.4}, p90 {:.4}, max {:.4}", d.mean_f32, d.mean_bf16, d.abs_mean, d.abs_p90, d.abs_max);
+    }
+    println!("  y_img < y_lmt on {:.1}% (f32) {:.1}% (bf16) of the OOD rows; the side changes on {:.2}%", 100.0 * c.img_binds_f32, 100.0 * c.img_binds_bf16, 100.0 * c.binding_side_changes);
+    if json {
+        println!("{}", serde_json::to_string(&c)?);
+    }
+    Ok(())
+}
+
 fn progress_cmd(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
     for run in runs {
         let p = ilq_trainer::train::progress(run)?;
@@ -559,6 +583,7 @@ fn main() -> ExitCode {
         Command::Progress { runs, json } => progress_cmd(&runs, json),
         Command::ValueCheck { run, trace, json } => value_check_cmd(&run, &trace, json),
         Command::FallCheck { run, json } => fall_check_cmd(&run, json),
+        Command::PrecisionCheck { run, batches, json } => precision_check_cmd(&run, batches, json),
         Command::LimitationCheck { run, states, draws, json } => limitation_check_cmd(&run, states, draws, json),
         Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
         Command::Report { runs, paper, out, plots } => report_cmd(&runs, &paper, &out, &plots),

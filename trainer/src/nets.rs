@@ -24,6 +24,28 @@ impl Activation {
     }
 }
 
+/// The arithmetic of forward passes that no gradient flows through (targets, frozen models).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    F32,
+    /// Hidden layers in bfloat16 (inputs and weights rounded, f32 accumulation in oneDNN's
+    /// kernels), the output layer in f32, so values keep f32's resolution at their scale.
+    Bf16,
+}
+
+thread_local! {
+    static FROZEN: std::cell::Cell<Precision> = const { std::cell::Cell::new(Precision::F32) };
+}
+
+/// Runs `f` without gradients, with every [`Mlp::forward`] in it computed in `precision`.
+pub fn frozen<T>(precision: Precision, f: impl FnOnce() -> T) -> T {
+    let before = FROZEN.with(|p| p.replace(precision));
+    let out = tch::no_grad(f);
+    FROZEN.with(|p| p.set(before));
+    out
+}
+
 /// An MLP whose layer `i` holds `w{i}` `[in, out]` and `b{i}` `[out]`, or for an ensemble of
 /// `E` members `[E, in, out]` and `[E, 1, out]`, evaluated for all members at once with one
 /// batched matmul per layer. Initialised like PyTorch's `nn.Linear`: U(±1/sqrt(in)).
@@ -55,16 +77,26 @@ impl Mlp {
 
     /// `x`: `[B, in]`, or for an ensemble `[E, B, in]` (a `[B, in]` input is shared by all
     /// members). Returns `[B, out]` or `[E, B, out]`.
+    /// Inside [`frozen`], in its precision.
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let mut h = match self.members {
             Some(e) if x.dim() == 2 => x.unsqueeze(0).expand([e, -1, -1], false),
             _ => x.shallow_clone(),
         };
         let last = self.layers.len() - 1;
+        let bf16 = FROZEN.with(|p| p.get()) == Precision::Bf16 && last > 0;
+        if bf16 {
+            h = h.to_kind(Kind::BFloat16);
+        }
         for (i, (w, b)) in self.layers.iter().enumerate() {
+            let low = bf16 && i < last;
+            if bf16 && i == last {
+                h = h.to_kind(Kind::Float);
+            }
+            let (w, b) = if low { (w.to_kind(Kind::BFloat16), b.to_kind(Kind::BFloat16)) } else { (w.shallow_clone(), b.shallow_clone()) };
             h = match self.members {
-                Some(_) => b.baddbmm(&h, w, 1.0, 1.0),
-                None => b.addmm(&h, w),
+                Some(_) => b.baddbmm(&h, &w, 1.0, 1.0),
+                None => b.addmm(&h, &w),
             };
             if i < last {
                 h = self.activation.apply(&h);
@@ -198,6 +230,25 @@ mod tests {
         let h = (x.matmul(w0) + b0).silu();
         let y2 = h.matmul(w1) + b1;
         assert!((y.get(2) - y2).abs().max().double_value(&[]) < 1e-6);
+    }
+
+    /// In bf16 the hidden layers round (so the result differs from f32's, but by bf16's
+    /// precision only), the output stays f32, and the precision ends with the closure.
+    #[test]
+    fn frozen_bf16_forwards_round_the_hidden_layers_only() {
+        tch::manual_seed(2);
+        let vs = VarStore::new(Device::Cpu);
+        for members in [None, Some(3)] {
+            let net = Mlp::new(&(vs.root() / format!("{members:?}")), &[11, 64, 64, 1], Activation::Relu, members);
+            let x = Tensor::randn([512, 11], (Kind::Float, Device::Cpu));
+            let f = frozen(Precision::F32, || net.forward(&x));
+            let h = frozen(Precision::Bf16, || net.forward(&x));
+            assert_eq!(h.kind(), Kind::Float);
+            let rel = ((&h - &f).abs().mean(Kind::Float) / f.abs().mean(Kind::Float)).double_value(&[]);
+            assert!(rel > 0.0 && rel < 2e-2, "{members:?}: relative difference {rel}");
+            assert!(!h.requires_grad());
+            assert_eq!((net.forward(&x) - &f).abs().max().double_value(&[]), 0.0, "f32 again outside the closure");
+        }
     }
 
     #[test]

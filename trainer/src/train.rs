@@ -47,11 +47,11 @@ pub struct TrainRequest {
 
 /// Where a run is: saved with its checkpoint, in `state.safetensors`'s metadata.
 #[derive(Serialize, Deserialize)]
-struct RunState {
+pub(crate) struct RunState {
     algorithm: Algo,
     step: usize,
     rng: RngState,
-    optimizer_steps: Vec<i64>,
+    pub(crate) optimizer_steps: Vec<i64>,
     wall_seconds: f64,
     eval_scores: Vec<f64>,
 }
@@ -127,8 +127,8 @@ const DIFFUSION_CHECKPOINTS: DiffusionCheckpoints = DiffusionCheckpoints { every
 
 /// The dataset on the device, as Q-learning transitions (states normalised if the algorithm
 /// does).
-struct Data {
-    n: usize,
+pub(crate) struct Data {
+    pub(crate) n: usize,
     obs: Tensor,
     act: Tensor,
     rew: Tensor,
@@ -137,7 +137,7 @@ struct Data {
 }
 
 impl Data {
-    fn new(t: &Transitions, norm: Option<&(Vec<f32>, Vec<f32>)>, device: Device) -> Data {
+    pub(crate) fn new(t: &Transitions, norm: Option<&(Vec<f32>, Vec<f32>)>, device: Device) -> Data {
         let (n, o, a) = (t.len() as i64, t.obs_dim as i64, t.act_dim as i64);
         let m = |v: &[f32], w: i64| Tensor::from_slice(v).reshape([n, w]).to_device(device);
         let states = |v: &[f32]| match norm {
@@ -147,7 +147,7 @@ impl Data {
         Data { n: t.len(), obs: states(&t.obs), act: m(&t.act, a), rew: m(&t.rew, 1).view([-1]), next_obs: states(&t.next_obs), done: m(&t.done, 1).view([-1]) }
     }
 
-    fn batch(&self, idx: &Tensor) -> Batch {
+    pub(crate) fn batch(&self, idx: &Tensor) -> Batch {
         Batch {
             obs: self.obs.index_select(0, idx),
             act: self.act.index_select(0, idx),

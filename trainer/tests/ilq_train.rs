@@ -338,6 +338,12 @@ fn fall_and_limitation_checks_read_a_run() {
     let l = ilq_trainer::limitation_check::check(&run, 200, 2, tch::Device::Cpu).unwrap();
     assert_eq!((l.states, l.m_samples, l.draws, l.delta), (200, 4, 2, -0.5));
     assert!(l.abs_diff_p50 <= l.abs_diff_p90 && l.abs_diff_mean > 0.0 && l.std_across_draws > 0.0, "{l:?}");
+    let p = ilq_trainer::precision_check::check(&run, 3, tch::Device::Cpu).unwrap();
+    assert_eq!(p.rows, 3 * 64);
+    for d in [&p.y_in, &p.y_img, &p.y_lmt, &p.y_ood] {
+        assert!(d.abs_mean <= d.abs_max && d.abs_mean < 0.05 * d.mean_f32.abs().max(1.0), "{p:?}");
+    }
+    assert!((0.0..=1.0).contains(&p.img_binds_bf16) && (0.0..=1.0).contains(&p.binding_side_changes));
     let e = ilq_trainer::limitation_check::check(&dir().join("bc-straight-none"), 200, 2, tch::Device::Cpu).unwrap_err();
     assert!(format!("{e:#}").contains("no run.json"), "{e:#}");
 }

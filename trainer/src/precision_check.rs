@@ -1,0 +1,113 @@
+//! What bf16 forward passes do to ILQ's targets (`ilq precision-check`): with a run's latest
+//! critics, actor and dynamics ensemble, Eqs. 12-15 on dataset minibatches computed in f32 and in
+//! bf16 from the same random draws and the same behavior samples, and their differences.
+
+use std::path::Path;
+
+use anyhow::{bail, Context};
+use serde::Serialize;
+use tch::{Device, Kind, Tensor};
+
+use crate::checkpoint::{self, Tensors};
+use crate::diffusion::DiffusionBehavior;
+use crate::dynamics::Dynamics;
+use crate::ilq::{Behavior, Ilq, Targets};
+use crate::learner::AlgoConfig;
+use crate::nets::{frozen, Precision};
+use crate::rng::TrainRng;
+use crate::train::{Data, RunState};
+
+/// One target's f32 and bf16 values over all rows checked.
+#[derive(Clone, Debug, Serialize)]
+pub struct Difference {
+    pub mean_f32: f64,
+    pub mean_bf16: f64,
+    /// |bf16 - f32| per row: mean, 90th percentile, largest.
+    pub abs_mean: f64,
+    pub abs_p90: f64,
+    pub abs_max: f64,
+}
+
+impl Difference {
+    fn of(f32: &Tensor, bf16: &Tensor) -> Difference {
+        let d = (bf16 - f32).abs().to_kind(Kind::Double);
+        let (sorted, _) = d.sort(0, false);
+        let p90 = sorted.double_value(&[((sorted.size()[0] - 1) as f64 * 0.9).round() as i64]);
+        let mean = |t: &Tensor| t.to_kind(Kind::Double).mean(Kind::Double).double_value(&[]);
+        Difference { mean_f32: mean(f32), mean_bf16: mean(bf16), abs_mean: mean(&d), abs_p90: p90, abs_max: d.max().double_value(&[]) }
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct PrecisionCheck {
+    pub rows: usize,
+    pub delta: f64,
+    pub y_in: Difference,
+    pub y_img: Difference,
+    pub y_lmt: Difference,
+    pub y_ood: Difference,
+    /// The fraction of OOD rows where y_img < y_lmt, in f32 and in bf16.
+    pub img_binds_f32: f64,
+    pub img_binds_bf16: f64,
+    /// OOD rows where the two precisions take the other side of the min.
+    pub binding_side_changes: f64,
+}
+
+/// Checks the ILQ run in `run_dir` on `batches` minibatches of its dataset.
+pub fn check(run_dir: &Path, batches: usize, device: Device) -> anyhow::Result<PrecisionCheck> {
+    let (origin, cfg) = crate::train::resume_request(run_dir, None)?;
+    let AlgoConfig::Ilq(cfg) = cfg else { bail!("{}: an {} run has no ILQ targets (expected an ilq run)", run_dir.display(), origin.algorithm) };
+    if batches == 0 {
+        bail!("--batches must be at least 1");
+    }
+    let (o, a) = (origin.env.obs_dim() as i64, origin.env.act_dim() as i64);
+    let state = run_dir.join("state.safetensors");
+    let st: RunState = checkpoint::read_state(&state)?.with_context(|| format!("{}: no checkpoint yet", run_dir.display()))?;
+    let mut ilq = Ilq::new(cfg.clone(), o, a, device);
+    ilq.ac.load_state(&Tensors::load(&state)?, &st.optimizer_steps)?;
+    let mut dynamics = Dynamics::new(cfg.dynamics.clone(), o, a, device);
+    dynamics.load(&run_dir.join("pretrained/dynamics.safetensors"))?;
+    let diffusion = DiffusionBehavior::new(cfg.diffusion.clone(), o, a, device);
+    Tensors::load(&run_dir.join("pretrained/diffusion.safetensors"))?.load_into(&diffusion.vs, "")?;
+    let fresh = Behavior::Fresh(diffusion);
+    let transitions = crate::dataset::D4rlData::read(&origin.dataset, Some(origin.env))?.qlearning();
+    let data = Data::new(&transitions, None, device);
+
+    let mut rng = TrainRng::new(origin.seed ^ 0x0bf1);
+    let mut parts: [Vec<Tensor>; 8] = Default::default();
+    for _ in 0..batches {
+        let idx = rng.indices(data.n, cfg.batch_size, device);
+        let b = data.batch(&idx);
+        // The same f32 behavior samples for both, as a run stores them.
+        let states = if cfg.ood_next_states { Tensor::cat(&[&b.obs, &b.next_obs], 0) } else { b.obs.shallow_clone() };
+        let all = Tensor::arange(states.size()[0], (Kind::Int64, device));
+        let stored = Behavior::Stored(frozen(Precision::F32, || match &fresh {
+            Behavior::Fresh(d) => d.sample(&states.repeat_interleave_self_int(cfg.m_samples as i64, 0, None), &mut rng).view([states.size()[0], cfg.m_samples as i64, a]),
+            Behavior::Stored(t) => t.shallow_clone(),
+        }));
+        let draws = rng.state();
+        let at = |p: Precision| -> Targets {
+            let mut r = TrainRng::from_state(&draws).expect("a state it just gave");
+            ilq.targets(&b, &all, &stored, &dynamics, origin.env.healthy(), p, &mut r)
+        };
+        let (f, h) = (at(Precision::F32), at(Precision::Bf16));
+        for (i, t) in [f.y_in, f.y_img, f.y_lmt, f.y_ood, h.y_in, h.y_img, h.y_lmt, h.y_ood].into_iter().enumerate() {
+            parts[i].push(t);
+        }
+    }
+    let [y_in, y_img, y_lmt, y_ood, y_in_h, y_img_h, y_lmt_h, y_ood_h] = parts.map(|v| Tensor::cat(&v, 0));
+    let binds = |img: &Tensor, lmt: &Tensor| img.lt_tensor(lmt);
+    let (bf, bh) = (binds(&y_img, &y_lmt), binds(&y_img_h, &y_lmt_h));
+    let frac = |t: &Tensor| t.to_kind(Kind::Double).mean(Kind::Double).double_value(&[]);
+    Ok(PrecisionCheck {
+        rows: y_in.size()[0] as usize,
+        delta: cfg.delta,
+        y_in: Difference::of(&y_in, &y_in_h),
+        y_img: Difference::of(&y_img, &y_img_h),
+        y_lmt: Difference::of(&y_lmt, &y_lmt_h),
+        y_ood: Difference::of(&y_ood, &y_ood_h),
+        img_binds_f32: frac(&bf),
+        img_binds_bf16: frac(&bh),
+        binding_side_changes: frac(&bf.ne_tensor(&bh)),
+    })
+}
