@@ -494,7 +494,7 @@ mod tests {
         let mut n = 0;
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
-            if path.file_stem().unwrap() == "quickstart" {
+            if path.is_dir() || path.file_stem().unwrap() == "quickstart" {
                 continue;
             }
             let cfg = from_toml(&std::fs::read_to_string(&path).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
@@ -504,6 +504,14 @@ mod tests {
             n += 1;
         }
         assert_eq!(n, 12, "the paper's 12 MuJoCo tasks");
+        // tools/ilq-diagnosis appends a row's fields to a task's config.
+        let task = std::fs::read_to_string(dir.join("hopper-medium.toml")).unwrap();
+        for entry in std::fs::read_dir(dir.join("diagnosis")).unwrap() {
+            let path = entry.unwrap().path();
+            let row = std::fs::read_to_string(&path).unwrap();
+            let cfg = from_toml(&format!("{task}\n{row}")).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            assert_eq!(cfg.delta, -2.0, "{}: the task's values stay", path.display());
+        }
     }
 
     #[test]

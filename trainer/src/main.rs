@@ -70,6 +70,13 @@ enum Command {
         out: PathBuf,
         #[arg(long, default_value = "results/plots")]
         plots: PathBuf,
+        /// Instead of the algorithms' table: the ILQ diagnosis, one row per variant folder
+        /// RUNS/<task>/<ROW>/, in this order (comma-separated; the first is the reference).
+        #[arg(long, value_delimiter = ',')]
+        diagnosis: Vec<String>,
+        /// With --diagnosis: score every row up to this step.
+        #[arg(long, default_value_t = 30_000)]
+        steps: usize,
     },
     /// Export an actor checkpoint as PREFIX.safetensors (ilq-core) and PREFIX.onnx.
     Export {
@@ -355,9 +362,9 @@ fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn report_cmd(runs: &std::path::Path, paper: &std::path::Path, out: &std::path::Path, plots: &std::path::Path) -> anyhow::Result<()> {
+fn report_cmd(runs: &std::path::Path, paper: &std::path::Path, out: &std::path::Path, plots: &std::path::Path, diagnosis: &[String], steps: usize) -> anyhow::Result<()> {
     use ilq_trainer::report;
-    let md = report::report(runs, &report::read_paper_scores(paper)?, plots)?;
+    let md = if diagnosis.is_empty() { report::report(runs, &report::read_paper_scores(paper)?, plots)? } else { report::diagnosis(runs, diagnosis, steps, plots)? };
     report::splice(out, &md)?;
     println!("{}: table of the runs under {}; curves in {}", out.display(), runs.display(), plots.display());
     Ok(())
@@ -586,7 +593,7 @@ fn main() -> ExitCode {
         Command::PrecisionCheck { run, batches, json } => precision_check_cmd(&run, batches, json),
         Command::LimitationCheck { run, states, draws, json } => limitation_check_cmd(&run, states, draws, json),
         Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
-        Command::Report { runs, paper, out, plots } => report_cmd(&runs, &paper, &out, &plots),
+        Command::Report { runs, paper, out, plots, diagnosis, steps } => report_cmd(&runs, &paper, &out, &plots, &diagnosis, steps),
         Command::Train(args) => train_cmd(args),
         Command::Bench { updates: true, rounds, calls, json, .. } => updates_cmd(rounds, calls, json),
         Command::Bench { policy, env, rounds, calls, json, .. } => bench_cmd(&policy.expect("clap requires --policy"), env, rounds, calls, json),

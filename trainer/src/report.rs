@@ -63,7 +63,10 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
         let state_path = dir.join("state.safetensors");
         let p: Progress = crate::checkpoint::read_state(&state_path)?.with_context(|| format!("{}: missing", state_path.display()))?;
         let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or_default();
-        let seed = name.rsplit_once("-seed").and_then(|(_, s)| s.parse().ok()).with_context(|| format!("{}: expected a folder named <algo>-seed<S>", dir.display()))?;
+        let seed = match name.rsplit_once("-seed").and_then(|(_, s)| s.parse().ok()) {
+            Some(s) => s,
+            None => crate::train::RunOrigin::read(dir)?.with_context(|| format!("{}: expected a folder named <algo>-seed<S>, or a run.json", dir.display()))?.seed,
+        };
         let config_path = dir.join("config.toml");
         let config: toml::Value = toml::from_str(&std::fs::read_to_string(&config_path).with_context(|| format!("{}", config_path.display()))?).with_context(|| format!("{}", config_path.display()))?;
         let planned = config.get("run").and_then(|r| r.get("steps")).and_then(|s| s.as_integer()).with_context(|| format!("{}: no run.steps", config_path.display()))? as usize;
@@ -165,6 +168,82 @@ pub fn report(root: &Path, paper: &PaperScores, plots_dir: &Path) -> anyhow::Res
     Ok(md)
 }
 
+/// Every `key = value` of a TOML table, with dotted paths for nested tables.
+fn flatten(prefix: &str, v: &toml::Value, out: &mut BTreeMap<String, String>) {
+    match v {
+        toml::Value::Table(t) => t.iter().for_each(|(k, v)| flatten(&format!("{prefix}{k}."), v, out)),
+        other => {
+            out.insert(prefix.trim_end_matches('.').to_string(), other.to_string());
+        }
+    }
+}
+
+fn config_of(dir: &Path) -> anyhow::Result<BTreeMap<String, String>> {
+    let path = dir.join("config.toml");
+    let v: toml::Value = toml::from_str(&std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?).with_context(|| format!("{}", path.display()))?;
+    let mut out = BTreeMap::new();
+    flatten("", &v, &mut out);
+    // The step budget is the protocol's, not a difference between rows.
+    out.remove("run.steps");
+    Ok(out)
+}
+
+/// What the dynamics ensemble of an ILQ run was fitted to, from its stage key.
+fn dynamics_targets(dir: &Path) -> String {
+    let key: Option<serde_json::Value> = std::fs::read(dir.join("pretrained/dynamics.key.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
+    match key {
+        Some(k) => k["config"]["targets"].as_str().map_or("obs[i+1] (resets after terminals)".into(), String::from),
+        None => "–".into(),
+    }
+}
+
+/// The ILQ diagnosis (issue 17): one row per variant folder `RUNS/<task>/<row>/`, in the order
+/// of `rows`, with what its config changes against the first row and its final score per task
+/// (the mean of its last 10 evaluations up to `steps`); `<task>.svg` curves into `plots_dir`.
+pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -> anyhow::Result<String> {
+    let tasks: Vec<String> = {
+        let mut v: Vec<String> = std::fs::read_dir(root).with_context(|| format!("{}", root.display()))?.filter_map(|e| e.ok()).filter(|e| e.path().is_dir()).filter_map(|e| e.file_name().to_str().map(String::from)).collect();
+        v.sort();
+        v
+    };
+    std::fs::create_dir_all(plots_dir).with_context(|| format!("{}", plots_dir.display()))?;
+    let dir = |task: &str, row: &str| root.join(task).join(row);
+    let base = tasks.iter().find_map(|t| config_of(&dir(t, &rows[0])).ok()).with_context(|| format!("{}: no run of the first row, {}", root.display(), rows[0]))?;
+    let mut md = format!("| row | config against `{}` | dynamics fitted to | {} |\n|---|---|---|{}\n", rows[0], tasks.join(" | "), "---|".repeat(tasks.len()));
+    let mut curves: BTreeMap<&str, Vec<(String, Vec<(f64, f64)>)>> = BTreeMap::new();
+    let mut evals = String::new();
+    for row in rows {
+        let (mut changes, mut fitted, mut cells) = (None, None, Vec::new());
+        for task in &tasks {
+            let d = dir(task, row);
+            let Ok(run) = read_run(&d) else {
+                cells.push("–".to_string());
+                continue;
+            };
+            if changes.is_none() {
+                let c = config_of(&d)?;
+                let diff: Vec<String> = c.iter().filter(|(k, v)| base.get(*k) != Some(v)).map(|(k, v)| format!("{k} = {v}")).collect();
+                changes = Some(if diff.is_empty() { "–".to_string() } else { diff.join(", ") });
+                fitted = Some(dynamics_targets(&d));
+            }
+            let curve: Vec<(f64, f64)> = run.curve.iter().copied().filter(|(s, _)| *s <= steps as f64).collect();
+            let scores: Vec<f64> = curve.iter().map(|(_, v)| *v).collect();
+            let done = curve.last().map_or(0, |(s, _)| *s as usize);
+            let mark = if done < steps { format!(" † ({done} steps)") } else { String::new() };
+            cells.push(if scores.is_empty() { "–".to_string() } else { format!("{:.1}{mark}", crate::train::final_score(&scores)) });
+            evals.push_str(&format!("| {row} | {task} | {} |\n", scores.iter().map(|v| format!("{v:.1}")).collect::<Vec<_>>().join(", ")));
+            curves.entry(task.as_str()).or_default().push((row.clone(), curve));
+        }
+        md.push_str(&format!("| {row} | {} | {} | {} |\n", changes.unwrap_or_else(|| "–".into()), fitted.unwrap_or_else(|| "–".into()), cells.join(" | ")));
+    }
+    md.push_str(&format!("\nFinal score: the mean of the last 10 evaluations (10 episodes each, every 5000 steps) up to step {steps}; † the run has not reached it yet.\n\n| row | task | evaluation scores |\n|---|---|---|\n{evals}"));
+    for (task, lines) in &curves {
+        let refs: Vec<(&str, Vec<(f64, f64)>)> = lines.iter().map(|(n, c)| (n.as_str(), c.clone())).collect();
+        crate::plots::chart(&plots_dir.join(format!("{task}.svg")), &[(&format!("{task} (regenerated): ILQ diagnosis, D4RL normalized score"), "score", &refs)])?;
+    }
+    Ok(md)
+}
+
 /// Replaces the text between `<!-- report:begin -->` and `<!-- report:end -->` of `doc`
 /// (atomically), keeping everything else.
 pub fn splice(doc: &Path, generated: &str) -> anyhow::Result<()> {
@@ -214,6 +293,24 @@ mod tests {
         assert!(md.contains("| hopper-medium | TD3+BC | 2 | 500 of 1000 † | 35.0 |"), "{md}");
         assert!(md.contains("| hopper-medium | ILQ | 1 | 1000 | 80.0 |"), "{md}");
         assert!(std::fs::read_to_string(root.join("plots/hopper-medium.svg")).unwrap().contains("ILQ seed 1"));
+
+        // The diagnosis: rows are variant folders, compared by config and scored up to a step.
+        let diag = root.join("diagnosis");
+        for (row, extra, scores) in [("fix", "", [10.0, 20.0, 30.0]), ("ood10", "ood_actions = 10\n", [40.0, 50.0, 90.0])] {
+            let d = diag.join("hopper-medium").join(row);
+            std::fs::create_dir_all(d.join("pretrained")).unwrap();
+            let s = serde_json::json!({"algorithm": "ilq", "steps": 15000, "seed": 0, "final_score": 0.0, "wall_seconds": 10.0, "commit": "abc"});
+            std::fs::write(d.join("summary.json"), s.to_string()).unwrap();
+            std::fs::write(d.join("config.toml"), format!("eta = 0.9\n{extra}[run]\nsteps = 15000\n")).unwrap();
+            std::fs::write(d.join("metrics.csv"), format!("step,eval_score\n5000,{}\n10000,{}\n15000,{}\n", scores[0], scores[1], scores[2])).unwrap();
+            std::fs::write(d.join("pretrained/dynamics.key.json"), r#"{"config": {"targets": "next_observations"}}"#).unwrap();
+        }
+        let md = diagnosis(&diag, &["fix".into(), "ood10".into(), "absent".into()], 10000, &root.join("plots-diag")).unwrap();
+        assert!(md.contains("| fix | – | next_observations | 15.0 |"), "{md}");
+        assert!(md.contains("| ood10 | ood_actions = 10 | next_observations | 45.0 |"), "{md}");
+        assert!(md.contains("| absent | – | – | – |"), "{md}");
+        assert!(md.contains("| ood10 | hopper-medium | 40.0, 50.0 |"), "{md}");
+        assert!(std::fs::read_to_string(root.join("plots-diag/hopper-medium.svg")).unwrap().contains("ood10"));
 
         let doc = root.join("README.md");
         std::fs::write(&doc, "# Results\nprose\n<!-- report:begin -->\nold\n<!-- report:end -->\nmore prose\n").unwrap();
