@@ -6,7 +6,7 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use crate::checkpoint::{CheckpointError, Tensors};
-use crate::learner::{first_failure, load_optimizers, load_stores, save_parts, Learner, RunConfig};
+use crate::learner::{first_failure, learning_rates, widths, load_optimizers, load_stores, save_parts, Learner, RunConfig};
 use crate::nets::Mlp;
 use crate::optim::Adam;
 use crate::rng::TrainRng;
@@ -36,8 +36,8 @@ impl Default for BcConfig {
 impl BcConfig {
     pub fn validate(&self) -> Result<(), String> {
         first_failure([
-            (!self.hidden.is_empty() && self.hidden.iter().all(|&h| h > 0), format!("hidden = {:?}: expected positive widths", self.hidden)),
-            (self.lr > 0.0, format!("lr = {}: expected a positive learning rate", self.lr)),
+            widths(&self.hidden),
+            learning_rates(&[("lr", self.lr)]),
             (self.batch_size >= 1, "batch_size = 0: expected at least 1".to_string()),
         ])
     }

@@ -18,7 +18,7 @@ use crate::actor_critic::{q, ActorCritic};
 use crate::diffusion::{DiffusionBehavior, DiffusionConfig};
 use crate::checkpoint::{CheckpointError, Tensors};
 use crate::dynamics::{Dynamics, DynamicsConfig};
-use crate::learner::{first_failure, Learner, RunConfig};
+use crate::learner::{first_failure, learning_rates, widths, Learner, RunConfig};
 use crate::nets::{frozen, Precision};
 use crate::rng::TrainRng;
 use crate::sac::Batch;
@@ -151,8 +151,8 @@ impl IlqConfig {
             ((0.0..=1.0).contains(&self.eta), format!("eta = {}: expected a value in [0, 1]", self.eta)),
             (self.delta.is_finite(), format!("delta = {}: expected a finite number", self.delta)),
             (self.m_samples >= 1, "m_samples = 0: expected at least 1 sampled behavior action".into()),
-            (!self.hidden.is_empty() && self.hidden.iter().all(|&h| h > 0), format!("hidden = {:?}: expected positive widths", self.hidden)),
-            (self.critic_lr > 0.0 && self.actor_lr > 0.0 && self.alpha_lr > 0.0, "learning rates must be positive".into()),
+            widths(&self.hidden),
+            learning_rates(&[("critic_lr", self.critic_lr), ("actor_lr", self.actor_lr), ("alpha_lr", self.alpha_lr)]),
             ((0.0..1.0).contains(&self.gamma), format!("gamma = {}: expected a value in [0, 1)", self.gamma)),
             (self.tau > 0.0 && self.tau <= 1.0, format!("tau = {}: expected a value in (0, 1]", self.tau)),
             (self.batch_size >= 1, "batch_size = 0: expected at least 1".into()),

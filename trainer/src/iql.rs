@@ -11,7 +11,7 @@ use tch::{Device, Kind, Tensor};
 
 use crate::actor_critic::q;
 use crate::checkpoint::{CheckpointError, Tensors};
-use crate::learner::{first_failure, load_optimizers, load_stores, save_parts, Learner, RunConfig};
+use crate::learner::{first_failure, learning_rates, widths, load_optimizers, load_stores, save_parts, Learner, RunConfig};
 use crate::nets::{Mlp, Target};
 use crate::optim::Adam;
 use crate::rng::TrainRng;
@@ -67,8 +67,8 @@ impl IqlConfig {
         first_failure([
             (self.expectile > 0.0 && self.expectile < 1.0, format!("expectile = {}: expected a value in (0, 1)", self.expectile)),
             (self.temperature >= 0.0 && self.temperature.is_finite(), format!("temperature = {}: expected a finite value >= 0", self.temperature)),
-            (!self.hidden.is_empty() && self.hidden.iter().all(|&h| h > 0), format!("hidden = {:?}: expected positive widths", self.hidden)),
-            (self.actor_lr > 0.0 && self.critic_lr > 0.0 && self.value_lr > 0.0, "learning rates must be positive".to_string()),
+            widths(&self.hidden),
+            learning_rates(&[("actor_lr", self.actor_lr), ("critic_lr", self.critic_lr), ("value_lr", self.value_lr)]),
             ((0.0..1.0).contains(&self.gamma), format!("gamma = {}: expected a value in [0, 1)", self.gamma)),
             (self.tau > 0.0 && self.tau <= 1.0, format!("tau = {}: expected a value in (0, 1]", self.tau)),
             (self.batch_size >= 1, "batch_size = 0: expected at least 1".to_string()),

@@ -45,6 +45,24 @@ impl RunConfig {
     }
 }
 
+/// The check of a network's hidden widths: positive, and at most what the runtime holds (an
+/// actor wider than that trained and failed only at its first evaluation; a width of 100,000
+/// panicked inside libtorch allocating its weights).
+pub fn widths(hidden: &[i64]) -> (bool, String) {
+    let max = ilq_sim::backends::MAX_WIDTH as i64;
+    (
+        !hidden.is_empty() && hidden.iter().all(|&h| (1..=max).contains(&h)),
+        format!("hidden = {hidden:?}: expected 1 to {max} units per layer (the runtime evaluates and ships actors at most {max} wide)"),
+    )
+}
+
+/// The check of learning rates: finite and positive (`lr = inf` used to train into non-finite
+/// weights).
+pub fn learning_rates(rates: &[(&str, f64)]) -> (bool, String) {
+    let bad = rates.iter().find(|(_, r)| !(r.is_finite() && *r > 0.0));
+    (bad.is_none(), bad.map_or_else(String::new, |(name, r)| format!("{name} = {r}: expected a finite positive learning rate")))
+}
+
 /// The message of the first failed `(ok, message)` check.
 pub fn first_failure<const N: usize>(checks: [(bool, String); N]) -> Result<(), String> {
     match checks.into_iter().find(|(ok, _)| !ok) {

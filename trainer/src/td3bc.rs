@@ -8,7 +8,7 @@ use tch::{Device, Kind, Tensor};
 
 use crate::actor_critic::q;
 use crate::checkpoint::{CheckpointError, Tensors};
-use crate::learner::{first_failure, load_optimizers, load_stores, save_parts, Learner, RunConfig};
+use crate::learner::{first_failure, learning_rates, widths, load_optimizers, load_stores, save_parts, Learner, RunConfig};
 use crate::nets::{without_weight_grads, Mlp, Target};
 use crate::optim::Adam;
 use crate::rng::TrainRng;
@@ -63,8 +63,8 @@ impl Td3BcConfig {
     pub fn validate(&self) -> Result<(), String> {
         first_failure([
             (self.alpha >= 0.0 && self.alpha.is_finite(), format!("alpha = {}: expected a finite value >= 0", self.alpha)),
-            (!self.hidden.is_empty() && self.hidden.iter().all(|&h| h > 0), format!("hidden = {:?}: expected positive widths", self.hidden)),
-            (self.actor_lr > 0.0 && self.critic_lr > 0.0, "learning rates must be positive".to_string()),
+            widths(&self.hidden),
+            learning_rates(&[("actor_lr", self.actor_lr), ("critic_lr", self.critic_lr)]),
             ((0.0..1.0).contains(&self.gamma), format!("gamma = {}: expected a value in [0, 1)", self.gamma)),
             (self.tau > 0.0 && self.tau <= 1.0, format!("tau = {}: expected a value in (0, 1]", self.tau)),
             (self.policy_noise >= 0.0 && self.noise_clip >= 0.0, "policy_noise and noise_clip must be >= 0".to_string()),

@@ -351,22 +351,25 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
                 req.out.display(), req.dataset.display()
             );
         }
-    } else {
-        crate::atomic::write_json(&req.out.join("run.json"), &origin)?;
     }
     // Finished before: nothing to load or train, and its summary (the commit and wall time that
     // trained it) stays as it is.
     if let Some(st) = saved_state.as_ref().filter(|st| st.step >= run.steps && req.out.join("summary.json").is_file()) {
         return Ok(final_score(&st.eval_scores));
     }
-    let header = format!("# ilq train --algo {algo} --config config.toml: the resolved configuration of this run\n");
-    crate::atomic::write(&config_path, (header + &cfg.to_toml()).as_bytes())?;
-
     let raw = D4rlData::read(&req.dataset, Some(req.env))?;
     let mut transitions = raw.qlearning();
     if transitions.len() < cfg.batch_size() {
         bail!("{}: {} transitions, fewer than one batch of {}", req.dataset.display(), transitions.len(), cfg.batch_size());
     }
+    // Only a start on data that loads owns the folder: run.json written before the checks
+    // locked the folder to a bad --dataset, and the corrected command was refused.
+    if !req.out.join("run.json").is_file() {
+        crate::atomic::write_json(&req.out.join("run.json"), &origin)?;
+    }
+    let header = format!("# ilq train --algo {algo} --config config.toml: the resolved configuration of this run\n");
+    crate::atomic::write(&config_path, (header + &cfg.to_toml()).as_bytes())?;
+
     if cfg.scale_rewards() {
         let scale = crate::iql::dataset_reward_scale(&raw).map_err(|e| anyhow::anyhow!("{}: {e}", req.dataset.display()))? as f32;
         transitions.rew.iter_mut().for_each(|r| *r *= scale);

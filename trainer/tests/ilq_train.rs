@@ -347,3 +347,42 @@ fn fall_and_limitation_checks_read_a_run() {
     let e = ilq_trainer::limitation_check::check(&dir().join("bc-straight-none"), 200, 2, tch::Device::Cpu).unwrap_err();
     assert!(format!("{e:#}").contains("no run.json"), "{e:#}");
 }
+
+/// A start on a file that does not load used to write run.json first: the folder was then
+/// locked to the bad --dataset, and the corrected command was refused.
+#[test]
+fn a_failed_start_leaves_the_run_folder_free_for_the_corrected_command() {
+    let _serial = LIBTORCH.lock().unwrap_or_else(|e| e.into_inner());
+    tch::set_num_threads(1);
+    let out = dir().join("bc-failed-start");
+    let bad = dir().join("not-a-dataset.hdf5");
+    std::fs::write(&bad, b"hello").unwrap();
+    let e = train::train(&TrainRequest { dataset: bad.clone(), ..request(Algo::Bc, &out, 100) }).unwrap_err();
+    assert!(format!("{e:#}").contains("not an HDF5 file"), "{e:#}");
+    assert!(!out.join("run.json").exists() && !out.join("config.toml").exists());
+    assert!(train::train(&request(Algo::Bc, &out, 100)).unwrap().is_finite(), "the corrected command trains");
+}
+
+/// Widths the runtime cannot hold (it holds 512) and infinite learning rates used to pass the
+/// checks: 1024 trained and failed at the first evaluation, 100000 panicked in libtorch, and
+/// lr = inf ended in non-finite weights blamed on the policy file.
+#[test]
+fn widths_the_runtime_cannot_hold_and_infinite_learning_rates_are_refused_up_front() {
+    for algo in Algo::ALL {
+        for (text, expect) in [
+            ("hidden = [1024, 1024]", "hidden = [1024, 1024]: expected 1 to 512 units per layer"),
+            ("hidden = [100000, 100000]", "expected 1 to 512 units per layer"),
+            ("hidden = [0]", "expected 1 to 512 units per layer"),
+        ] {
+            let e = AlgoConfig::from_toml(algo, text).unwrap_err();
+            assert!(e.contains(expect), "{algo}: {e}");
+        }
+        assert!(AlgoConfig::from_toml(algo, "hidden = [512, 512]").is_ok(), "{algo}");
+    }
+    for (algo, key) in [(Algo::Bc, "lr"), (Algo::Td3bc, "actor_lr"), (Algo::Iql, "value_lr"), (Algo::Ilq, "critic_lr")] {
+        let e = AlgoConfig::from_toml(algo, &format!("{key} = inf")).unwrap_err();
+        assert!(e.contains(&format!("{key} = inf: expected a finite positive learning rate")), "{algo}: {e}");
+        let e = AlgoConfig::from_toml(algo, &format!("{key} = -0.1")).unwrap_err();
+        assert!(e.contains("expected a finite positive learning rate"), "{algo}: {e}");
+    }
+}
