@@ -142,11 +142,12 @@ pub fn run(prefix: &Path, env: EnvKind, rounds: usize, per_round: usize, warmup:
         .collect())
 }
 
-pub fn print(rows: &[Row]) {
-    println!("{:>8} {:>6} {:>10} {:>10} {:>8}", "backend", "batch", "p50 us", "p99 us", "allocs");
+pub fn print(rows: &[Row]) -> anyhow::Result<()> {
+    ilq_sim::say!("{:>8} {:>6} {:>10} {:>10} {:>8}", "backend", "batch", "p50 us", "p99 us", "allocs");
     for r in rows {
-        println!("{:>8} {:>6} {:>10.2} {:>10.2} {:>8.1}", r.backend, r.batch, r.p50_us, r.p99_us, r.allocs_per_call);
+        ilq_sim::say!("{:>8} {:>6} {:>10.2} {:>10.2} {:>8.1}", r.backend, r.batch, r.p50_us, r.p99_us, r.allocs_per_call);
     }
+    Ok(())
 }
 
 pub fn to_json(rows: &[Row]) -> String {

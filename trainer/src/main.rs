@@ -254,10 +254,10 @@ fn behavior_cmd(cmd: BehaviorCommand) -> anyhow::Result<()> {
         BehaviorCommand::Levels { dir, json } => {
             let lv = collect::levels(&dir)?;
             for (name, c) in [("medium", &lv.medium), ("expert", &lv.expert)] {
-                println!("{name:>6}: step {:>7}, eval return {:.1} ± {:.1}, D4RL score {:.1}", c.step, c.eval_return_mean, c.eval_return_std, c.eval_score_mean);
+                ilq_sim::say!("{name:>6}: step {:>7}, eval return {:.1} ± {:.1}, D4RL score {:.1}", c.step, c.eval_return_mean, c.eval_return_std, c.eval_score_mean);
             }
             if json {
-                println!("{}", serde_json::json!({"medium": lv.medium, "expert": lv.expert}));
+                ilq_sim::say!("{}", serde_json::json!({"medium": lv.medium, "expert": lv.expert}));
             }
             Ok(())
         }
@@ -287,7 +287,7 @@ fn collect_cmd(env: String, level: String, out: PathBuf, transitions: Option<usi
     }
     data.write(&out)?;
     let s = data.summary(&out, kind);
-    println!(
+    ilq_sim::say!(
         "{}: {} transitions, {} episodes, return {:.1} ± {:.1}, D4RL score {:.1}, {:.0} steps/s",
         out.display(), s.rows, s.episodes, s.return_mean, s.return_std, s.score_mean, s.rows as f64 / secs
     );
@@ -358,7 +358,7 @@ fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
     };
     let req = TrainRequest { dataset, env, config: cfg, seed, out, mjcf_dir: ilq_sim::env::default_mjcf_dir(), device: system::default_device(), progress: !quiet, stop_after, pretrained_cache: if no_pretrained_cache { None } else { pretrained_cache.or_else(stage_cache::default_shared_root) } };
     let score = ilq_trainer::train::train(&req).with_context(|| format!("training in {}", req.out.display()))?;
-    println!("{}: final D4RL score (mean of the last 10 evaluations) {score:.1}", req.out.display());
+    ilq_sim::say!("{}: final D4RL score (mean of the last 10 evaluations) {score:.1}", req.out.display());
     Ok(())
 }
 
@@ -366,7 +366,7 @@ fn report_cmd(runs: &std::path::Path, paper: &std::path::Path, out: &std::path::
     use ilq_trainer::report;
     let md = if diagnosis.is_empty() { report::report(runs, &report::read_paper_scores(paper)?, plots)? } else { report::diagnosis(runs, diagnosis, steps, plots)? };
     report::splice(out, &md)?;
-    println!("{}: table of the runs under {}; curves in {}", out.display(), runs.display(), plots.display());
+    ilq_sim::say!("{}: table of the runs under {}; curves in {}", out.display(), runs.display(), plots.display());
     Ok(())
 }
 
@@ -374,20 +374,20 @@ fn export_cmd(checkpoint: &std::path::Path, out: &std::path::Path) -> anyhow::Re
     let actor = ilq_trainer::actor::load(checkpoint, tch::Device::Cpu)?;
     let policy = ExportedPolicy::from_actor(&actor);
     let (st, onnx) = policy.write(out)?;
-    println!("{} ({} -> {:?} -> {}): {} and {}", checkpoint.display(), policy.obs_dim(), actor.hidden, policy.act_dim(), st.display(), onnx.display());
+    ilq_sim::say!("{} ({} -> {:?} -> {}): {} and {}", checkpoint.display(), policy.obs_dim(), actor.hidden, policy.act_dim(), st.display(), onnx.display());
     Ok(())
 }
 
 fn updates_cmd(rounds: usize, calls: usize, json: bool) -> anyhow::Result<()> {
     let rows = ilq_trainer::bench::updates(system::default_device(), rounds.max(1), calls.clamp(1, 50), 10);
     for r in &rows {
-        println!("{:>9}: p50 {:.2} ms/step, p90 {:.2} ms ({} threads, {} steps)", r.algorithm, r.p50_ms, r.p90_ms, r.threads, r.steps);
+        ilq_sim::say!("{:>9}: p50 {:.2} ms/step, p90 {:.2} ms ({} threads, {} steps)", r.algorithm, r.p50_ms, r.p90_ms, r.threads, r.steps);
     }
     let p50 = |name: &str| rows.iter().find(|r| r.algorithm == name).map(|r| r.p50_ms).expect("bench::updates times ilq and sac");
     // It divided by the second row, which is BC's, since the baselines joined the bench.
-    println!("ilq / sac (same sizes): {:.2}", p50("ilq") / p50("sac"));
+    ilq_sim::say!("ilq / sac (same sizes): {:.2}", p50("ilq") / p50("sac"));
     if json {
-        println!("{}", serde_json::to_string(&rows)?);
+        ilq_sim::say!("{}", serde_json::to_string(&rows)?);
     }
     Ok(())
 }
@@ -400,9 +400,9 @@ fn bench_cmd(prefix: &std::path::Path, env: Option<String>, rounds: usize, calls
     };
     tch::set_num_threads(1);
     let rows = ilq_trainer::bench::run(prefix, env, rounds.max(1), calls.max(1), 200)?;
-    ilq_trainer::bench::print(&rows);
+    ilq_trainer::bench::print(&rows)?;
     if json {
-        println!("{}", ilq_trainer::bench::to_json(&rows));
+        ilq_sim::say!("{}", ilq_trainer::bench::to_json(&rows));
     }
     Ok(())
 }
@@ -426,15 +426,15 @@ fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
             let t = coverage::Trace::read(&trace, data.obs_dim, data.act_dim)?;
             let c = coverage::coverage(&data.observations, &t, quantile);
             let pct = |x: f64| 100.0 * x;
-            println!("{} against {} ({kind}): {} steps in {} episodes", trace.display(), file.display(), c.steps, c.first_outside.len());
-            println!("  outside the data's [{:.1}%, {:.1}%] range in some dimension: {:.1}% of the steps", pct(quantile), pct(1.0 - quantile), pct(c.outside_any));
+            ilq_sim::say!("{} against {} ({kind}): {} steps in {} episodes", trace.display(), file.display(), c.steps, c.first_outside.len());
+            ilq_sim::say!("  outside the data's [{:.1}%, {:.1}%] range in some dimension: {:.1}% of the steps", pct(quantile), pct(1.0 - quantile), pct(c.outside_any));
             for (d, ((lo, hi), out)) in c.lo.iter().zip(&c.hi).zip(&c.outside).enumerate() {
-                println!("  obs_{d:<2} range [{lo:>9.3}, {hi:>9.3}]  outside {:>5.1}%", pct(*out));
+                ilq_sim::say!("  obs_{d:<2} range [{lo:>9.3}, {hi:>9.3}]  outside {:>5.1}%", pct(*out));
             }
             let first: Vec<String> = c.first_outside.iter().map(|f| f.map_or("never".into(), |s| s.to_string())).collect();
-            println!("  first step outside, per episode: {}", first.join(" "));
+            ilq_sim::say!("  first step outside, per episode: {}", first.join(" "));
             if json {
-                println!("{}", serde_json::to_string(&c)?);
+                ilq_sim::say!("{}", serde_json::to_string(&c)?);
             }
             Ok(())
         }
@@ -442,18 +442,18 @@ fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
             let (data, kind) = read_dataset(&file, env)?;
             let s = data.summary(&file, kind);
             let sha256 = ilq_trainer::stage_cache::sha256_file(&file).with_context(|| format!("{}", file.display()))?;
-            println!("{} ({})", s.file, s.env);
-            println!("  sha256 {sha256} (runs record it in run.json)");
-            println!("  rows {}, q-learning transitions {}, episodes {} ({} terminals, {} timeouts)", s.rows, s.transitions, s.episodes, s.terminals, s.timeouts);
-            println!("  episode return {:.1} ± {:.1} (min {:.1}, max {:.1})", s.return_mean, s.return_std, s.return_min, s.return_max);
-            println!("  D4RL normalized score {:.1} ± {:.1}", s.score_mean, s.score_std);
+            ilq_sim::say!("{} ({})", s.file, s.env);
+            ilq_sim::say!("  sha256 {sha256} (runs record it in run.json)");
+            ilq_sim::say!("  rows {}, q-learning transitions {}, episodes {} ({} terminals, {} timeouts)", s.rows, s.transitions, s.episodes, s.terminals, s.timeouts);
+            ilq_sim::say!("  episode return {:.1} ± {:.1} (min {:.1}, max {:.1})", s.return_mean, s.return_std, s.return_min, s.return_max);
+            ilq_sim::say!("  D4RL normalized score {:.1} ± {:.1}", s.score_mean, s.score_std);
             match s.next_observations_mismatches {
-                Some(0) => println!("  next_observations: the next row's observation inside every episode"),
-                Some(k) => println!("  next_observations: {k} rows inside an episode differ from the next row's observation"),
-                None => println!("  no next_observations: terminal rows have no known successor (the dynamics ensemble leaves them out)"),
+                Some(0) => ilq_sim::say!("  next_observations: the next row's observation inside every episode"),
+                Some(k) => ilq_sim::say!("  next_observations: {k} rows inside an episode differ from the next row's observation"),
+                None => ilq_sim::say!("  no next_observations: terminal rows have no known successor (the dynamics ensemble leaves them out)"),
             }
             for (k, v) in &s.metadata {
-                println!("  {k}: {v}");
+                ilq_sim::say!("  {k}: {v}");
             }
             if json {
                 // The state statistics BC and TD3+BC normalize with, as they export them.
@@ -462,7 +462,7 @@ fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
                 v["sha256"] = sha256.into();
                 v["obs_mean"] = obs_mean.into();
                 v["obs_std"] = obs_std.into();
-                println!("{v}");
+                ilq_sim::say!("{v}");
             }
             Ok(())
         }
@@ -471,11 +471,11 @@ fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
 
 fn value_check_cmd(run: &std::path::Path, trace: &std::path::Path, json: bool) -> anyhow::Result<()> {
     let v = ilq_trainer::value_check::check(run, trace)?;
-    println!("{} on {}: {} episodes ({} ended in a fall), gamma {}", run.display(), trace.display(), v.episodes, v.terminated_episodes, v.gamma);
-    println!("  first steps: Q {:.1}, discounted return {:.1} (Q - return {:+.1})", v.q_start, v.return_start, v.q_start - v.return_start);
-    println!("  all steps:   Q {:.1}, discounted return {:.1} (Q - return {:+.1})", v.q_mean, v.return_mean, v.q_mean - v.return_mean);
+    ilq_sim::say!("{} on {}: {} episodes ({} ended in a fall), gamma {}", run.display(), trace.display(), v.episodes, v.terminated_episodes, v.gamma);
+    ilq_sim::say!("  first steps: Q {:.1}, discounted return {:.1} (Q - return {:+.1})", v.q_start, v.return_start, v.q_start - v.return_start);
+    ilq_sim::say!("  all steps:   Q {:.1}, discounted return {:.1} (Q - return {:+.1})", v.q_mean, v.return_mean, v.q_mean - v.return_mean);
     if json {
-        println!("{}", serde_json::to_string(&v)?);
+        ilq_sim::say!("{}", serde_json::to_string(&v)?);
     }
     Ok(())
 }
@@ -490,41 +490,41 @@ fn fall_check_cmd(run: &std::path::Path, json: bool) -> anyhow::Result<()> {
     let t = D4rlData::read(&origin.dataset, Some(origin.env))?.qlearning();
     anyhow::ensure!(t.terminal_successors, "{}: the file has no next_observations, so the true successors of its terminal rows are not known", origin.dataset.display());
     let Some(c) = ilq_trainer::fall_check::check(&dynamics, &t, origin.env.healthy(), origin.seed, dev) else {
-        println!("{}: {} never terminates, nothing can fall", run.display(), origin.env);
+        ilq_sim::say!("{}: {} never terminates, nothing can fall", run.display(), origin.env);
         return Ok(());
     };
     let pct = |x: f64| 100.0 * x;
     let elites: Vec<String> = c.elite_mean_fails.iter().map(|&f| format!("{:.1}%", pct(f))).collect();
-    println!("{} ({}, {}): {} terminal rows, {:.1}% of their successors fail the healthy test", run.display(), origin.dataset.display(), origin.env, c.terminal_rows, pct(c.successor_fails));
-    println!("  predicted to fail it: elites' means {}, sampled {:.1}%", elites.join(" "), pct(c.sampled_fails));
-    println!("  obs_0 (height) median: successor {:.3}, predicted {:.3}", c.successor_obs0_median, c.predicted_obs0_median);
-    println!("  false falls on {} other rows: sampled {:.2}%", c.other_rows, pct(c.other_sampled_fails));
+    ilq_sim::say!("{} ({}, {}): {} terminal rows, {:.1}% of their successors fail the healthy test", run.display(), origin.dataset.display(), origin.env, c.terminal_rows, pct(c.successor_fails));
+    ilq_sim::say!("  predicted to fail it: elites' means {}, sampled {:.1}%", elites.join(" "), pct(c.sampled_fails));
+    ilq_sim::say!("  obs_0 (height) median: successor {:.3}, predicted {:.3}", c.successor_obs0_median, c.predicted_obs0_median);
+    ilq_sim::say!("  false falls on {} other rows: sampled {:.2}%", c.other_rows, pct(c.other_sampled_fails));
     if json {
-        println!("{}", serde_json::to_string(&c)?);
+        ilq_sim::say!("{}", serde_json::to_string(&c)?);
     }
     Ok(())
 }
 
 fn limitation_check_cmd(run: &std::path::Path, states: usize, draws: usize, json: bool) -> anyhow::Result<()> {
     let c = ilq_trainer::limitation_check::check(run, states, draws, system::default_device())?;
-    println!("{}: y_lmt over {} states, M = {}, one draw against {} fresh ones (delta {})", run.display(), c.states, c.m_samples, c.draws, c.delta);
-    println!("  mean y_lmt {:.2}; |difference| mean {:.3}, median {:.3}, p90 {:.3}; std across draws {:.3}", c.y_lmt_mean, c.abs_diff_mean, c.abs_diff_p50, c.abs_diff_p90, c.std_across_draws);
-    println!("  first draw minus the mean of the fresh ones: {:+.3} (|delta| = {})", c.first_minus_fresh_mean, c.delta.abs());
+    ilq_sim::say!("{}: y_lmt over {} states, M = {}, one draw against {} fresh ones (delta {})", run.display(), c.states, c.m_samples, c.draws, c.delta);
+    ilq_sim::say!("  mean y_lmt {:.2}; |difference| mean {:.3}, median {:.3}, p90 {:.3}; std across draws {:.3}", c.y_lmt_mean, c.abs_diff_mean, c.abs_diff_p50, c.abs_diff_p90, c.std_across_draws);
+    ilq_sim::say!("  first draw minus the mean of the fresh ones: {:+.3} (|delta| = {})", c.first_minus_fresh_mean, c.delta.abs());
     if json {
-        println!("{}", serde_json::to_string(&c)?);
+        ilq_sim::say!("{}", serde_json::to_string(&c)?);
     }
     Ok(())
 }
 
 fn precision_check_cmd(run: &std::path::Path, batches: usize, json: bool) -> anyhow::Result<()> {
     let c = ilq_trainer::precision_check::check(run, batches, system::default_device())?;
-    println!("{}: ILQ targets on {} rows, bf16 against f32 (delta {})", run.display(), c.rows, c.delta);
+    ilq_sim::say!("{}: ILQ targets on {} rows, bf16 against f32 (delta {})", run.display(), c.rows, c.delta);
     for (name, d) in [("y_in", &c.y_in), ("y_img", &c.y_img), ("y_lmt", &c.y_lmt), ("y_ood", &c.y_ood)] {
-        println!("  {name:<5} mean {:.3} (f32) {:.3} (bf16); |bf16 - f32| mean {:.4}, p90 {:.4}, max {:.4}", d.mean_f32, d.mean_bf16, d.abs_mean, d.abs_p90, d.abs_max);
+        ilq_sim::say!("  {name:<5} mean {:.3} (f32) {:.3} (bf16); |bf16 - f32| mean {:.4}, p90 {:.4}, max {:.4}", d.mean_f32, d.mean_bf16, d.abs_mean, d.abs_p90, d.abs_max);
     }
-    println!("  y_img < y_lmt on {:.1}% (f32) {:.1}% (bf16) of the OOD rows; the side changes on {:.2}%", 100.0 * c.img_binds_f32, 100.0 * c.img_binds_bf16, 100.0 * c.binding_side_changes);
+    ilq_sim::say!("  y_img < y_lmt on {:.1}% (f32) {:.1}% (bf16) of the OOD rows; the side changes on {:.2}%", 100.0 * c.img_binds_f32, 100.0 * c.img_binds_bf16, 100.0 * c.binding_side_changes);
     if json {
-        println!("{}", serde_json::to_string(&c)?);
+        ilq_sim::say!("{}", serde_json::to_string(&c)?);
     }
     Ok(())
 }
@@ -533,9 +533,9 @@ fn progress_cmd(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
     for run in runs {
         let p = ilq_trainer::train::progress(run)?;
         if json {
-            println!("{}", serde_json::json!({ "run": run, "progress": p }));
+            ilq_sim::say!("{}", serde_json::json!({ "run": run, "progress": p }));
         } else {
-            println!("{}: {p}", run.display());
+            ilq_sim::say!("{}: {p}", run.display());
         }
     }
     Ok(())
@@ -555,9 +555,9 @@ fn info(json: bool, malloc_tuned: bool) -> anyhow::Result<()> {
     }
     times.sort_by(f64::total_cmp);
     let matmul_us = times[times.len() / 2];
-    println!("device {device:?}, {threads} threads, cuda available: {}", tch::Cuda::is_available());
-    println!("glibc malloc tuned: {malloc_tuned}");
-    println!("2560x256 @ 256x256 + relu + sum: median {matmul_us:.1} us over 21 runs");
+    ilq_sim::say!("device {device:?}, {threads} threads, cuda available: {}", tch::Cuda::is_available());
+    ilq_sim::say!("glibc malloc tuned: {malloc_tuned}");
+    ilq_sim::say!("2560x256 @ 256x256 + relu + sum: median {matmul_us:.1} us over 21 runs");
     if json {
         let v = serde_json::json!({
             "device": format!("{device:?}"),
@@ -566,7 +566,7 @@ fn info(json: bool, malloc_tuned: bool) -> anyhow::Result<()> {
             "malloc_tuned": malloc_tuned,
             "matmul_2560x256x256_us": matmul_us,
         });
-        println!("{v}");
+        ilq_sim::say!("{v}");
     }
     Ok(())
 }

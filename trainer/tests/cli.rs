@@ -55,6 +55,17 @@ fn collect_random_then_dataset_info() {
     assert_refused(&["dataset", "coverage", file.to_str().unwrap(), "--trace", trace.to_str().unwrap(), "--quantile", "0.7"], "--quantile 0.7: expected a value in (0, 0.5)");
 }
 
+/// A full standard output (`ilq info > /dev/full`) used to panic in `println!` (exit 101).
+#[test]
+fn a_full_standard_output_is_an_error_not_a_panic() {
+    let full = std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(["info"]).stdout(full).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("cannot write to standard output: No space left on device"), "{stderr}");
+}
+
 /// Printing into a closed pipe (`ilq dataset info FILE | head`) used to panic in `println!`.
 #[test]
 fn a_closed_output_pipe_ends_the_process_quietly() {

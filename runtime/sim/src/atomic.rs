@@ -16,8 +16,15 @@ pub fn temp_path(path: &Path) -> std::io::Result<PathBuf> {
     Ok(dir.join(format!(".{}.tmp-{}", name.to_string_lossy(), std::process::id())))
 }
 
-/// Like [`write`], with the content produced by `fill` into the temporary file.
+/// Like [`write`], with the content produced by `fill` into the temporary file. Only a regular
+/// file (or nothing) at `path` is replaced: a symlink, FIFO, device or folder there is refused,
+/// since the rename would replace it (`--trace /dev/full` replaced the device node, run as root).
 pub fn write_with(path: &Path, fill: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>) -> std::io::Result<()> {
+    if let Ok(meta) = std::fs::symlink_metadata(path) {
+        if !meta.file_type().is_file() {
+            return Err(std::io::Error::other(format!("{}: exists and is not a regular file (a symlink, FIFO, device or folder); it is left as it is", path.display())));
+        }
+    }
     let tmp = temp_path(path)?;
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
@@ -35,4 +42,35 @@ pub fn write_with(path: &Path, fill: impl FnOnce(&mut std::fs::File) -> std::io:
 pub fn write_json(path: &Path, v: &impl serde::Serialize) -> std::io::Result<()> {
     let text = serde_json::to_string_pretty(v).map_err(std::io::Error::other)?;
     write(path, text.as_bytes()).map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `ilq-eval --trace PATH` used to replace whatever was at PATH: a FIFO, a symlink (its
+    /// target never written) or a device node.
+    #[test]
+    fn only_a_regular_file_is_replaced() {
+        let dir = std::env::temp_dir().join(format!("ilq-atomic-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("trace.csv");
+        write(&file, b"one").unwrap();
+        write(&file, b"two").unwrap();
+        assert_eq!(std::fs::read(&file).unwrap(), b"two");
+        let link = dir.join("link.csv");
+        std::os::unix::fs::symlink(&file, &link).unwrap();
+        let folder = dir.join("folder");
+        std::fs::create_dir(&folder).unwrap();
+        for path in [&link, &folder, &PathBuf::from("/dev/null")] {
+            let e = write(path, b"three").unwrap_err().to_string();
+            assert!(e.contains("is not a regular file"), "{e}");
+        }
+        assert!(std::fs::symlink_metadata(&link).unwrap().file_type().is_symlink(), "the link stays a link");
+        assert_eq!(std::fs::read(&file).unwrap(), b"two", "its target is untouched");
+        assert!(std::os::unix::fs::FileTypeExt::is_char_device(&std::fs::symlink_metadata("/dev/null").unwrap().file_type()));
+        let leftovers: Vec<_> = std::fs::read_dir(&dir).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains(".tmp-")).collect();
+        assert!(leftovers.is_empty());
+    }
 }

@@ -11,6 +11,7 @@ pub mod latency;
 pub mod policy;
 pub mod score;
 pub mod sigpipe;
+pub mod stdout;
 
 pub use env::{Env, EnvKind, Healthy, Step, MAX_EPISODE_STEPS};
 pub use error::SimError;

@@ -60,6 +60,17 @@ fn trace_has_one_row_per_control_step_and_adds_up_to_the_returns() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A full standard output (`ilq-eval --json > /dev/full`) used to panic in `println!` (exit 101).
+#[test]
+fn a_full_standard_output_is_an_error_not_a_panic() {
+    let full = std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_ilq-eval")).args(["--policy", "zero", "--env", "hopper", "--episodes", "1", "--json"]).stdout(full).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("cannot write to standard output: No space left on device"), "{stderr}");
+}
+
 /// Printing into a closed pipe (`ilq-eval ... | head`) used to panic in `println!`.
 #[test]
 fn a_closed_output_pipe_ends_the_process_quietly() {

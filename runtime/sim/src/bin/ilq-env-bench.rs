@@ -44,7 +44,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         "seconds": secs,
         "steps_per_s": args.steps as f64 / secs,
     });
-    println!("{v}");
+    ilq_sim::say!("{v}");
     Ok(())
 }
 

@@ -97,13 +97,13 @@ fn run(args: Args) -> anyhow::Result<()> {
 
     let scores = report.scores();
     for (i, (r, (s, len))) in report.returns.iter().zip(scores.iter().zip(&report.lengths)).enumerate() {
-        println!("episode {i:>3}: return {r:>10.2}  score {s:>7.2}  length {len:>4}");
+        ilq_sim::say!("episode {i:>3}: return {r:>10.2}  score {s:>7.2}  length {len:>4}");
     }
     let (return_mean, return_std) = mean_std(&report.returns);
     let (score_mean, score_std) = mean_std(&scores);
     let lat = report.latency().context("no control steps were timed")?;
-    println!("{kind} {}: return {return_mean:.2} ± {return_std:.2}, D4RL score {score_mean:.2} ± {score_std:.2}", report.policy);
-    println!(
+    ilq_sim::say!("{kind} {}: return {return_mean:.2} ± {return_std:.2}, D4RL score {score_mean:.2} ± {score_std:.2}", report.policy);
+    ilq_sim::say!(
         "env {:.0} steps/s; policy latency p50 {:.3} us, p99 {:.3} us, max {:.3} us",
         report.env_steps_per_s(),
         lat.p50_us,
@@ -129,7 +129,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             "latency_p99_us": lat.p99_us,
             "latency_max_us": lat.max_us,
         });
-        println!("{summary}");
+        ilq_sim::say!("{summary}");
     }
     Ok(())
 }
