@@ -18,6 +18,11 @@ pub(crate) fn name(s: &str) -> Name {
 pub enum Error {
     /// Shorter than the 8-byte header length, or than the header it announces.
     Truncated { needed: usize, len: usize },
+    /// The header-length field announces more bytes than the file holds after it.
+    HeaderLength { announced: u64, available: usize },
+    /// A header longer than this reader takes (`MAX_HEADER`): safetensors allows 100 MB, so a
+    /// valid file with large metadata can hit it.
+    HeaderTooLong { len: usize, max: usize },
     /// The header is not the JSON safetensors writes.
     BadHeader,
     /// More tensors or metadata entries than the fixed capacity.
@@ -33,6 +38,8 @@ pub enum Error {
     WrongDtype { tensor: Name },
     WrongShape { tensor: Name, expected: [usize; 2], got: [usize; 2] },
     NotFinite { tensor: Name, index: usize },
+    /// A standard deviation of 0 or below (`obs_std`): the normalisation would divide by it.
+    NotPositive { tensor: Name, index: usize },
     MissingMetadata { key: Name },
     BadMetadata { key: Name },
     /// A layer wider than the policy's const capacity `W`.
@@ -50,6 +57,8 @@ impl fmt::Display for Error {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Error::Truncated { needed, len } => write!(f, "truncated file: {len} bytes, the header needs {needed}"),
+            Error::HeaderLength { announced, available } => write!(f, "the header length field says {announced} bytes, but only {available} follow it"),
+            Error::HeaderTooLong { len, max } => write!(f, "the safetensors header is {len} bytes, more than the {max} this reader takes (large metadata: drop it when exporting)"),
             Error::BadHeader => write!(f, "the safetensors header is not valid JSON of the expected form"),
             Error::TooMany { what, capacity } => write!(f, "more than {capacity} {what}"),
             Error::RankTooHigh { tensor } => write!(f, "tensor `{tensor}` has rank above 4"),
@@ -60,6 +69,7 @@ impl fmt::Display for Error {
             Error::WrongDtype { tensor } => write!(f, "tensor `{tensor}` is not F32"),
             Error::WrongShape { tensor, expected, got } => write!(f, "tensor `{tensor}` has shape {got:?}, expected {expected:?}"),
             Error::NotFinite { tensor, index } => write!(f, "tensor `{tensor}` element {index} is not finite"),
+            Error::NotPositive { tensor, index } => write!(f, "tensor `{tensor}`: element {index} is not positive (a standard deviation must be above 0)"),
             Error::MissingMetadata { key } => write!(f, "metadata `{key}` is missing"),
             Error::BadMetadata { key } => write!(f, "metadata `{key}` has an unexpected value"),
             Error::TooWide { width, capacity } => write!(f, "a layer is {width} wide, this build holds at most {capacity}"),

@@ -105,7 +105,7 @@ impl<'a, const W: usize> Policy<'a, W> {
         }
         let obs_std = vector(st, "obs_std", obs_dim)?;
         if let Some(index) = obs_std.iter().position(|&s| s <= 0.0) {
-            return Err(Error::NotFinite { tensor: name("obs_std"), index });
+            return Err(Error::NotPositive { tensor: name("obs_std"), index });
         }
         let (action_low, action_high) = (vector(st, "action_low", act_dim)?, vector(st, "action_high", act_dim)?);
         if let Some(index) = action_low.iter().zip(action_high).position(|(l, h)| !(l < h && (h - l).is_finite())) {

@@ -144,11 +144,15 @@ impl<'a> SafeTensors<'a> {
     pub fn parse(buf: &'a [u8]) -> Result<SafeTensors<'a>, Error> {
         let len_bytes: [u8; 8] = buf.get(..8).and_then(|b| b.try_into().ok()).ok_or(Error::Truncated { needed: 8, len: buf.len() })?;
         let n = u64::from_le_bytes(len_bytes);
+        let available = buf.len() - 8;
+        if n > available as u64 {
+            return Err(Error::HeaderLength { announced: n, available });
+        }
         if n > MAX_HEADER as u64 {
-            return Err(Error::BadHeader);
+            return Err(Error::HeaderTooLong { len: n as usize, max: MAX_HEADER });
         }
         let header_end = 8 + n as usize;
-        let header = buf.get(8..header_end).ok_or(Error::Truncated { needed: header_end, len: buf.len() })?;
+        let header = &buf[8..header_end];
         // The writer pads the header with spaces to an 8-byte boundary.
         let json_len = header.iter().rposition(|&b| b != b' ').map_or(0, |i| i + 1);
         let (h, _): (Header<'a>, usize) = serde_json_core::from_slice(&header[..json_len]).map_err(|_| Error::BadHeader)?;

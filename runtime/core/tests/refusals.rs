@@ -27,7 +27,8 @@ fn a_good_file_loads_and_runs() {
 fn truncated_files() {
     let f = small(|_, _| {});
     assert!(matches!(load(&f[..4]), Err(Error::Truncated { needed: 8, len: 4 })));
-    assert!(matches!(load(&f[..20]), Err(Error::Truncated { .. })));
+    let e = load(&f[..20]).unwrap_err();
+    assert!(matches!(e, Error::HeaderLength { available: 12, .. }), "{e:?}");
     // Header intact, data cut: the tensors' offsets run past the end.
     let header_len = u64::from_le_bytes(f[..8].try_into().unwrap()) as usize;
     assert!(matches!(load(&f[..8 + header_len + 10]), Err(Error::BadOffsets { .. })));
@@ -38,10 +39,26 @@ fn bad_json_and_bad_offsets() {
     let mut f = small(|_, _| {});
     f[9] = b'#';
     assert_eq!(load(&f).unwrap_err(), Error::BadHeader);
-    // An absurd header length.
+}
+
+/// A header length of 2^63, or longer than the file, and a valid header over 64 KiB (large
+/// metadata, which Python loads) were all "not valid JSON of the expected form".
+#[test]
+fn header_lengths_get_their_own_errors() {
     let mut g = small(|_, _| {});
-    g[..8].copy_from_slice(&u64::MAX.to_le_bytes());
-    assert_eq!(load(&g).unwrap_err(), Error::BadHeader);
+    let available = g.len() - 8;
+    for n in [u64::MAX, 1 << 63, available as u64 + 1] {
+        g[..8].copy_from_slice(&n.to_le_bytes());
+        let e = load(&g).unwrap_err();
+        assert_eq!(e, Error::HeaderLength { announced: n, available });
+        assert_eq!(e.to_string(), format!("the header length field says {n} bytes, but only {available} follow it"));
+    }
+    let big = small(|_, m| {
+        m.insert("notes".into(), "x".repeat(70_000));
+    });
+    let e = load(&big).unwrap_err();
+    assert!(matches!(e, Error::HeaderTooLong { max: 65536, .. }), "{e:?}");
+    assert!(e.to_string().contains("more than the 65536 this reader takes"), "{e}");
 }
 
 #[test]
@@ -120,4 +137,17 @@ fn bad_calls() {
     assert_eq!(p.forward(&[0.0; 4], &mut a).unwrap_err(), Error::ObsLength { expected: 5, got: 4 });
     assert_eq!(p.forward(&[0.0; 5], &mut [0.0; 3]).unwrap_err(), Error::ActionLength { expected: 2, got: 3 });
     assert_eq!(p.forward(&[0.0, f32::INFINITY, 0.0, 0.0, 0.0], &mut a).unwrap_err(), Error::ObsNotFinite { index: 1 });
+}
+
+/// `obs_std` of 0 or -1 used to be "not finite".
+#[test]
+fn a_standard_deviation_of_zero_or_below_is_not_positive() {
+    for bad in [0.0f32, -1.0] {
+        let e = load(&small(|t, _| {
+            t.iter_mut().find(|(n, _, _)| n == "obs_std").unwrap().2[3] = bad;
+        }))
+        .unwrap_err();
+        assert!(matches!(e, Error::NotPositive { index: 3, .. }), "{e:?}");
+        assert_eq!(e.to_string(), "tensor `obs_std`: element 3 is not positive (a standard deviation must be above 0)");
+    }
 }
