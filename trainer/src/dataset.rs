@@ -23,6 +23,8 @@ pub enum DatasetError {
     NotFinite { path: PathBuf, key: String, row: usize, col: usize, value: f64 },
     #[error("{path}: `{key}`: {reason}")]
     Read { path: PathBuf, key: String, reason: String },
+    #[error("{path}: `{key}` row {row} is {value}, expected {expected}")]
+    Value { path: PathBuf, key: String, row: usize, value: f64, expected: String },
     #[error("{path}: {what} (N = {n}) does not fit {env}: {reason}")]
     Env { path: PathBuf, what: String, n: usize, env: EnvKind, reason: String },
     #[error("{path}: writing failed: {reason}")]
@@ -199,10 +201,15 @@ impl Reader<'_> {
         }
         let bad = |got: String| DatasetError::Dtype { path: self.path.into(), key: key.into(), got, expected: "bool, integer or float".into() };
         let read = |e| self.read_err(key, e);
+        // 0.5 or 2 used to be read as true without a word.
+        let zero_or_one = |v: Vec<f64>| match v.iter().position(|&x| x != 0.0 && x != 1.0) {
+            Some(row) => Err(DatasetError::Value { path: self.path.into(), key: key.into(), row, value: v[row], expected: "0 or 1".into() }),
+            None => Ok(v.iter().map(|&x| x == 1.0).collect()),
+        };
         match self.descriptor(key, ds)? {
             TypeDescriptor::Boolean => ds.read_raw::<bool>().map_err(read),
-            TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => Ok(ds.read_raw::<i64>().map_err(read)?.iter().map(|&v| v != 0).collect()),
-            TypeDescriptor::Float(_) => Ok(ds.read_raw::<f64>().map_err(read)?.iter().map(|&v| v != 0.0).collect()),
+            TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => zero_or_one(ds.read_raw::<i64>().map_err(read)?.iter().map(|&v| v as f64).collect()),
+            TypeDescriptor::Float(_) => zero_or_one(ds.read_raw::<f64>().map_err(read)?),
             other => Err(bad(describe(&other))),
         }
     }
@@ -264,6 +271,10 @@ impl D4rlData {
         let r = Reader { path, file };
         let want = |d: Option<usize>| Some(d.unwrap_or(0));
         let (observations, n, obs_dim) = r.floats::<f32>("observations", &r.required("observations")?, None, want(env.map(|e| e.obs_dim())))?;
+        // An empty file used to pass, and its statistics came out as min inf, max -inf.
+        if n == 0 {
+            return Err(DatasetError::Shape { path: path.into(), key: "observations".into(), got: vec![0, obs_dim], expected: "at least one row".into() });
+        }
         let (actions, _, act_dim) = r.floats::<f32>("actions", &r.required("actions")?, Some(n), want(env.map(|e| e.act_dim())))?;
         let (rewards, _, _) = r.floats::<f32>("rewards", &r.required("rewards")?, Some(n), None)?;
         let terminals = r.flags("terminals", &r.required("terminals")?, n)?;
@@ -454,7 +465,7 @@ impl D4rlData {
         self.metadata
             .get("metadata/env")
             .and_then(|e| from_name(e))
-            .or_else(|| path.file_name().and_then(|n| n.to_str()).and_then(from_name))
+            .or_else(|| path.file_stem().and_then(|n| n.to_str()).and_then(from_name))
             .or_else(|| {
                 let fits: Vec<EnvKind> = EnvKind::ALL.into_iter().filter(|e| e.obs_dim() == self.obs_dim && e.act_dim() == self.act_dim).collect();
                 (fits.len() == 1).then(|| fits[0])

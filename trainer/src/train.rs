@@ -334,6 +334,10 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
         if saved.with_steps(run.steps) != *cfg {
             bail!("{}: the run was started with another configuration (see config.toml)", req.out.display());
         }
+        // A resume to fewer steps than done used to end at once, as if it had trained.
+        if st.step > run.steps {
+            bail!("{}: the run has done {} steps, more than --steps {}: a run is extended, never shortened (train into another --out for a shorter one)", req.out.display(), st.step, run.steps);
+        }
     }
     let dataset_sha256 = stage_cache::sha256_file(&req.dataset).context("the --dataset file")?;
     let origin = RunOrigin { algorithm: algo, dataset: req.dataset.clone(), env: req.env, seed: req.seed, dataset_sha256: Some(dataset_sha256.clone()) };

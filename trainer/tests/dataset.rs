@@ -243,3 +243,39 @@ fn terminals_stored_as_floats_like_old_d4rl_files_are_accepted() {
     });
     assert_eq!(D4rlData::read(&p, None).unwrap().terminals, sample().terminals);
 }
+
+/// Flags of 0.5 or 2 were read as true, and a file of 0 rows passed (its statistics printed
+/// min inf, max -inf).
+#[test]
+fn flags_other_than_0_and_1_and_empty_files_are_refused() {
+    let _turn = serial();
+    for (name, value) in [("half.hdf5", 0.5f64), ("two.hdf5", 2.0)] {
+        let p = broken(name, |f| {
+            f.unlink("timeouts").unwrap();
+            let mut t = vec![0.0f64; 8];
+            t[4] = value;
+            f.new_dataset::<f64>().shape([8]).create("timeouts").unwrap().write_raw(&t).unwrap();
+        });
+        let e = D4rlData::read(&p, None).unwrap_err().to_string();
+        assert!(e.contains(&format!("`timeouts` row 4 is {value}, expected 0 or 1")), "{e}");
+    }
+    let p = broken("int-terminals.hdf5", |f| {
+        f.unlink("terminals").unwrap();
+        let mut t = vec![0i64; 8];
+        t[2] = 3;
+        f.new_dataset::<i64>().shape([8]).create("terminals").unwrap().write_raw(&t).unwrap();
+    });
+    assert!(D4rlData::read(&p, None).unwrap_err().to_string().contains("`terminals` row 2 is 3, expected 0 or 1"));
+    let p = tmp("empty.hdf5");
+    let mut d = sample();
+    for v in [&mut d.observations, &mut d.actions, &mut d.rewards] {
+        v.clear();
+    }
+    d.terminals.clear();
+    d.timeouts.clear();
+    d.next_observations = None;
+    d.infos = Infos::default();
+    d.write(&p).unwrap();
+    let e = D4rlData::read(&p, None).unwrap_err().to_string();
+    assert!(e.contains("`observations` has shape [0, 11], expected at least one row"), "{e}");
+}

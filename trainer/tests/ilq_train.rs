@@ -361,6 +361,9 @@ fn a_failed_start_leaves_the_run_folder_free_for_the_corrected_command() {
     assert!(format!("{e:#}").contains("not an HDF5 file"), "{e:#}");
     assert!(!out.join("run.json").exists() && !out.join("config.toml").exists());
     assert!(train::train(&request(Algo::Bc, &out, 100)).unwrap().is_finite(), "the corrected command trains");
+    // A resume to fewer steps than the run has done used to be a silent no-op.
+    let e = train::train(&request(Algo::Bc, &out, 50)).unwrap_err();
+    assert!(format!("{e:#}").contains("has done 100 steps, more than --steps 50"), "{e:#}");
 }
 
 /// Widths the runtime cannot hold (it holds 512) and infinite learning rates used to pass the

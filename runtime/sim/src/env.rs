@@ -153,13 +153,23 @@ impl fmt::Display for EnvKind {
 impl FromStr for EnvKind {
     type Err = SimError;
 
-    /// Accepts the env name (`hopper`) or a D4RL task name (`hopper-medium-replay-v2`).
+    /// Accepts the env name (`hopper`) or a D4RL task name of it: `<env>-<level>[-v<N>]` with a
+    /// D4RL level (`hopper-medium-replay-v2`). Anything after the env name used to be ignored,
+    /// so `hopper-bogus-v9` ran hopper without a word.
     fn from_str(s: &str) -> Result<Self, SimError> {
-        let family = s.split('-').next().unwrap_or(s);
-        EnvKind::ALL
-            .into_iter()
-            .find(|k| k.name() == family)
-            .ok_or_else(|| SimError::UnknownEnv(s.to_string()))
+        const LEVELS: [&str; 6] = ["random", "medium", "medium-replay", "medium-expert", "expert", "full-replay"];
+        let unknown = || SimError::UnknownEnv(s.to_string());
+        let (family, rest) = match s.split_once('-') {
+            Some((family, rest)) => (family, Some(rest)),
+            None => (s, None),
+        };
+        let kind = EnvKind::ALL.into_iter().find(|k| k.name() == family).ok_or_else(unknown)?;
+        let Some(rest) = rest else { return Ok(kind) };
+        let level = match rest.rsplit_once("-v") {
+            Some((level, version)) if !version.is_empty() && version.bytes().all(|b| b.is_ascii_digit()) => level,
+            _ => rest,
+        };
+        if LEVELS.contains(&level) { Ok(kind) } else { Err(unknown()) }
     }
 }
 

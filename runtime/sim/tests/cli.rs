@@ -123,7 +123,17 @@ fn bad_arguments_are_refused_clearly() {
     assert_refused(&["--policy", "random", "--env", "ant"], "unknown environment `ant`");
     assert_refused(&["--policy", "greedy", "--env", "hopper"], "--policy `greedy`: expected `random`, `zero` or an exported policy");
     assert_refused(&["--policy", "x", "--env", "hopper", "--backend", "gpu"], "--backend `gpu`: expected `runtime` or `onnx`");
-    assert_refused(&["--policy", "zero", "--env", "hopper", "--episodes", "0"], "--episodes must be at least 1");
+    // Each of these used to be accepted silently, or refused with a misleading message.
+    assert_refused(&["--policy", "random", "--env", "hopper-bogus-v9"], "unknown environment `hopper-bogus-v9`");
+    let models = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models");
+    assert_refused(&["--policy", &format!("{models}/halfcheetah-expert"), "--env", "walker2d"], "was exported for `halfcheetah` (the `env` of its metadata), not --env walker2d");
+    assert_refused(&["--policy", &format!("{models}/hopper-expert.onnx"), "--env", "hopper"], "is a .onnx file, and --backend runtime runs .safetensors files: pass --backend onnx");
+    for n in ["0", "-1", "two"] {
+        let out = ilq_eval(&["--policy", "zero", "--env", "hopper", "--episodes", n]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "--episodes {n}: {stderr}");
+        assert!(stderr.contains(&format!("expected a whole number of episodes, at least 1 (got `{n}`)")), "{stderr}");
+    }
     assert_refused(
         &["--policy", "zero", "--env", "walker2d", "--mjcf-dir", "/nonexistent"],
         "MJCF file /nonexistent/walker2d.xml does not exist",

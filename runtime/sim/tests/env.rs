@@ -110,11 +110,13 @@ fn bad_states_are_refused() {
 
 #[test]
 fn unknown_env_names_are_refused() {
-    for name in ["ant", "Hopper", "", "hopperr-medium-v2"] {
+    for name in ["ant", "Hopper", "", "hopperr-medium-v2", "hopper-bogus-v9", "hopper-", "hopper-medium-v", "hopper-medium-vx", "walker2d-medium-v2.hdf5"] {
         let e = Env::from_name(name, 0).err().expect(name);
         assert!(e.to_string().starts_with(&format!("unknown environment `{name}`")), "{e}");
     }
-    assert_eq!("hopper-medium-replay-v2".parse::<EnvKind>().unwrap(), EnvKind::Hopper);
+    for (name, kind) in [("hopper-medium-replay-v2", EnvKind::Hopper), ("walker2d-expert", EnvKind::Walker2d), ("halfcheetah-random-v0", EnvKind::HalfCheetah), ("hopper", EnvKind::Hopper)] {
+        assert_eq!(name.parse::<EnvKind>().unwrap(), kind, "{name}");
+    }
 }
 
 #[test]

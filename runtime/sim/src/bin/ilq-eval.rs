@@ -26,7 +26,7 @@ struct Args {
     /// hopper, halfcheetah or walker2d (a D4RL task name such as hopper-medium-v2 also works).
     #[arg(long)]
     env: String,
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, allow_hyphen_values = true, value_parser = at_least_one)]
     episodes: usize,
     /// Seeds the initial states (and the random policy): episode i starts from the i-th reset
     /// of this seed, as in the trainer's evaluations (behavior runs evaluate with seed + 1000003).
@@ -43,6 +43,14 @@ struct Args {
     /// latency in nanoseconds.
     #[arg(long)]
     trace: Option<PathBuf>,
+}
+
+/// `--episodes -1` used to be "unexpected argument".
+fn at_least_one(s: &str) -> Result<usize, String> {
+    match s.parse::<i64>() {
+        Ok(n) if n >= 1 => Ok(n as usize),
+        _ => Err(format!("expected a whole number of episodes, at least 1 (got `{s}`)")),
+    }
 }
 
 /// What `--policy` names: the policy, the backend that runs it, and (for an exported policy)
@@ -65,7 +73,12 @@ fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow
         "onnx" => "onnx",
         other => bail!("--backend `{other}`: expected `runtime` or `onnx`"),
     };
-    let file = backends::sibling(&PathBuf::from(spec), ext);
+    let named = PathBuf::from(spec);
+    // An explicit file of the other format used to be swapped silently for its sibling.
+    if let Some(given) = named.extension().and_then(|e| e.to_str()).filter(|e| ["safetensors", "onnx"].contains(e) && *e != ext) {
+        bail!("--policy {spec} is a .{given} file, and --backend {backend} runs .{ext} files: pass --backend {}, or the prefix without an extension", if given == "onnx" { "onnx" } else { "runtime" });
+    }
+    let file = backends::sibling(&named, ext);
     if !file.exists() {
         bail!("--policy `{spec}`: expected `random`, `zero` or an exported policy (PREFIX, PREFIX.safetensors or PREFIX.onnx), and {} does not exist", file.display());
     }
@@ -73,13 +86,17 @@ fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow
         if backend == "onnx" { (Box::new(OnnxPolicy::load(&file, env)?), "onnx") } else { (Box::new(RuntimePolicy::load(&file, env)?), "runtime") };
     let weights = backends::sibling(&file, "safetensors");
     let metadata = weights.exists().then(|| backends::exported_metadata(&weights)).transpose()?;
+    // Envs of the same sizes (halfcheetah and walker2d) used to run each other's policies.
+    if let Some(exported) = metadata.as_ref().and_then(|m| m.get("env")) {
+        match exported.parse::<EnvKind>() {
+            Ok(kind) if kind == env => {}
+            _ => bail!("--policy {spec} was exported for `{exported}` (the `env` of its metadata), not --env {env}"),
+        }
+    }
     Ok(Loaded { policy, backend, metadata })
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
-    if args.episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
     let kind: EnvKind = args.env.parse()?;
     let mjcf_dir = args.mjcf_dir.unwrap_or_else(ilq_sim::env::default_mjcf_dir);
     let Loaded { mut policy, backend, metadata } = policy_from_arg(&args.policy, &args.backend, kind, args.seed)?;
