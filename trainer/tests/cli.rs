@@ -94,11 +94,14 @@ fn bench_updates_times_every_algorithm() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let rows: Vec<serde_json::Value> = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
     let names: Vec<&str> = rows.iter().map(|r| r["algorithm"].as_str().unwrap()).collect();
-    assert_eq!(names, ["ilq", "bc", "td3bc", "iql", "sac", "sac-2x256", "diffusion-behavior", "gemm-2560x256x256"]);
+    assert_eq!(
+        names,
+        ["ilq", "ilq-bf16", "ilq-ood10", "ilq-ood10-bf16", "ilq-ood10-next-fresh", "ilq-ood10-next-fresh-bf16", "bc", "td3bc", "iql", "sac", "sac-2x256", "diffusion-behavior", "gemm-2560x256x256"]
+    );
     assert!(rows.iter().all(|r| r["p50_ms"].as_f64().unwrap() > 0.0 && r["threads"] == 1), "{rows:?}");
-    let p50 = |i: usize| rows[i]["p50_ms"].as_f64().unwrap();
+    let p50 = |name: &str| rows.iter().find(|r| r["algorithm"] == name).unwrap()["p50_ms"].as_f64().unwrap();
     let ratio: f64 = String::from_utf8_lossy(&out.stdout).lines().find_map(|l| l.strip_prefix("ilq / sac (same sizes): ")).unwrap().parse().unwrap();
-    assert!((ratio - p50(0) / p50(4)).abs() < 0.01, "the ratio printed is ILQ's step over SAC's: {ratio}");
+    assert!((ratio - p50("ilq") / p50("sac")).abs() < 0.01, "the ratio printed is ILQ's step over SAC's: {ratio}");
 }
 
 /// A regenerated dataset is the same file whichever kernels the CPU would give MKL and ATen.
