@@ -27,11 +27,15 @@ pub struct RunConfig {
     /// episodes (10).
     pub eval_every: usize,
     pub eval_episodes: usize,
+    /// A checkpoint also this many minutes after the last one (5), so that a run killed between
+    /// evaluations loses minutes, not up to `eval_every` steps (a run shorter than that used to
+    /// start over from zero).
+    pub checkpoint_minutes: f64,
 }
 
 impl Default for RunConfig {
     fn default() -> Self {
-        RunConfig { steps: 1_000_000, eval_every: 5000, eval_episodes: 10 }
+        RunConfig { steps: 1_000_000, eval_every: 5000, eval_episodes: 10, checkpoint_minutes: 5.0 }
     }
 }
 
@@ -41,6 +45,7 @@ impl RunConfig {
             (self.steps >= 1, "run.steps = 0: expected at least 1 gradient step".to_string()),
             (self.eval_every >= 1, "run.eval_every = 0: expected at least 1".to_string()),
             (self.eval_episodes >= 1, "run.eval_episodes = 0: expected at least 1 episode".to_string()),
+            (self.checkpoint_minutes >= 0.0 && self.checkpoint_minutes.is_finite(), format!("run.checkpoint_minutes = {}: expected a finite number of minutes, 0 or more", self.checkpoint_minutes)),
         ])
     }
 }

@@ -408,6 +408,11 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     bar.set_position(step as u64);
     let t0 = Instant::now();
     let mut interval = (Instant::now(), step);
+    let mut saved_at = Instant::now();
+    let save = |step: usize, rng: &TrainRng, scores: &[f64], learner: &dyn Learner| -> anyhow::Result<()> {
+        let state = RunState { algorithm: algo, step, rng: rng.state(), optimizer_steps: learner.optimizer_steps(), wall_seconds: wall_before + t0.elapsed().as_secs_f64(), eval_scores: scores.to_vec() };
+        Ok(checkpoint::save_with_state(&state_path, &learner.state_tensors(), &state)?)
+    };
     while step < run.steps {
         let idx = rng.indices(data.n, cfg.batch_size(), req.device);
         let stats = learner.update(step, &data.batch(&idx), &idx, &mut rng);
@@ -426,9 +431,8 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
             let values: Vec<String> = stats.iter().map(|t| format!("{:.5}", t.double_value(&[]))).collect();
             writeln!(metrics, "{step},{},{sps:.1},{ret:.3},{score:.3}", values.join(","))?;
             crate::plots::plot_run(&req.out, &title)?;
-            let wall = wall_before + t0.elapsed().as_secs_f64();
-            let state = RunState { algorithm: algo, step, rng: rng.state(), optimizer_steps: learner.optimizer_steps(), wall_seconds: wall, eval_scores: scores.clone() };
-            checkpoint::save_with_state(&state_path, &learner.state_tensors(), &state)?;
+            save(step, &rng, &scores, learner.as_ref())?;
+            saved_at = Instant::now();
             bar.set_message(format!("score {score:.1}"));
             interval = (Instant::now(), step);
             if req.stop_after.is_some_and(|s| step >= s) && step < run.steps {
@@ -436,6 +440,9 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
                 eprintln!("stopped at step {step} of {} (--stop-after); the same command resumes", run.steps);
                 return Ok(final_score(&scores));
             }
+        } else if saved_at.elapsed().as_secs_f64() >= run.checkpoint_minutes * 60.0 {
+            save(step, &rng, &scores, learner.as_ref())?;
+            saved_at = Instant::now();
         }
     }
     bar.finish();

@@ -389,3 +389,54 @@ fn widths_the_runtime_cannot_hold_and_infinite_learning_rates_are_refused_up_fro
         assert!(e.contains("expected a finite positive learning rate"), "{algo}: {e}");
     }
 }
+
+/// `ilq train` killed with SIGKILL at random moments between evaluations, then resumed each time
+/// with `--resume`, ends bit-identical to an uninterrupted run: the time-cadence checkpoint
+/// (`run.checkpoint_minutes`, here 0: after every step) keeps what was done since the last
+/// evaluation, where a killed run used to go back to it (or to zero before the first).
+#[test]
+fn a_run_killed_between_evaluations_resumes_from_its_time_checkpoint() {
+    let _serial = LIBTORCH.lock().unwrap_or_else(|e| e.into_inner());
+    tch::set_num_threads(1);
+    let text = "hidden = [32, 32]\nbatch_size = 64\n[run]\neval_every = 400\neval_episodes = 1\ncheckpoint_minutes = 0.0\n";
+    let cfg = AlgoConfig::from_toml(Algo::Bc, text).unwrap().with_steps(800);
+    let straight = dir().join("bc-kill-straight");
+    train::train(&TrainRequest { config: cfg, ..request(Algo::Bc, &straight, 800) }).unwrap();
+    let killed = dir().join("bc-kill-resumed");
+    let config = dir().join("bc-kill.toml");
+    std::fs::write(&config, text).unwrap();
+    let mut resumes = 0;
+    let mut seen_steps = Vec::new();
+    // Four kills, then a resume left to finish.
+    for round in 0..5u64 {
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_ilq"));
+        cmd.args(["--threads", "1", "train", "--quiet"]);
+        if round == 0 {
+            cmd.args(["--algo", "bc", "--dataset", dataset().to_str().unwrap(), "--env", "hopper", "--steps", "800", "--seed", "4", "--config", config.to_str().unwrap(), "--out", killed.to_str().unwrap()]);
+        } else {
+            cmd.args(["--resume", killed.to_str().unwrap()]);
+            resumes += 1;
+        }
+        let mut child = cmd.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+        if round < 4 {
+            // Once the run has checkpointed past where it was, at a pseudo-random moment after.
+            let before = seen_steps.last().copied().unwrap_or(0);
+            while child.try_wait().unwrap().is_none() && !matches!(train::progress(&killed), Ok(Progress::Training { step, .. }) if step > before) {
+                std::thread::sleep(std::time::Duration::from_millis(10));
+            }
+            std::thread::sleep(std::time::Duration::from_millis((round * 7919) % 300));
+            let _ = child.kill();
+        }
+        let status = child.wait().unwrap();
+        if let Ok(Progress::Training { step, .. }) = train::progress(&killed) {
+            seen_steps.push(step);
+        }
+        if status.success() && killed.join("summary.json").is_file() {
+            break;
+        }
+    }
+    assert!(killed.join("summary.json").is_file(), "finished after {resumes} resumes");
+    eprintln!("{resumes} resumes, checkpoints seen at steps {seen_steps:?}");
+    assert!(seen_steps.iter().any(|s| s % 400 != 0), "some kill fell between evaluations: checkpoints at {seen_steps:?}");
+    same_state(&straight, &killed);
+}
