@@ -86,6 +86,10 @@ pub struct IlqConfig {
     pub actor_lr: f64,
     /// Entropy term of the SAC actor and targets (true for the MuJoCo tasks).
     pub entropy: bool,
+    /// Whether the targets (Eqs. 12, 14) carry SAC's -alpha log pi(a'|s') when `entropy` is on
+    /// (true). The paper writes them without it and says only "Entropy: True"; SAC's soft
+    /// backup has it.
+    pub entropy_backup: bool,
     /// Learning rate of the entropy temperature (3e-4, SAC).
     pub alpha_lr: f64,
     /// Entropy target; `None` means -act_dim (SAC).
@@ -126,6 +130,7 @@ impl Default for IlqConfig {
             critic_lr: 5e-4,
             actor_lr: 3e-4,
             entropy: true,
+            entropy_backup: true,
             alpha_lr: 3e-4,
             target_entropy: None,
             gamma: 0.99,
@@ -292,7 +297,7 @@ impl Ilq {
     /// `healthy` is the env's termination test for imagined states (`None`: never terminates).
     pub fn targets(&self, b: &Batch, idx: &Tensor, behavior: &Behavior, dynamics: &Dynamics, healthy: Option<Healthy>, precision: Precision, rng: &mut TrainRng) -> Targets {
         let n = b.obs.size()[0];
-        let alpha_v = self.alpha().double_value(&[0]);
+        let alpha_v = if self.cfg.entropy_backup { self.alpha().double_value(&[0]) } else { 0.0 };
         let (cfg, ac) = (&self.cfg, &self.ac);
         frozen(precision, || {
             // Eq. 12.
@@ -521,6 +526,28 @@ mod tests {
         let c = from_toml("ood_next_states = true\nbehavior_samples = \"fresh\"\nood_actions = 10").unwrap();
         assert_eq!((c.ood_actions, c.ood_next_states, c.behavior_samples), (10, true, BehaviorSamples::Fresh));
         assert!(from_toml("ood_actions = 0").unwrap_err().contains("ood_actions = 0"));
+    }
+
+    /// Without the entropy backup the targets are those of a run without entropy (alpha 0 in
+    /// Eqs. 12 and 14), while the actor keeps its entropy term.
+    #[test]
+    fn without_the_entropy_backup_the_targets_drop_alpha_log_pi() {
+        tch::manual_seed(0);
+        tch::set_num_threads(1);
+        let (o, a, n) = (3, 2, 16);
+        let mut rng = TrainRng::new(1);
+        let b = Batch { obs: rng.normal(&[n, o], Device::Cpu), act: rng.uniform(&[n, a], -1.0, 1.0, Device::Cpu), rew: rng.normal(&[n], Device::Cpu), next_obs: rng.normal(&[n, o], Device::Cpu), done: Tensor::zeros([n], (Kind::Float, Device::Cpu)) };
+        let behavior = Behavior::Stored(rng.uniform(&[n, 4, a], -1.0, 1.0, Device::Cpu));
+        let idx = Tensor::arange(n, (Kind::Int64, Device::Cpu));
+        let dynamics = Dynamics::new(DynamicsConfig { members: 3, elites: 2, hidden: 8, hidden_layers: 1, ..Default::default() }, o, a, Device::Cpu);
+        let y_in = |entropy: bool, entropy_backup: bool| {
+            tch::manual_seed(0);
+            let ilq = Ilq::new(IlqConfig { hidden: vec![16], m_samples: 4, entropy, entropy_backup, ..Default::default() }, o, a, Device::Cpu);
+            ilq.targets(&b, &idx, &behavior, &dynamics, None, Precision::F32, &mut TrainRng::new(7)).y_in
+        };
+        let (soft, hard, none) = (y_in(true, true), y_in(true, false), y_in(false, true));
+        assert_eq!((&hard - &none).abs().max().double_value(&[]), 0.0);
+        assert!((&soft - &hard).abs().max().double_value(&[]) > 1e-3, "alpha = 1 at the start: the soft backup differs");
     }
 
     /// MCQ's choices (10 OOD actions at s and s', fresh behavior samples) and the stored
