@@ -200,7 +200,7 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
     // samples), and MCQ's 10 at s and s' with fresh behavior samples.
     let ood10 = IlqConfig { ood_actions: 10, ..cfg.clone() };
     let mcq = IlqConfig { ood_actions: 10, ood_next_states: true, behavior_samples: BehaviorSamples::Fresh, ..cfg.clone() };
-    let fresh = || Behavior::Fresh(DiffusionBehavior::new(DiffusionConfig::default(), o, a, device));
+    let fresh = || Behavior::Fresh(Box::new(DiffusionBehavior::new(DiffusionConfig::default(), o, a, device)));
     // The same steps with their no-grad forward passes in bf16 ("-bf16").
     let mut learners: Vec<(&'static str, Box<dyn Learner>)> = vec![
         ("ilq", Box::new(ilq(cfg.clone(), stored(&mut rng)))),

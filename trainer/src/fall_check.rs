@@ -99,10 +99,10 @@ mod tests {
         let mut rng = TrainRng::new(5);
         let dev = Device::Cpu;
         let mut s = rng.uniform(&[n as i64, 11], -1.0, 1.0, dev) * 0.1;
-        let _ = s.select(1, 0).copy_(&rng.uniform(&[n as i64], 0.8, 1.3, dev));
+        s.select(1, 0).copy_(&rng.uniform(&[n as i64], 0.8, 1.3, dev));
         let a = rng.uniform(&[n as i64, 3], -1.0, 1.0, dev);
         let next = &s + a.sum_dim_intlist(1, true, Kind::Float) * 0.01;
-        let _ = next.select(1, 0).copy_(&(s.select(1, 0) + a.select(1, 0) * 0.3 - 0.05));
+        next.select(1, 0).copy_(&(s.select(1, 0) + a.select(1, 0) * 0.3 - 0.05));
         let done = next.select(1, 0).lt(0.7).to_kind(Kind::Float);
         let next = if resets {
             let start = Tensor::zeros([1, 11], (Kind::Float, dev));

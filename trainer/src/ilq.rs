@@ -225,8 +225,8 @@ pub struct Targets {
 pub enum Behavior {
     /// `[N, M, act]`: M samples for each dataset state, drawn once.
     Stored(Tensor),
-    /// The frozen diffusion model, sampled at every step.
-    Fresh(DiffusionBehavior),
+    /// The frozen diffusion model, sampled at every step (boxed: it is far larger than a tensor handle).
+    Fresh(Box<DiffusionBehavior>),
 }
 
 impl Behavior {
@@ -295,6 +295,8 @@ impl Ilq {
     /// The targets of one iteration of Algorithm 1 (Eqs. 12-15) on the minibatch `b` of dataset
     /// rows `idx`, with the no-grad forward passes in `precision`.
     /// `healthy` is the env's termination test for imagined states (`None`: never terminates).
+    // Each argument is one of Algorithm 1's inputs; a struct of them would only rename them.
+    #[allow(clippy::too_many_arguments)]
     pub fn targets(&self, b: &Batch, idx: &Tensor, behavior: &Behavior, dynamics: &Dynamics, healthy: Option<Healthy>, precision: Precision, rng: &mut TrainRng) -> Targets {
         let n = b.obs.size()[0];
         let alpha_v = if self.cfg.entropy_backup { self.alpha().double_value(&[0]) } else { 0.0 };
@@ -328,6 +330,7 @@ impl Ilq {
     }
 
     /// One iteration of Algorithm 1 (lines 7-12) on the minibatch `b` of dataset rows `idx`.
+    #[allow(clippy::too_many_arguments)]
     pub fn update(&mut self, step: usize, b: &Batch, idx: &Tensor, behavior: &Behavior, dynamics: &Dynamics, healthy: Option<Healthy>, rng: &mut TrainRng) -> IlqStats {
         self.schedule(step);
         let alpha = self.alpha();
@@ -577,7 +580,7 @@ mod tests {
             done: Tensor::zeros([n], (Kind::Float, Device::Cpu)),
         };
         let behavior = if fresh {
-            Behavior::Fresh(DiffusionBehavior::new(DiffusionConfig { hidden: 8, ..Default::default() }, o, a, Device::Cpu))
+            Behavior::Fresh(Box::new(DiffusionBehavior::new(DiffusionConfig { hidden: 8, ..Default::default() }, o, a, Device::Cpu)))
         } else {
             Behavior::Stored(rng.uniform(&[n, m as i64, a], -1.0, 1.0, Device::Cpu))
         };

@@ -69,7 +69,7 @@ pub fn check(run_dir: &Path, batches: usize, device: Device) -> anyhow::Result<P
     dynamics.load(&run_dir.join("pretrained/dynamics.safetensors"))?;
     let diffusion = DiffusionBehavior::new(cfg.diffusion.clone(), o, a, device);
     Tensors::load(&run_dir.join("pretrained/diffusion.safetensors"))?.load_into(&diffusion.vs, "")?;
-    let fresh = Behavior::Fresh(diffusion);
+    let fresh = Behavior::Fresh(Box::new(diffusion));
     let transitions = crate::dataset::D4rlData::read(&origin.dataset, Some(origin.env))?.qlearning();
     let data = Data::new(&transitions, None, device);
 

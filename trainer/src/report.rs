@@ -197,6 +197,9 @@ fn dynamics_targets(dir: &Path) -> String {
     }
 }
 
+/// A named score curve: (step, score) points.
+type Curve = (String, Vec<(f64, f64)>);
+
 /// The ILQ diagnosis (issue 17): one row per variant folder `RUNS/<task>/<row>/`, in the order
 /// of `rows`, with what its config changes against the first row and its final score per task
 /// (the mean of its last 10 evaluations up to `steps`); `<task>.svg` curves into `plots_dir`.
@@ -210,7 +213,7 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
     let dir = |task: &str, row: &str| root.join(task).join(row);
     let base = tasks.iter().find_map(|t| config_of(&dir(t, &rows[0])).ok()).with_context(|| format!("{}: no run of the first row, {}", root.display(), rows[0]))?;
     let mut md = format!("| row | config against `{}` | dynamics fitted to | {} |\n|---|---|---|{}\n", rows[0], tasks.join(" | "), "---|".repeat(tasks.len()));
-    let mut curves: BTreeMap<&str, Vec<(String, Vec<(f64, f64)>)>> = BTreeMap::new();
+    let mut curves: BTreeMap<&str, Vec<Curve>> = BTreeMap::new();
     let mut evals = String::new();
     for row in rows {
         let (mut changes, mut fitted, mut cells) = (None, None, Vec::new());

@@ -212,7 +212,7 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
         stages.share(&stage_cache::DIFFUSION, &diff_key);
     }
     if !stored {
-        return Ok((dynamics, Behavior::Fresh(diffusion)));
+        return Ok((dynamics, Behavior::Fresh(Box::new(diffusion))));
     }
 
     // The behavior model is frozen from here on: sample its M actions per state once.

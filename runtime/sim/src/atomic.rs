@@ -20,10 +20,10 @@ pub fn temp_path(path: &Path) -> std::io::Result<PathBuf> {
 /// file (or nothing) at `path` is replaced: a symlink, FIFO, device or folder there is refused,
 /// since the rename would replace it (`--trace /dev/full` replaced the device node, run as root).
 pub fn write_with(path: &Path, fill: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>) -> std::io::Result<()> {
-    if let Ok(meta) = std::fs::symlink_metadata(path) {
-        if !meta.file_type().is_file() {
-            return Err(std::io::Error::other(format!("{}: exists and is not a regular file (a symlink, FIFO, device or folder); it is left as it is", path.display())));
-        }
+    if let Ok(meta) = std::fs::symlink_metadata(path)
+        && !meta.file_type().is_file()
+    {
+        return Err(std::io::Error::other(format!("{}: exists and is not a regular file (a symlink, FIFO, device or folder); it is left as it is", path.display())));
     }
     let tmp = temp_path(path)?;
     let result = (|| {
