@@ -215,11 +215,13 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
     ];
     let mut sacs = [("sac", Sac::new(SacConfig { hidden: cfg.hidden.clone(), ..SacConfig::default() }, o, a, device)), ("sac-2x256", Sac::new(SacConfig::default(), o, a, device))];
     let mut diffusion = DiffusionBehavior::new(DiffusionConfig::default(), o, a, device);
-    // The machine's reference: one GEMM of the limitation value's shape (2560 x 256 by 256 x 256).
+    // The machine's reference: one GEMM of the limitation value's shape (2560 x 256 by 256 x 256),
+    // in f32 and in bf16 (what `frozen_precision` gains at most).
     let gemm = (rng.normal(&[2560, 256], device), rng.normal(&[256, 256], device));
+    let gemm_bf16 = (gemm.0.to_kind(tch::Kind::BFloat16), gemm.1.to_kind(tch::Kind::BFloat16));
     // One timed step of algorithm `i` (learners, then the SACs, the diffusion model, the GEMM),
     // synchronised by reading a scalar back.
-    let names: Vec<&'static str> = learners.iter().map(|(n, _)| *n).chain(sacs.iter().map(|(n, _)| *n)).chain(["diffusion-behavior", "gemm-2560x256x256"]).collect();
+    let names: Vec<&'static str> = learners.iter().map(|(n, _)| *n).chain(sacs.iter().map(|(n, _)| *n)).chain(["diffusion-behavior", "gemm-2560x256x256", "gemm-2560x256x256-bf16"]).collect();
     let diffusion_at = learners.len() + sacs.len();
     let count = names.len();
     let mut step = |i: usize, k: usize, rng: &mut TrainRng| -> f64 {
@@ -230,8 +232,10 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
             s.update(&b, rng).critic_loss
         } else if i == diffusion_at {
             tch::Tensor::from(diffusion.train_step(&b.obs, &b.act, rng))
-        } else {
+        } else if i == diffusion_at + 1 {
             gemm.0.matmul(&gemm.1).sum(tch::Kind::Float)
+        } else {
+            gemm_bf16.0.matmul(&gemm_bf16.1).sum(tch::Kind::Float)
         };
         let _ = loss.double_value(&[]);
         t0.elapsed().as_secs_f64() * 1e3

@@ -153,6 +153,25 @@ impl DiffusionBehavior {
         loss.double_value(&[])
     }
 
+    /// The trained model of a diffusion stage's file.
+    pub fn load(&mut self, path: &std::path::Path) -> Result<(), CheckpointError> {
+        Tensors::load(path)?.load_into(&self.vs, "")
+    }
+
+    /// `m` actions per state `[N, m, act]` for `obs` `[N, obs]`, drawn 4096 states at a time
+    /// (the memory of a whole dataset's chain at once is not needed).
+    pub fn sample_per_state(&self, obs: &Tensor, m: usize, rng: &mut TrainRng) -> Tensor {
+        let (n, m) = (obs.size()[0], m as i64);
+        let chunks: Vec<Tensor> = (0..n)
+            .step_by(4096)
+            .map(|start| {
+                let len = 4096.min(n - start);
+                self.sample(&obs.narrow(0, start, len).repeat_interleave_self_int(m, 0, None), rng).view([len, m, self.act_dim])
+            })
+            .collect();
+        Tensor::cat(&chunks, 0)
+    }
+
     /// Actions `a^0 ~ Diff_omega(. | s)` for each row of `obs` (Eq. 7): the reverse chain from
     /// N(0, I), with the predicted a^0 clipped to [-1, 1] and no noise at the last step.
     pub fn sample(&self, obs: &Tensor, rng: &mut TrainRng) -> Tensor {

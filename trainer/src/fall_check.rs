@@ -11,6 +11,7 @@ use crate::dataset::Transitions;
 use crate::dynamics::Dynamics;
 use crate::ilq::imagined_terminal;
 use crate::rng::TrainRng;
+use crate::train::Data;
 use ilq_sim::Healthy;
 
 /// At most this many non-terminal rows, evenly spaced, are checked for false falls.
@@ -37,15 +38,6 @@ pub struct FallCheck {
     pub other_sampled_fails: f64,
 }
 
-fn rows(t: &Transitions, idx: &[usize], dev: Device) -> (Tensor, Tensor, Tensor) {
-    let (o, a) = (t.obs_dim, t.act_dim);
-    let pick = |v: &[f32], w: usize| -> Tensor {
-        let flat: Vec<f32> = idx.iter().flat_map(|&i| v[i * w..(i + 1) * w].iter().copied()).collect();
-        Tensor::from_slice(&flat).view([idx.len() as i64, w as i64]).to_device(dev)
-    };
-    (pick(&t.obs, o), pick(&t.act, a), pick(&t.next_obs, o))
-}
-
 fn mean(x: &Tensor) -> f64 {
     if x.numel() == 0 { f64::NAN } else { x.to_kind(Kind::Double).mean(Kind::Double).double_value(&[]) }
 }
@@ -63,8 +55,13 @@ pub fn check(dynamics: &Dynamics, t: &Transitions, healthy: Option<Healthy>, see
     let stride = others.len().div_ceil(OTHER_ROWS).max(1);
     let others: Vec<usize> = others.into_iter().step_by(stride).collect();
     let fails = |x: &Tensor| imagined_terminal(Some(healthy), x);
+    let data = Data::new(t, None, dev);
+    let rows = |idx: &[usize]| {
+        let b = data.batch(&Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(dev));
+        (b.obs, b.act, b.next_obs)
+    };
 
-    let (obs, act, next) = rows(t, &terminal, dev);
+    let (obs, act, next) = rows(&terminal);
     let means = dynamics.elite_mean_next_obs(&obs, &act);
     let elite_mean_fails = (0..means.size()[0]).map(|e| mean(&fails(&means.get(e)))).collect();
     let sampled_fails = mean(&fails(&dynamics.step(&obs, &act, &mut rng).next_obs));
@@ -72,7 +69,7 @@ pub fn check(dynamics: &Dynamics, t: &Transitions, healthy: Option<Healthy>, see
     let successor_obs0_median = median(&next.select(1, 0));
     let predicted_obs0_median = median(&means.mean_dim(0, false, Kind::Float).select(1, 0));
 
-    let (obs, act, next) = rows(t, &others, dev);
+    let (obs, act, next) = rows(&others);
     let ok = fails(&next).eq(0.0);
     let sampled = fails(&dynamics.step(&obs, &act, &mut rng).next_obs).masked_select(&ok);
     Some(FallCheck {

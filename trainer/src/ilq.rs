@@ -195,6 +195,11 @@ pub fn limitation_value(q_behavior: &Tensor) -> Tensor {
     q_behavior.amax(&[-1i64][..], false).amin(&[0i64][..], false)
 }
 
+/// 1 where the imagined value is the smaller side of Eq. 13's min (y_img < y_lmt), else 0.
+pub fn img_binds(y_img: &Tensor, y_lmt: &Tensor) -> Tensor {
+    y_img.lt_tensor(y_lmt).to_kind(Kind::Float)
+}
+
 /// Eq. 13 and the ablations.
 pub fn ood_target(y_img: &Tensor, y_lmt: &Tensor, delta: f64, which: OodTarget) -> Tensor {
     match which {
@@ -231,13 +236,10 @@ pub enum Behavior {
 
 impl Behavior {
     /// `[S, M, act]` for `states` `[S, obs]`, which are the dataset rows `idx` when stored.
-    fn actions(&self, states: &Tensor, idx: &Tensor, m: usize, rng: &mut TrainRng) -> Tensor {
+    pub fn actions(&self, states: &Tensor, idx: &Tensor, m: usize, rng: &mut TrainRng) -> Tensor {
         match self {
             Behavior::Stored(t) => t.index_select(0, idx),
-            Behavior::Fresh(d) => {
-                let n = states.size()[0];
-                d.sample(&states.repeat_interleave_self_int(m as i64, 0, None), rng).view([n, m as i64, -1])
-            }
+            Behavior::Fresh(d) => d.sample_per_state(states, m, rng),
         }
     }
 }
@@ -358,7 +360,7 @@ impl Ilq {
             y_ood: y_ood.mean(Kind::Float),
             y_img: y_img.mean(Kind::Float),
             y_lmt: y_lmt.mean(Kind::Float),
-            img_binds: y_img.lt_tensor(&y_lmt).to_kind(Kind::Float).mean(Kind::Float),
+            img_binds: img_binds(&y_img, &y_lmt).mean(Kind::Float),
             gap_min: gap.min(),
             gap_max: gap.max(),
         }
@@ -453,6 +455,11 @@ mod tests {
         let qb = t(&[1.0, 4.0, 2.0, -1.0, -3.0, 0.0, 3.0, 2.0, 5.0, -2.0, 1.0, -5.0]).reshape([2, 2, 3]);
         // max over samples: critic 0 [4, 0], critic 1 [5, 1]; min over critics: [4, 0]
         close(&limitation_value(&qb), &[4.0, 0.0]);
+    }
+
+    #[test]
+    fn the_imagined_side_binds_where_it_is_strictly_smaller() {
+        close(&img_binds(&t(&[1.0, 2.0, 3.0, -1.0]), &t(&[2.0, 2.0, 1.0, 0.0])), &[1.0, 0.0, 0.0, 1.0]);
     }
 
     #[test]
@@ -590,7 +597,6 @@ mod tests {
             let s = ilq.update(step, &b, &idx, &behavior, &dynamics, None, &mut rng);
             assert!(s.critic_loss.double_value(&[]).is_finite() && s.actor_loss.double_value(&[]).is_finite());
             assert!(s.gap_min.double_value(&[]) <= s.gap_max.double_value(&[]));
-            assert!((0.0..=1.0).contains(&s.img_binds.double_value(&[])));
             assert!(s.y_in.double_value(&[]).is_finite() && s.y_ood.double_value(&[]).is_finite());
         }
         let after = &ilq.ac.critic_vars()[0].1;

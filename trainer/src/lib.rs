@@ -16,6 +16,7 @@ pub mod dynamics;
 pub mod export;
 pub mod fall_check;
 pub mod ilq;
+pub mod ilq_run;
 pub mod iql;
 pub mod learner;
 pub mod limitation_check;

@@ -7,16 +7,13 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Context};
+use anyhow::bail;
 use serde::Serialize;
-use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::checkpoint::Tensors;
-use crate::diffusion::DiffusionBehavior;
+use crate::actor_critic::q;
 use crate::ilq::limitation_value;
-use crate::learner::AlgoConfig;
-use crate::nets::Mlp;
+use crate::ilq_run::IlqRunDir;
 use crate::rng::TrainRng;
 
 #[derive(Clone, Debug, Serialize)]
@@ -41,34 +38,22 @@ pub struct LimitationCheck {
 /// Measures the run in `run_dir` (its latest checkpoint's target critics, its diffusion model)
 /// on `states` dataset states, evenly spaced, with `draws` fresh draws besides the first.
 pub fn check(run_dir: &Path, states: usize, draws: usize, device: Device) -> anyhow::Result<LimitationCheck> {
-    let (origin, cfg) = crate::train::resume_request(run_dir, None)?;
-    let AlgoConfig::Ilq(cfg) = cfg else { bail!("{}: an {} run has no limitation value (expected an ilq run)", run_dir.display(), origin.algorithm) };
+    let run = IlqRunDir::open(run_dir, "limitation value")?;
     if states == 0 || draws == 0 {
         bail!("--states and --draws must be at least 1");
     }
-    let (o, a) = (origin.env.obs_dim() as i64, origin.env.act_dim() as i64);
-    let vs = VarStore::new(device);
-    let target = Mlp::relu(&vs, o + a, &cfg.hidden, 1, Some(2));
-    let state = run_dir.join("state.safetensors");
-    Tensors::load(&state).with_context(|| format!("{}: no checkpoint yet", run_dir.display()))?.load_into(&vs, "target.")?;
-    let diffusion = DiffusionBehavior::new(cfg.diffusion.clone(), o, a, device);
-    Tensors::load(&run_dir.join("pretrained/diffusion.safetensors"))?.load_into(&diffusion.vs, "")?;
-
-    let data = crate::dataset::D4rlData::read(&origin.dataset, Some(origin.env))?.qlearning();
+    let (target, diffusion) = (run.learner(device)?.ac.target, run.diffusion(device)?);
+    let data = run.transitions()?;
+    let o = data.obs_dim;
     let stride = data.len().div_ceil(states).max(1);
-    let rows: Vec<f32> = data.obs.chunks_exact(o as usize).step_by(stride).flatten().copied().collect();
-    let n = (rows.len() / o as usize) as i64;
-    let obs = Tensor::from_slice(&rows).view([n, o]).to_device(device);
-    let m = cfg.m_samples as i64;
-    let mut rng = TrainRng::new(origin.seed ^ 0x11a1);
+    let rows: Vec<f32> = data.obs.chunks_exact(o).step_by(stride).flatten().copied().collect();
+    let n = (rows.len() / o) as i64;
+    let obs = Tensor::from_slice(&rows).view([n, o as i64]).to_device(device);
+    let m = run.cfg.m_samples;
+    let mut rng = TrainRng::new(run.origin.seed ^ 0x11a1);
     let y_lmt = |rng: &mut TrainRng| -> Tensor {
-        let chunks: Vec<Tensor> = (0..n).step_by(4096).map(|start| {
-            let len = 4096.min(n - start);
-            let s = obs.narrow(0, start, len);
-            let behavior = diffusion.sample(&s.repeat_interleave_self_int(m, 0, None), rng).view([len, m, a]);
-            tch::no_grad(|| limitation_value(&crate::actor_critic::q(&target, &s.unsqueeze(1).expand([len, m, -1], false), &behavior)))
-        }).collect();
-        Tensor::cat(&chunks, 0)
+        let behavior = diffusion.sample_per_state(&obs, m, rng);
+        tch::no_grad(|| limitation_value(&q(&target.net, &obs.unsqueeze(1).expand([n, m as i64, -1], false), &behavior)))
     };
     let all = Tensor::stack(&(0..=draws).map(|_| y_lmt(&mut rng)).collect::<Vec<_>>(), 0).to_kind(Kind::Double);
     let first = all.get(0);
@@ -78,9 +63,9 @@ pub fn check(run_dir: &Path, states: usize, draws: usize, device: Device) -> any
     let q = |p: f64| sorted.double_value(&[((sorted.size()[0] - 1) as f64 * p).round() as i64]);
     Ok(LimitationCheck {
         states: n as usize,
-        m_samples: cfg.m_samples,
+        m_samples: m,
         draws,
-        delta: cfg.delta,
+        delta: run.cfg.delta,
         y_lmt_mean: first.mean(Kind::Double).double_value(&[]),
         abs_diff_mean: diff.mean(Kind::Double).double_value(&[]),
         abs_diff_p50: q(0.5),

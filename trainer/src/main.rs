@@ -481,13 +481,10 @@ fn value_check_cmd(run: &std::path::Path, trace: &std::path::Path, json: bool) -
 }
 
 fn fall_check_cmd(run: &std::path::Path, json: bool) -> anyhow::Result<()> {
-    let (origin, cfg) = ilq_trainer::train::resume_request(run, None)?;
-    let AlgoConfig::Ilq(cfg) = cfg else { anyhow::bail!("{}: an {} run has no dynamics ensemble (expected an ilq run)", run.display(), origin.algorithm) };
-    let (o, a, dev) = (origin.env.obs_dim() as i64, origin.env.act_dim() as i64, system::default_device());
-    let model = run.join("pretrained/dynamics.safetensors");
-    let mut dynamics = ilq_trainer::dynamics::Dynamics::new(cfg.dynamics, o, a, dev);
-    dynamics.load(&model).with_context(|| format!("{}: the dynamics stage is not trained yet or not readable", run.display()))?;
-    let t = D4rlData::read(&origin.dataset, Some(origin.env))?.qlearning();
+    let dir = ilq_trainer::ilq_run::IlqRunDir::open(run, "dynamics ensemble")?;
+    let (origin, dev) = (&dir.origin, system::default_device());
+    let dynamics = dir.dynamics(dev)?;
+    let t = dir.transitions()?;
     anyhow::ensure!(t.terminal_successors, "{}: the file has no next_observations, so the true successors of its terminal rows are not known", origin.dataset.display());
     let Some(c) = ilq_trainer::fall_check::check(&dynamics, &t, origin.env.healthy(), origin.seed, dev) else {
         ilq_sim::say!("{}: {} never terminates, nothing can fall", run.display(), origin.env);

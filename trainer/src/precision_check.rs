@@ -4,18 +4,15 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Context};
+use anyhow::bail;
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
-use crate::checkpoint::{self, Tensors};
-use crate::diffusion::DiffusionBehavior;
-use crate::dynamics::Dynamics;
-use crate::ilq::{Behavior, Ilq, Targets};
-use crate::learner::AlgoConfig;
+use crate::ilq::{img_binds, Behavior, Targets};
+use crate::ilq_run::IlqRunDir;
 use crate::nets::{frozen, Precision};
 use crate::rng::TrainRng;
-use crate::train::{Data, RunState};
+use crate::train::Data;
 
 /// One target's f32 and bf16 values over all rows checked.
 #[derive(Clone, Debug, Serialize)]
@@ -55,25 +52,17 @@ pub struct PrecisionCheck {
 
 /// Checks the ILQ run in `run_dir` on `batches` minibatches of its dataset.
 pub fn check(run_dir: &Path, batches: usize, device: Device) -> anyhow::Result<PrecisionCheck> {
-    let (origin, cfg) = crate::train::resume_request(run_dir, None)?;
-    let AlgoConfig::Ilq(cfg) = cfg else { bail!("{}: an {} run has no ILQ targets (expected an ilq run)", run_dir.display(), origin.algorithm) };
+    let run = IlqRunDir::open(run_dir, "ILQ targets")?;
     if batches == 0 {
         bail!("--batches must be at least 1");
     }
-    let (o, a) = (origin.env.obs_dim() as i64, origin.env.act_dim() as i64);
-    let state = run_dir.join("state.safetensors");
-    let st: RunState = checkpoint::read_state(&state)?.with_context(|| format!("{}: no checkpoint yet", run_dir.display()))?;
-    let mut ilq = Ilq::new(cfg.clone(), o, a, device);
-    ilq.ac.load_state(&Tensors::load(&state)?, &st.optimizer_steps)?;
-    let mut dynamics = Dynamics::new(cfg.dynamics.clone(), o, a, device);
-    dynamics.load(&run_dir.join("pretrained/dynamics.safetensors"))?;
-    let diffusion = DiffusionBehavior::new(cfg.diffusion.clone(), o, a, device);
-    Tensors::load(&run_dir.join("pretrained/diffusion.safetensors"))?.load_into(&diffusion.vs, "")?;
-    let fresh = Behavior::Fresh(Box::new(diffusion));
-    let transitions = crate::dataset::D4rlData::read(&origin.dataset, Some(origin.env))?.qlearning();
-    let data = Data::new(&transitions, None, device);
+    let cfg = &run.cfg;
+    let (ilq, dynamics) = (run.learner(device)?, run.dynamics(device)?);
+    let fresh = Behavior::Fresh(Box::new(run.diffusion(device)?));
+    let data = Data::new(&run.transitions()?, None, device);
+    let healthy = run.origin.env.healthy();
 
-    let mut rng = TrainRng::new(origin.seed ^ 0x0bf1);
+    let mut rng = TrainRng::new(run.origin.seed ^ 0x0bf1);
     let mut parts: [Vec<Tensor>; 8] = Default::default();
     for _ in 0..batches {
         let idx = rng.indices(data.n, cfg.batch_size, device);
@@ -81,14 +70,11 @@ pub fn check(run_dir: &Path, batches: usize, device: Device) -> anyhow::Result<P
         // The same f32 behavior samples for both, as a run stores them.
         let states = if cfg.ood_next_states { Tensor::cat(&[&b.obs, &b.next_obs], 0) } else { b.obs.shallow_clone() };
         let all = Tensor::arange(states.size()[0], (Kind::Int64, device));
-        let stored = Behavior::Stored(frozen(Precision::F32, || match &fresh {
-            Behavior::Fresh(d) => d.sample(&states.repeat_interleave_self_int(cfg.m_samples as i64, 0, None), &mut rng).view([states.size()[0], cfg.m_samples as i64, a]),
-            Behavior::Stored(t) => t.shallow_clone(),
-        }));
+        let stored = Behavior::Stored(frozen(Precision::F32, || fresh.actions(&states, &all, cfg.m_samples, &mut rng)));
         let draws = rng.state();
         let at = |p: Precision| -> Targets {
             let mut r = TrainRng::from_state(&draws).expect("a state it just gave");
-            ilq.targets(&b, &all, &stored, &dynamics, origin.env.healthy(), p, &mut r)
+            ilq.targets(&b, &all, &stored, &dynamics, healthy, p, &mut r)
         };
         let (f, h) = (at(Precision::F32), at(Precision::Bf16));
         for (i, t) in [f.y_in, f.y_img, f.y_lmt, f.y_ood, h.y_in, h.y_img, h.y_lmt, h.y_ood].into_iter().enumerate() {
@@ -96,8 +82,7 @@ pub fn check(run_dir: &Path, batches: usize, device: Device) -> anyhow::Result<P
         }
     }
     let [y_in, y_img, y_lmt, y_ood, y_in_h, y_img_h, y_lmt_h, y_ood_h] = parts.map(|v| Tensor::cat(&v, 0));
-    let binds = |img: &Tensor, lmt: &Tensor| img.lt_tensor(lmt);
-    let (bf, bh) = (binds(&y_img, &y_lmt), binds(&y_img_h, &y_lmt_h));
+    let (bf, bh) = (img_binds(&y_img, &y_lmt), img_binds(&y_img_h, &y_lmt_h));
     let frac = |t: &Tensor| t.to_kind(Kind::Double).mean(Kind::Double).double_value(&[]);
     Ok(PrecisionCheck {
         rows: y_in.size()[0] as usize,

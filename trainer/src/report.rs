@@ -189,7 +189,7 @@ fn config_of(dir: &Path) -> anyhow::Result<BTreeMap<String, String>> {
 }
 
 /// What the dynamics ensemble of an ILQ run was fitted to, from its stage key.
-fn dynamics_targets(dir: &Path) -> String {
+fn fitted_to(dir: &Path) -> String {
     let key: Option<serde_json::Value> = std::fs::read(dir.join("pretrained/dynamics.key.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
     match key {
         Some(k) => k["config"]["targets"].as_str().map_or("obs[i+1] (resets after terminals)".into(), String::from),
@@ -227,7 +227,7 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
                 let c = config_of(&d)?;
                 let diff: Vec<String> = c.iter().filter(|(k, v)| base.get(*k) != Some(v)).map(|(k, v)| format!("{k} = {v}")).collect();
                 changes = Some(if diff.is_empty() { "–".to_string() } else { diff.join(", ") });
-                fitted = Some(dynamics_targets(&d));
+                fitted = Some(fitted_to(&d));
             }
             let curve: Vec<(f64, f64)> = run.curve.iter().copied().filter(|(s, _)| *s <= steps as f64).collect();
             let scores: Vec<f64> = curve.iter().map(|(_, v)| *v).collect();

@@ -205,7 +205,7 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
     tch::manual_seed(req.seed as i64 ^ 0x5a5b);
     let mut diffusion = DiffusionBehavior::new(cfg.diffusion.clone(), o, a, req.device);
     if stages.find(&stage_cache::DIFFUSION, &diff_key) {
-        Tensors::load(&dir.join("diffusion.safetensors"))?.load_into(&diffusion.vs, "")?;
+        diffusion.load(&dir.join("diffusion.safetensors"))?;
         eprintln!("reusing the behavior diffusion model in {}", dir.display());
     } else {
         train_diffusion(dir, diff_key.clone(), &mut diffusion, data, (req.seed, req.device, req.progress), DIFFUSION_CHECKPOINTS)?;
@@ -216,18 +216,7 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
     }
 
     // The behavior model is frozen from here on: sample its M actions per state once.
-    let mut rng = TrainRng::new(req.seed ^ 0xd1ff_0002);
-    let m = cfg.m_samples as i64;
-    let mut chunks = Vec::new();
-    let chunk = 4096i64;
-    let mut start = 0i64;
-    while start < data.n as i64 {
-        let len = chunk.min(data.n as i64 - start);
-        let s = data.obs.narrow(0, start, len).repeat_interleave_self_int(m, 0, None);
-        chunks.push(diffusion.sample(&s, &mut rng).view([len, m, a]));
-        start += len;
-    }
-    let samples = Tensor::cat(&chunks, 0);
+    let samples = diffusion.sample_per_state(&data.obs, cfg.m_samples, &mut TrainRng::new(req.seed ^ 0xd1ff_0002));
     checkpoint::save(&samples_path, &[("samples".to_string(), samples.shallow_clone())], &Default::default())?;
     crate::atomic::write_json(&dir.join("behavior_samples.key.json"), &samples_key)?;
     stages.share(&stage_cache::SAMPLES, &samples_key);

@@ -96,7 +96,7 @@ fn bench_updates_times_every_algorithm() {
     let names: Vec<&str> = rows.iter().map(|r| r["algorithm"].as_str().unwrap()).collect();
     assert_eq!(
         names,
-        ["ilq", "ilq-bf16", "ilq-ood10", "ilq-ood10-bf16", "ilq-ood10-next-fresh", "ilq-ood10-next-fresh-bf16", "bc", "td3bc", "iql", "sac", "sac-2x256", "diffusion-behavior", "gemm-2560x256x256"]
+        ["ilq", "ilq-bf16", "ilq-ood10", "ilq-ood10-bf16", "ilq-ood10-next-fresh", "ilq-ood10-next-fresh-bf16", "bc", "td3bc", "iql", "sac", "sac-2x256", "diffusion-behavior", "gemm-2560x256x256", "gemm-2560x256x256-bf16"]
     );
     assert!(rows.iter().all(|r| r["p50_ms"].as_f64().unwrap() > 0.0 && r["threads"] == 1), "{rows:?}");
     let p50 = |name: &str| rows.iter().find(|r| r["algorithm"] == name).unwrap()["p50_ms"].as_f64().unwrap();

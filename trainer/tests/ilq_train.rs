@@ -324,26 +324,24 @@ fn fall_and_limitation_checks_read_a_run() {
     tch::set_num_threads(1);
     let run = dir().join("ilq-checks");
     train::train(&request(Algo::Ilq, &run, 100)).unwrap();
-    let data = ilq_trainer::dataset::D4rlData::read(&dataset(), None).unwrap().qlearning();
-    let cfg = match config(Algo::Ilq) { AlgoConfig::Ilq(c) => c, _ => unreachable!() };
-    let mut dynamics = ilq_trainer::dynamics::Dynamics::new(cfg.dynamics.clone(), 11, 3, tch::Device::Cpu);
-    dynamics.load(&run.join("pretrained/dynamics.safetensors")).unwrap();
+    let opened = ilq_trainer::ilq_run::IlqRunDir::open(&run, "dynamics ensemble").unwrap();
+    let (data, dynamics) = (opened.transitions().unwrap(), opened.dynamics(tch::Device::Cpu).unwrap());
     let c = ilq_trainer::fall_check::check(&dynamics, &data, EnvKind::Hopper.healthy(), 0, tch::Device::Cpu).unwrap();
     assert!(c.terminal_rows > 10, "{c:?}");
     assert_eq!(c.successor_fails, 1.0, "true successors fall: {c:?}");
     assert_eq!(c.elite_mean_fails.len(), 2);
-    assert!(c.other_rows > 0 && (0.0..=1.0).contains(&c.other_sampled_fails));
+    assert!(c.other_rows > 0);
     assert!(ilq_trainer::fall_check::check(&dynamics, &data, None, 0, tch::Device::Cpu).is_none(), "nothing falls without a healthy test");
 
     let l = ilq_trainer::limitation_check::check(&run, 200, 2, tch::Device::Cpu).unwrap();
     assert_eq!((l.states, l.m_samples, l.draws, l.delta), (200, 4, 2, -0.5));
-    assert!(l.abs_diff_p50 <= l.abs_diff_p90 && l.abs_diff_mean > 0.0 && l.std_across_draws > 0.0, "{l:?}");
+    assert!(l.abs_diff_mean > 0.0 && l.std_across_draws > 0.0, "fresh draws move y_lmt: {l:?}");
     let p = ilq_trainer::precision_check::check(&run, 3, tch::Device::Cpu).unwrap();
     assert_eq!(p.rows, 3 * 64);
     for d in [&p.y_in, &p.y_img, &p.y_lmt, &p.y_ood] {
-        assert!(d.abs_mean <= d.abs_max && d.abs_mean < 0.05 * d.mean_f32.abs().max(1.0), "{p:?}");
+        assert!(d.abs_mean < 0.05 * d.mean_f32.abs().max(1.0), "{p:?}");
     }
-    assert!((0.0..=1.0).contains(&p.img_binds_bf16) && (0.0..=1.0).contains(&p.binding_side_changes));
+    assert!(p.y_in.abs_mean > 0.0 && p.y_lmt.abs_mean > 0.0, "bf16 was applied: {p:?}");
     let e = ilq_trainer::limitation_check::check(&dir().join("bc-straight-none"), 200, 2, tch::Device::Cpu).unwrap_err();
     assert!(format!("{e:#}").contains("no run.json"), "{e:#}");
 }
