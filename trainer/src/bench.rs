@@ -155,6 +155,9 @@ pub fn to_json(rows: &[Row]) -> String {
 }
 
 
+/// The `bench --updates` row of one dynamics epoch on 100k rows.
+pub const EPOCH: &str = "dynamics-epoch-100k";
+
 /// One line of `ilq bench --updates`.
 #[derive(Clone, Debug, Serialize)]
 pub struct UpdateRow {
@@ -168,7 +171,7 @@ pub struct UpdateRow {
 /// ms per gradient step of ILQ (batch 256, M samples, 7-member dynamics, 3x256 twin critics and
 /// actor), of SAC with the same network sizes, of the behavior-policy SAC (2x256, rlkit's) and of
 /// the baselines BC, TD3+BC and IQL with their papers' sizes and of ILQ's behavior diffusion model
-/// (its longest pre-training stage), interleaved in rounds, on random data of the
+/// (its longest pre-training stage) and of one dynamics epoch on 100k rows, interleaved in rounds, on random data of the
 /// halfcheetah/walker2d sizes (17 observations, 6 actions); and one GEMM of the largest shape ILQ
 /// multiplies, the machine's reference throughput.
 pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: usize) -> Vec<UpdateRow> {
@@ -219,9 +222,16 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
     // in f32 and in bf16 (what `frozen_precision` gains at most).
     let gemm = (rng.normal(&[2560, 256], device), rng.normal(&[256, 256], device));
     let gemm_bf16 = (gemm.0.to_kind(tch::Kind::BFloat16), gemm.1.to_kind(tch::Kind::BFloat16));
+    // One epoch of the dynamics ensemble on 100k rows (the other pre-training stage), timed once
+    // per round: it is some 400 minibatches.
+    let ensemble = Dynamics::new(DynamicsConfig::default(), o, a, device);
+    let mut ensemble_opt = ensemble.optimizer();
+    let rows = 100_000usize;
+    let epoch_data = (rng.normal(&[rows as i64, o + a], device), rng.normal(&[rows as i64, 1 + o], device));
+    let boot = rng.indices(rows, ensemble.cfg.members as usize * rows, device).view([ensemble.cfg.members, rows as i64]);
     // One timed step of algorithm `i` (learners, then the SACs, the diffusion model, the GEMM),
     // synchronised by reading a scalar back.
-    let names: Vec<&'static str> = learners.iter().map(|(n, _)| *n).chain(sacs.iter().map(|(n, _)| *n)).chain(["diffusion-behavior", "gemm-2560x256x256", "gemm-2560x256x256-bf16"]).collect();
+    let names: Vec<&'static str> = learners.iter().map(|(n, _)| *n).chain(sacs.iter().map(|(n, _)| *n)).chain(["diffusion-behavior", "gemm-2560x256x256", "gemm-2560x256x256-bf16", EPOCH]).collect();
     let diffusion_at = learners.len() + sacs.len();
     let count = names.len();
     let mut step = |i: usize, k: usize, rng: &mut TrainRng| -> f64 {
@@ -234,21 +244,25 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
             tch::Tensor::from(diffusion.train_step(&b.obs, &b.act, rng))
         } else if i == diffusion_at + 1 {
             gemm.0.matmul(&gemm.1).sum(tch::Kind::Float)
-        } else {
+        } else if i == diffusion_at + 2 {
             gemm_bf16.0.matmul(&gemm_bf16.1).sum(tch::Kind::Float)
+        } else {
+            ensemble.train_epoch(&mut ensemble_opt, &epoch_data.0, &epoch_data.1, &boot, rng);
+            ensemble_opt.steps_taken().into()
         };
         let _ = loss.double_value(&[]);
         t0.elapsed().as_secs_f64() * 1e3
     };
-    for i in 0..count {
-        for k in 0..5 {
+    let calls = |name: &str, n: usize| if name == EPOCH { 1 } else { n };
+    for (i, name) in names.iter().enumerate() {
+        for k in 0..calls(name, 5) {
             step(i, k, &mut rng);
         }
     }
     let mut times = vec![Vec::new(); count];
     for _ in 0..rounds {
         for (i, t) in times.iter_mut().enumerate() {
-            for k in 0..per_round {
+            for k in 0..calls(names[i], per_round) {
                 t.push(step(i, k, &mut rng));
             }
         }

@@ -199,6 +199,36 @@ impl Dynamics {
         let nll = ((mean - y).square() * (-&logvar).exp() + &logvar).mean_dim(&[1i64, 2][..], false, Kind::Float).sum(Kind::Float);
         nll + (self.max_logvar.sum(Kind::Float) - self.min_logvar.sum(Kind::Float)) * self.cfg.logvar_bound_coef
     }
+    /// Adam over every parameter but the input scaler, each hidden layer's weights with its
+    /// own weight decay (MOPO's).
+    pub fn optimizer(&self) -> Adam {
+        let params = checkpoint::named(&self.vs, "")
+            .into_iter()
+            .filter(|(name, _)| !name.starts_with("in_"))
+            .map(|(name, t)| {
+                let decay = name.strip_prefix("net.w").and_then(|i| i.parse::<usize>().ok()).map_or(0.0, |i| self.cfg.weight_decay.get(i).copied().unwrap_or(0.0));
+                (name, t, decay)
+            })
+            .collect();
+        Adam::new(params, self.cfg.lr)
+    }
+
+    /// One epoch: each member's bootstrap rows `boot` `[E, m]` of the standardised inputs `x`
+    /// and targets `y`, shuffled, in minibatches of `batch_size`.
+    pub fn train_epoch(&self, opt: &mut Adam, x: &Tensor, y: &Tensor, boot: &Tensor, rng: &mut TrainRng) {
+        let (e, m) = (boot.size()[0], boot.size()[1]);
+        let bs = self.cfg.batch_size as i64;
+        let idx = boot.index_select(1, &rng.permutation(m as usize, boot.device()));
+        let mut start = 0;
+        while start < m {
+            let len = bs.min(m - start);
+            let b = idx.narrow(1, start, len).reshape([-1]);
+            let loss = self.loss(&x.index_select(0, &b).view([e, len, -1]), &y.index_select(0, &b).view([e, len, -1]));
+            opt.backward_step(&loss);
+            start += len;
+        }
+    }
+
 
     /// Fits the ensemble to `data` (MOPO's procedure); sets the elites. With `resume`, the
     /// state is checkpointed after every epoch and a matching checkpoint is continued from.
@@ -229,15 +259,7 @@ impl Dynamics {
         let hold_y = targets.index_select(0, &hold_idx);
 
         let e = self.cfg.members;
-        let mut params: Vec<(String, Tensor, f64)> = Vec::new();
-        for (name, t) in checkpoint::named(&self.vs, "") {
-            if name.starts_with("in_") {
-                continue;
-            }
-            let decay = name.strip_prefix("net.w").and_then(|i| i.parse::<usize>().ok()).map_or(0.0, |i| self.cfg.weight_decay.get(i).copied().unwrap_or(0.0));
-            params.push((name, t, decay));
-        }
-        let mut opt = Adam::new(params, self.cfg.lr);
+        let mut opt = self.optimizer();
         let m = train_x.size()[0] as usize;
         // Each member trains on its own bootstrap of the training set (MOPO).
         let boot = rng.indices(m, e as usize * m, dev).view([e, m as i64]);
@@ -263,24 +285,11 @@ impl Dynamics {
             (epochs, stale, best) = (st.epochs, st.stale, st.best);
             eprintln!("resuming the dynamics ensemble after epoch {epochs}");
         }
-        let bs = self.cfg.batch_size as i64;
         let bar = crate::progress::bar(self.cfg.max_epochs as u64, progress);
         bar.set_position(epochs as u64);
         let (t0, first_epoch) = (std::time::Instant::now(), epochs);
         while stale < self.cfg.patience && epochs < self.cfg.max_epochs {
-            // Shuffle each member's bootstrap rows.
-            let order = rng.permutation(m, dev);
-            let idx = boot.index_select(1, &order);
-            let mut start = 0;
-            while start < m as i64 {
-                let len = bs.min(m as i64 - start);
-                let b = idx.narrow(1, start, len).reshape([-1]);
-                let x = train_x.index_select(0, &b).view([e, len, -1]);
-                let y = train_y.index_select(0, &b).view([e, len, -1]);
-                let loss = self.loss(&x, &y);
-                opt.backward_step(&loss);
-                start += len;
-            }
+            self.train_epoch(&mut opt, &train_x, &train_y, &boot, rng);
             epochs += 1;
             let mse = holdout_mse(self);
             let mut improved = false;

@@ -1,0 +1,35 @@
+"""Private Python venvs under .deps/ for the scripts and tests that compare against Python tools.
+
+    pyvenv.ensure("gym")    .deps/venv-gym: gymnasium[mujoco]==1.4.0, mujoco==3.17.0 and h5py
+    pyvenv.ensure("torch")  .deps/venv-torch: PyTorch 2.15.0 (the libtorch of `tch`), about 3 GB
+
+`ensure` creates the venv from PyPI on first use (or when its package list changed) and re-runs
+the calling script inside it.
+"""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = {
+    "gym": ["gymnasium[mujoco]==1.4.0", "mujoco==3.17.0", "numpy", "h5py"],
+    "torch": ["torch==2.15.0", "numpy"],
+}
+
+
+def ensure(name):
+    venv = ROOT / ".deps" / f"venv-{name}"
+    packages = PACKAGES[name]
+    py = venv / "bin" / "python"
+    if Path(sys.prefix).resolve() == venv.resolve():
+        return
+    stamp = venv / ".packages"
+    if not py.exists() or not stamp.exists() or stamp.read_text() != repr(packages):
+        print(f"creating {venv} with {', '.join(packages)} ...", file=sys.stderr, flush=True)
+        subprocess.run([sys.executable, "-m", "venv", "--clear", str(venv)], check=True)
+        r = subprocess.run([str(py), "-m", "pip", "install", "-q", *packages])
+        if r.returncode != 0:
+            sys.exit(f"error: pip could not install {' '.join(packages)} into {venv}")
+        stamp.write_text(repr(packages))
+    os.execv(str(py), [str(py), *sys.argv])
