@@ -38,7 +38,7 @@ impl Trace {
         let (episode_col, reward_col, terminated_col) = (episode_col?, reward_col?, terminated_col?);
         let obs_cols = (0..obs_dim).map(|i| col(format!("obs_{i}"))).collect::<Result<Vec<_>, _>>()?;
         let act_cols = (0..act_dim).map(|i| col(format!("action_{i}"))).collect::<Result<Vec<_>, _>>()?;
-        let mut trace = Trace { obs_dim, obs: Vec::new(), act: Vec::new(), episode: Vec::new(), reward: Vec::new(), terminated: Vec::new() };
+        let mut trace = Trace::new(obs_dim);
         for (i, line) in lines.enumerate() {
             let fields: Vec<&str> = line.split(',').collect();
             let value = |c: usize| {
@@ -63,6 +63,19 @@ impl Trace {
 
     pub fn steps(&self) -> usize {
         self.episode.len()
+    }
+
+    /// An empty trace, to [`push`](Trace::push) an evaluation's steps into.
+    pub fn new(obs_dim: usize) -> Trace {
+        Trace { obs_dim, obs: Vec::new(), act: Vec::new(), episode: Vec::new(), reward: Vec::new(), terminated: Vec::new() }
+    }
+
+    pub fn push(&mut self, r: &ilq_sim::eval::StepRecord) {
+        self.obs.extend_from_slice(r.obs);
+        self.act.extend_from_slice(r.action);
+        self.episode.push(r.episode);
+        self.reward.push(r.reward);
+        self.terminated.push(r.terminated);
     }
 }
 

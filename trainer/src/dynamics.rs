@@ -349,13 +349,18 @@ impl Dynamics {
         })
     }
 
-    /// Each elite's mean next state `[elites, B, obs]` (no sampling).
-    pub fn elite_mean_next_obs(&self, obs: &Tensor, act: &Tensor) -> Tensor {
+    /// Each elite's mean prediction `[elites, B, 1 + obs]` of (reward, next state - state), as
+    /// the ensemble is trained on them (no sampling).
+    pub fn elite_mean(&self, obs: &Tensor, act: &Tensor) -> Tensor {
         tch::no_grad(|| {
             let (mean, _) = self.forward(&self.inputs(obs, act));
-            let elites = Tensor::from_slice(&self.elites).to_device(self.device());
-            obs.unsqueeze(0) + mean.index_select(0, &elites).narrow(-1, 1, self.obs_dim)
+            mean.index_select(0, &Tensor::from_slice(&self.elites).to_device(self.device()))
         })
+    }
+
+    /// Each elite's mean next state `[elites, B, obs]` (no sampling).
+    pub fn elite_mean_next_obs(&self, obs: &Tensor, act: &Tensor) -> Tensor {
+        obs.unsqueeze(0) + self.elite_mean(obs, act).narrow(-1, 1, self.obs_dim)
     }
 
     pub fn save(&self, path: &std::path::Path) -> Result<(), CheckpointError> {

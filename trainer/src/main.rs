@@ -474,6 +474,13 @@ fn value_check_cmd(run: &std::path::Path, trace: &std::path::Path, json: bool) -
     ilq_sim::say!("{} on {}: {} episodes ({} ended in a fall), gamma {}", run.display(), trace.display(), v.episodes, v.terminated_episodes, v.gamma);
     ilq_sim::say!("  first steps: Q {:.1}, discounted return {:.1} (Q - return {:+.1})", v.q_start, v.return_start, v.q_start - v.return_start);
     ilq_sim::say!("  all steps:   Q {:.1}, discounted return {:.1} (Q - return {:+.1})", v.q_mean, v.return_mean, v.q_mean - v.return_mean);
+    if let (Some(q), Some(g)) = (v.q_last, v.return_last) {
+        ilq_sim::say!("  last steps before a fall: Q {q:.1}, discounted return {g:.1} (Q - return {:+.1})", q - g);
+    }
+    ilq_sim::say!("  Q at {} uniform random actions per step: {:.1} (the policy's {:+.1} above)", ilq_trainer::value_check::RANDOM_ACTIONS, v.q_random_mean, v.q_mean - v.q_random_mean);
+    if let (Some(t), Some(h)) = (v.dynamics_trace_mse, v.dynamics_holdout_mse) {
+        ilq_sim::say!("  dynamics elites' MSE of (reward, state change): {t:.5} on the trace's steps, {h:.5} on the dataset's holdout");
+    }
     if json {
         ilq_sim::say!("{}", serde_json::to_string(&v)?);
     }

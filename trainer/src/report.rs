@@ -197,6 +197,9 @@ fn fitted_to(dir: &Path) -> String {
     }
 }
 
+/// Episodes of the diagnosis' closed-loop value check per finished run.
+pub const CLOSED_LOOP_EPISODES: usize = 10;
+
 /// A named score curve: (step, score) points.
 type Curve = (String, Vec<(f64, f64)>);
 
@@ -214,7 +217,7 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
     let base = tasks.iter().find_map(|t| config_of(&dir(t, &rows[0])).ok()).with_context(|| format!("{}: no run of the first row, {}", root.display(), rows[0]))?;
     let mut md = format!("| row | config against `{}` | dynamics fitted to | {} |\n|---|---|---|{}\n", rows[0], tasks.join(" | "), "---|".repeat(tasks.len()));
     let mut curves: BTreeMap<&str, Vec<Curve>> = BTreeMap::new();
-    let mut evals = String::new();
+    let (mut evals, mut loops) = (String::new(), String::new());
     for row in rows {
         let (mut changes, mut fitted, mut cells) = (None, None, Vec::new());
         for task in &tasks {
@@ -234,12 +237,28 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
             let done = curve.last().map_or(0, |(s, _)| *s as usize);
             let mark = if done < steps { format!(" † ({done} steps)") } else { String::new() };
             cells.push(if scores.is_empty() { "–".to_string() } else { format!("{:.1}{mark}", crate::train::final_score(&scores)) });
-            evals.push_str(&format!("| {row} | {task} | {} |\n", scores.iter().map(|v| format!("{v:.1}")).collect::<Vec<_>>().join(", ")));
+            if !scores.is_empty() {
+                evals.push_str(&format!("| {row} | {task} | {} |\n", scores.iter().map(|v| format!("{v:.1}")).collect::<Vec<_>>().join(", ")));
+            }
+            if run.unfinished.is_none() {
+                let opt = |x: Option<f64>, digits: usize| x.map_or("–".to_string(), |x| format!("{x:.digits$}"));
+                loops.push_str(&match crate::value_check::closed_loop(&d, CLOSED_LOOP_EPISODES, &ilq_sim::env::default_mjcf_dir()) {
+                    Ok(v) => format!(
+                        "| {row} | {task} | {} | {:.1} ({:.1}) | {} ({}) | {:+.1} | {} / {} |\n",
+                        run.summary.steps, v.q_start, v.return_start, opt(v.q_last, 1), opt(v.return_last, 1), v.q_mean - v.q_random_mean, opt(v.dynamics_trace_mse, 4), opt(v.dynamics_holdout_mse, 4)
+                    ),
+                    Err(e) => format!("| {row} | {task} | {} | not checked: {} | | | |\n", run.summary.steps, format!("{e:#}").replace('|', "/")),
+                });
+            }
             curves.entry(task.as_str()).or_default().push((row.clone(), curve));
         }
         md.push_str(&format!("| {row} | {} | {} | {} |\n", changes.unwrap_or_else(|| "–".into()), fitted.unwrap_or_else(|| "–".into()), cells.join(" | ")));
     }
     md.push_str(&format!("\nFinal score: the mean of the last 10 evaluations (10 episodes each, every 5000 steps) up to step {steps}; † the run has not reached it yet.\n\n| row | task | evaluation scores |\n|---|---|---|\n{evals}"));
+    md.push_str(&format!(
+        "\nThe critics on the policy's own closed loop (`ilq value-check`; finished runs, their final networks, {CLOSED_LOOP_EPISODES} episodes from the evaluations' initial states): Q of the policy's action against the discounted return that followed, at the first step and at the last step before a fall; how far the policy's Q lies above Q at {} uniform random actions; the dynamics elites' MSE of (reward, state change) on the policy's steps against the dataset's holdout.\n\n| row | task | step | first step: Q (return) | last step before a fall: Q (return) | policy's Q - random actions' Q | dynamics MSE: closed loop / holdout |\n|---|---|---|---|---|---|---|\n{loops}",
+        crate::value_check::RANDOM_ACTIONS
+    ));
     for (task, lines) in &curves {
         let refs: Vec<(&str, Vec<(f64, f64)>)> = lines.iter().map(|(n, c)| (n.as_str(), c.clone())).collect();
         crate::plots::chart(&plots_dir.join(format!("{task}.svg")), &[(&format!("{task} (regenerated): ILQ diagnosis, D4RL normalized score"), "score", &refs)])?;
@@ -313,6 +332,8 @@ mod tests {
         assert!(md.contains("| ood10 | ood_actions = 10 | next_observations | 45.0 |"), "{md}");
         assert!(md.contains("| absent | – | – | – |"), "{md}");
         assert!(md.contains("| ood10 | hopper-medium | 40.0, 50.0 |"), "{md}");
+        // A finished row whose networks cannot be read says so in the closed-loop table.
+        assert!(md.contains("| fix | hopper-medium | 15000 | not checked: "), "{md}");
         assert!(std::fs::read_to_string(root.join("plots-diag/hopper-medium.svg")).unwrap().contains("ood10"));
 
         let doc = root.join("README.md");

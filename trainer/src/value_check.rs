@@ -14,6 +14,7 @@ use crate::checkpoint::Tensors;
 use crate::coverage::Trace;
 use crate::learner::AlgoConfig;
 use crate::nets::Mlp;
+use crate::rng::TrainRng;
 use crate::train::RunOrigin;
 
 /// What [`check`] measured, in the env's reward units.
@@ -29,7 +30,23 @@ pub struct ValueCheck {
     /// Means over every step.
     pub q_mean: f64,
     pub return_mean: f64,
+    /// Mean over every step of Q at uniform random actions in [-1, 1] (`RANDOM_ACTIONS` per
+    /// step): next to `q_mean`, how much more the critics value the policy's actions than any.
+    pub q_random_mean: f64,
+    /// Means over the last step of the episodes that ended in a fall (none: `None`): next to
+    /// `q_start`, whether the critics see the fall coming.
+    pub q_last: Option<f64>,
+    pub return_last: Option<f64>,
+    /// ILQ runs: the MSE of the dynamics elites' mean prediction of (reward, next state - state)
+    /// on the trace's steps (those with a next step), and on the dataset's holdout rows
+    /// (`pretrained/dynamics.json`, mean over the elites): whether the imagined step is right
+    /// where the policy goes.
+    pub dynamics_trace_mse: Option<f64>,
+    pub dynamics_holdout_mse: Option<f64>,
 }
+
+/// Uniform random actions per trace step for `q_random_mean`.
+pub const RANDOM_ACTIONS: i64 = 32;
 
 /// Sum_{k >= t} gamma^(k - t) r_k within each episode of the trace.
 pub fn discounted_returns(rewards: &[f64], episode: &[usize], gamma: f64) -> Vec<f64> {
@@ -46,7 +63,27 @@ pub fn discounted_returns(rewards: &[f64], episode: &[usize], gamma: f64) -> Vec
 /// Evaluates the critics of the run in `run_dir` (its latest checkpoint) on `trace_path`, a trace
 /// of that run's exported policy.
 pub fn check(run_dir: &Path, trace_path: &Path) -> anyhow::Result<ValueCheck> {
-    let origin = RunOrigin::read(run_dir)?.with_context(|| format!("{}: no run.json or summary.json (not a run folder)", run_dir.display()))?;
+    let origin = origin(run_dir)?;
+    let trace = Trace::read(trace_path, origin.env.obs_dim(), origin.env.act_dim())?;
+    check_trace(run_dir, &origin, &trace)
+}
+
+/// [`check`] on a fresh trace: `episodes` deterministic episodes of the run's exported policy from
+/// the initial states of its evaluations (seed + `EVAL_SEED_OFFSET`), in `mjcf_dir`'s models.
+pub fn closed_loop(run_dir: &Path, episodes: usize, mjcf_dir: &Path) -> anyhow::Result<ValueCheck> {
+    let origin = origin(run_dir)?;
+    let mut policy = ilq_sim::backends::RuntimePolicy::load(&run_dir.join("policy.safetensors"), origin.env)?;
+    let mut env = ilq_sim::eval::seeded_env(origin.env, mjcf_dir, origin.seed.wrapping_add(crate::train::EVAL_SEED_OFFSET))?;
+    let mut trace = Trace::new(origin.env.obs_dim());
+    ilq_sim::eval::evaluate_traced(&mut env, &mut policy, episodes, &mut |r| trace.push(r))?;
+    check_trace(run_dir, &origin, &trace)
+}
+
+fn origin(run_dir: &Path) -> anyhow::Result<RunOrigin> {
+    RunOrigin::read(run_dir)?.with_context(|| format!("{}: no run.json or summary.json (not a run folder)", run_dir.display()))
+}
+
+fn check_trace(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Result<ValueCheck> {
     let cfg = AlgoConfig::read(origin.algorithm, &run_dir.join("config.toml"))?;
     let (gamma, hidden) = match &cfg {
         AlgoConfig::Ilq(c) => (c.gamma, &c.hidden),
@@ -55,7 +92,6 @@ pub fn check(run_dir: &Path, trace_path: &Path) -> anyhow::Result<ValueCheck> {
         AlgoConfig::Bc(_) => bail!("{}: bc learns no critic", run_dir.display()),
     };
     let (o, a) = (origin.env.obs_dim(), origin.env.act_dim());
-    let trace = Trace::read(trace_path, o, a)?;
     // The twin critics as the learners build them; loading checks every shape.
     let vs = VarStore::new(Device::Cpu);
     let net = Mlp::relu(&vs, (o + a) as i64, hidden, 1, Some(2));
@@ -66,26 +102,65 @@ pub fn check(run_dir: &Path, trace_path: &Path) -> anyhow::Result<ValueCheck> {
     let n = trace.steps() as i64;
     let obs = (Tensor::from_slice(&trace.obs).view([n, o as i64]).to_kind(Kind::Float) - mean) / std;
     let act = Tensor::from_slice(&trace.act).view([n, a as i64]).to_kind(Kind::Float);
-    let q = tch::no_grad(|| crate::actor_critic::q(&net, &obs, &act).amin(&[0i64][..], false));
-    let mut q = Vec::<f64>::try_from(q.to_kind(Kind::Double))?;
-    if cfg.scale_rewards() {
-        // IQL's critics learn rewards scaled by 1000 / (max - min episode return) of the data.
-        let scale = crate::iql::dataset_reward_scale(&crate::dataset::D4rlData::read(&origin.dataset, Some(origin.env))?).map_err(|e| anyhow::anyhow!("{}: {e}", origin.dataset.display()))?;
-        q.iter_mut().for_each(|v| *v /= scale);
-    }
+    // IQL's critics learn rewards scaled by 1000 / (max - min episode return) of the data.
+    let scale = if cfg.scale_rewards() {
+        crate::iql::dataset_reward_scale(&crate::dataset::D4rlData::read(&origin.dataset, Some(origin.env))?).map_err(|e| anyhow::anyhow!("{}: {e}", origin.dataset.display()))?
+    } else {
+        1.0
+    };
+    let min_q = |obs: &Tensor, act: &Tensor| tch::no_grad(|| crate::actor_critic::q(&net, obs, act).amin(&[0i64][..], false).to_kind(Kind::Double) / scale);
+    let q = Vec::<f64>::try_from(min_q(&obs, &act))?;
+    let random = TrainRng::new(0).uniform(&[RANDOM_ACTIONS, n, a as i64], -1.0, 1.0, Device::Cpu);
+    let q_random_mean = min_q(&obs.unsqueeze(0).expand([RANDOM_ACTIONS, n, o as i64], false), &random).mean(Kind::Double).double_value(&[]);
     let g = discounted_returns(&trace.reward, &trace.episode, gamma);
     let starts: Vec<usize> = (0..trace.steps()).filter(|&t| t == 0 || trace.episode[t - 1] != trace.episode[t]).collect();
+    let falls: Vec<usize> = (0..trace.steps()).filter(|&t| trace.terminated[t]).collect();
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let at_starts = |v: &[f64]| mean(&starts.iter().map(|&t| v[t]).collect::<Vec<_>>());
+    let at = |steps: &[usize], v: &[f64]| mean(&steps.iter().map(|&t| v[t]).collect::<Vec<_>>());
+    let (dynamics_trace_mse, dynamics_holdout_mse) = match &cfg {
+        AlgoConfig::Ilq(_) => {
+            let (trace_mse, holdout) = dynamics_errors(run_dir, trace)?;
+            (Some(trace_mse), Some(holdout))
+        }
+        _ => (None, None),
+    };
     Ok(ValueCheck {
         gamma,
         episodes: starts.len(),
-        terminated_episodes: trace.terminated.iter().filter(|&&d| d).count(),
-        q_start: at_starts(&q),
-        return_start: at_starts(&g),
+        terminated_episodes: falls.len(),
+        q_start: at(&starts, &q),
+        return_start: at(&starts, &g),
         q_mean: mean(&q),
         return_mean: mean(&g),
+        q_random_mean,
+        q_last: (!falls.is_empty()).then(|| at(&falls, &q)),
+        return_last: (!falls.is_empty()).then(|| at(&falls, &g)),
+        dynamics_trace_mse,
+        dynamics_holdout_mse,
     })
+}
+
+/// The ILQ run's dynamics elites on the trace steps that have a next step in the same episode,
+/// against the mean holdout MSE of the elites that training recorded.
+fn dynamics_errors(run_dir: &Path, trace: &Trace) -> anyhow::Result<(f64, f64)> {
+    let run = crate::ilq_run::IlqRunDir::open(run_dir, "dynamics ensemble")?;
+    let dynamics = run.dynamics(Device::Cpu)?;
+    let (o, a) = run.dims();
+    let obs = Tensor::from_slice(&trace.obs).view([-1, o]).to_kind(Kind::Float);
+    let steps: Vec<i64> = (0..trace.steps().saturating_sub(1)).filter(|&t| trace.episode[t + 1] == trace.episode[t]).map(|t| t as i64).collect();
+    anyhow::ensure!(!steps.is_empty(), "the trace has no two consecutive steps of one episode");
+    let t = Tensor::from_slice(&steps);
+    let (s, s2) = (obs.index_select(0, &t), obs.index_select(0, &(&t + 1)));
+    let act = Tensor::from_slice(&trace.act).view([-1, a]).to_kind(Kind::Float).index_select(0, &t);
+    let rew = Tensor::from_slice(&trace.reward).to_kind(Kind::Float).index_select(0, &t).unsqueeze(1);
+    let target = Tensor::cat(&[rew, &s2 - &s], 1);
+    let trace_mse = (dynamics.elite_mean(&s, &act) - target.unsqueeze(0)).square().mean(Kind::Double).double_value(&[]);
+    let path = run_dir.join("pretrained/dynamics.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("{}: not readable", path.display()))?;
+    let report: crate::dynamics::DynamicsReport = serde_json::from_str(&text).with_context(|| format!("{}: not a dynamics report", path.display()))?;
+    let holdout: Vec<f64> = dynamics.elites.iter().filter_map(|&e| report.holdout_mse.get(e as usize).copied()).collect();
+    anyhow::ensure!(holdout.len() == dynamics.elites.len(), "{}: no holdout_mse for every elite {:?}", path.display(), dynamics.elites);
+    Ok((trace_mse, holdout.iter().sum::<f64>() / holdout.len() as f64))
 }
 
 #[cfg(test)]

@@ -122,7 +122,14 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     assert_eq!(traced.returns, report.returns, "the same episodes");
     let trace = straight.join("trace.csv");
     std::fs::write(&trace, csv.as_str()).unwrap();
-    match (algo, value_check::check(&straight, &trace)) {
+    let checked = value_check::check(&straight, &trace);
+    // The same episodes traced in-process (what `ilq report --diagnosis` checks) give the same numbers.
+    match (&checked, value_check::closed_loop(&straight, 2, &ilq_sim::env::default_mjcf_dir())) {
+        (Ok(from_file), Ok(in_process)) => assert_eq!(from_file, &in_process, "{algo}"),
+        (Err(a), Err(b)) => assert_eq!(format!("{a:#}"), format!("{b:#}"), "{algo}"),
+        (a, b) => panic!("{algo}: {a:?} against {b:?}"),
+    }
+    match (algo, checked) {
         (Algo::Bc, Err(e)) => assert!(format!("{e:#}").contains("bc learns no critic"), "{e:#}"),
         (_, Ok(v)) => {
             assert_eq!((v.episodes, v.terminated_episodes), (2, traced.lengths.iter().filter(|&&l| l < 1000).count()), "{algo}");
@@ -130,6 +137,17 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
             // Rewards are positive while the hopper stands, so each discounted return lies
             // between the first reward and the undiscounted return.
             assert!(v.return_start > 0.0 && v.return_start <= ilq_sim::eval::mean_std(&traced.returns).0 + 1e-9, "{algo}: {v:?}");
+            assert!(v.q_random_mean.is_finite(), "{algo}: {v:?}");
+            assert_eq!(v.q_last.is_some(), v.terminated_episodes > 0, "{algo}: {v:?}");
+            // The last step before a fall has one reward left: its discounted return is that reward.
+            if let Some(g) = v.return_last {
+                assert!(g > 0.0 && g < 5.0, "{algo}: {v:?}");
+            }
+            match (algo, v.dynamics_trace_mse, v.dynamics_holdout_mse) {
+                (Algo::Ilq, Some(t), Some(h)) => assert!(t.is_finite() && t > 0.0 && h.is_finite() && h > 0.0, "{v:?}"),
+                (Algo::Ilq, ..) => panic!("an ilq run's check has the dynamics errors: {v:?}"),
+                (_, t, h) => assert_eq!((t, h), (None, None), "{algo}: no dynamics"),
+            }
         }
         (_, r) => panic!("{algo}: {r:?}"),
     }
