@@ -264,6 +264,9 @@ impl D4rlData {
 
     /// Reads and validates a D4RL file; with `env`, also checks the dimensions against it.
     pub fn read(path: &Path, env: Option<EnvKind>) -> Result<D4rlData, DatasetError> {
+        if path.is_dir() {
+            return Err(DatasetError::Open { path: path.into(), reason: "is a folder, expected a D4RL HDF5 file".into() });
+        }
         if !path.is_file() {
             return Err(DatasetError::Open { path: path.into(), reason: "no such file".into() });
         }

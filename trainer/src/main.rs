@@ -21,9 +21,9 @@ use tch::{Kind, Tensor};
 #[derive(Parser)]
 #[command(version, about = "Offline RL from D4RL-format data: Imagination-Limited Q-learning and tools")]
 struct Cli {
-    /// libtorch intra-op threads (default: libtorch's choice).
-    #[arg(long, global = true)]
-    threads: Option<usize>,
+    /// libtorch intra-op threads, at least 1 (default: libtorch's choice).
+    #[arg(long, global = true, value_parser = clap::value_parser!(u16).range(1..))]
+    threads: Option<u16>,
     #[command(subcommand)]
     command: Command,
 }
@@ -585,7 +585,7 @@ fn main() -> ExitCode {
     if matches!(cli.command, Command::Collect { .. }) {
         collect::pin_cpu_kernels();
     }
-    system::set_threads(cli.threads);
+    system::set_threads(cli.threads.map(usize::from));
     let result = match cli.command {
         Command::Info { json } => info(json, malloc_tuned),
         Command::Behavior { command } => behavior_cmd(command),

@@ -25,9 +25,12 @@ impl Busy {
     pub const EXIT_CODE: u8 = 75;
 }
 
+/// The lock's file name inside a run folder.
+pub const LOCK_FILE: &str = ".lock";
+
 /// Takes `dir/.lock` (created if missing); fails with [`Busy`] while another process holds it.
 pub fn lock(dir: &Path) -> anyhow::Result<RunLock> {
-    let path = dir.join(".lock");
+    let path = dir.join(LOCK_FILE);
     let file = File::options().create(true).truncate(false).write(true).open(&path).with_context(|| format!("{}", path.display()))?;
     match file.try_lock() {
         Ok(()) => Ok(RunLock { _file: file }),

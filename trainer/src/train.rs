@@ -22,7 +22,7 @@ use crate::dynamics::{Dynamics, DynamicsReport, EpochCheckpoint};
 use crate::export::ExportedPolicy;
 use crate::ilq::{Behavior, BehaviorSamples, Ilq, IlqConfig, IlqRun};
 use crate::iql::Iql;
-use crate::learner::{Algo, AlgoConfig, Learner};
+use crate::learner::{Algo, AlgoConfig, Learner, RunConfig};
 use crate::rng::{RngState, TrainRng};
 use crate::sac::Batch;
 use crate::stage_cache::{self, StageKey, Stages};
@@ -306,12 +306,24 @@ pub fn final_score(scores: &[f64]) -> f64 {
 
 /// Trains, or resumes a run in `req.out` that has a checkpoint. Returns the final score.
 pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
+    req.config.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    let run = req.config.run().clone();
+    let created = !req.out.exists();
+    std::fs::create_dir_all(&req.out).with_context(|| format!("{}", req.out.display()))?;
+    let lock = crate::run_lock::lock(&req.out)?;
+    let result = train_locked(req, &run);
+    // A start that failed before writing anything leaves no folder behind: the user's tree is as
+    // it was, and the same command works once the input is fixed.
+    if result.is_err() && created && std::fs::read_dir(&req.out).is_ok_and(|d| d.filter_map(|e| e.ok()).all(|e| e.file_name() == crate::run_lock::LOCK_FILE)) {
+        drop(lock);
+        let _ = std::fs::remove_dir_all(&req.out);
+    }
+    result
+}
+
+fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
     let cfg = &req.config;
     let algo = cfg.algo();
-    cfg.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
-    let run = cfg.run().clone();
-    std::fs::create_dir_all(&req.out).with_context(|| format!("{}", req.out.display()))?;
-    let _lock = crate::run_lock::lock(&req.out)?;
     let config_path = req.out.join("config.toml");
     let state_path = req.out.join("state.safetensors");
     let saved_state: Option<RunState> = checkpoint::read_state(&state_path)?;
@@ -497,6 +509,9 @@ fn time_left(f: &mut std::fmt::Formatter, stage: &str, steps_left: usize, steps_
 
 /// Reads where the run in `dir` is.
 pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
+    if !dir.is_dir() {
+        bail!("{}: no such folder (expected the --out folder of `ilq train`)", dir.display());
+    }
     let summary = dir.join("summary.json");
     if let Ok(text) = std::fs::read_to_string(&summary) {
         #[derive(Deserialize)]

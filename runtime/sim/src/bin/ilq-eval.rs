@@ -62,17 +62,18 @@ struct Loaded {
 }
 
 fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow::Result<Loaded> {
+    // Checked first: a built-in policy ignores the backend, but a misspelt one is still a mistake.
+    let ext = match backend {
+        "runtime" => "safetensors",
+        "onnx" => "onnx",
+        other => bail!("--backend `{other}`: expected `runtime` or `onnx`"),
+    };
     let builtin = |policy: Box<dyn Policy>| Ok(Loaded { policy, backend: "builtin", metadata: None });
     match spec {
         "random" => return builtin(Box::new(UniformRandom::new(seed ^ 0x9e37_79b9_7f4a_7c15))),
         "zero" => return builtin(Box::new(Zero)),
         _ => {}
     }
-    let ext = match backend {
-        "runtime" => "safetensors",
-        "onnx" => "onnx",
-        other => bail!("--backend `{other}`: expected `runtime` or `onnx`"),
-    };
     let named = PathBuf::from(spec);
     // An explicit file of the other format used to be swapped silently for its sibling.
     if let Some(given) = named.extension().and_then(|e| e.to_str()).filter(|e| ["safetensors", "onnx"].contains(e) && *e != ext) {
