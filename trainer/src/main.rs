@@ -579,7 +579,8 @@ fn info(json: bool, malloc_tuned: bool) -> anyhow::Result<()> {
 static ALLOC: ilq_trainer::alloc_count::Counting = ilq_trainer::alloc_count::Counting;
 
 fn main() -> ExitCode {
-    ilq_sim::sigpipe::restore_default();
+    ilq_sim::signals::restore_default_sigpipe();
+    ilq_sim::signals::ignore_sigxfsz();
     let malloc_tuned = malloc::tune();
     let cli = Cli::parse();
     if matches!(cli.command, Command::Collect { .. }) {

@@ -66,13 +66,13 @@ fn a_full_standard_output_is_an_error_not_a_panic() {
     assert!(stderr.contains("cannot write to standard output: No space left on device"), "{stderr}");
 }
 
-/// Printing into a closed pipe (`ilq dataset info FILE | head`) used to panic in `println!`.
+/// Printing into a closed pipe (`ilq info | head`) used to panic in `println!`.
 #[test]
 fn a_closed_output_pipe_ends_the_process_quietly() {
     use std::os::unix::process::ExitStatusExt;
     let (reader, writer) = std::io::pipe().unwrap();
     drop(reader);
-    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(["progress", "/nonexistent-run"]).stdout(writer).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(["info"]).stdout(writer).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert_eq!(out.status.signal(), Some(13), "killed by SIGPIPE (13 on Linux), as Unix tools are");
@@ -96,7 +96,7 @@ fn bench_updates_times_every_algorithm() {
     let names: Vec<&str> = rows.iter().map(|r| r["algorithm"].as_str().unwrap()).collect();
     assert_eq!(
         names,
-        ["ilq", "ilq-bf16", "ilq-ood10", "ilq-ood10-bf16", "ilq-ood10-next-fresh", "ilq-ood10-next-fresh-bf16", "bc", "td3bc", "iql", "sac", "sac-2x256", "diffusion-behavior", "gemm-2560x256x256", "gemm-2560x256x256-bf16"]
+        ["ilq", "ilq-bf16", "ilq-ood10", "ilq-ood10-bf16", "ilq-ood10-next-fresh", "ilq-ood10-next-fresh-bf16", "bc", "td3bc", "iql", "sac", "sac-2x256", "diffusion-behavior", "gemm-2560x256x256", "gemm-2560x256x256-bf16", "dynamics-epoch-100k"]
     );
     assert!(rows.iter().all(|r| r["p50_ms"].as_f64().unwrap() > 0.0 && r["threads"] == 1), "{rows:?}");
     let p50 = |name: &str| rows.iter().find(|r| r["algorithm"] == name).unwrap()["p50_ms"].as_f64().unwrap();
@@ -129,4 +129,39 @@ fn a_regenerated_dataset_has_the_same_bytes_on_any_cpu() {
         assert!(bytes == &files[0], "{vars:?} gave other bytes than the CPU's own kernels");
     }
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A write past the file-size limit used to kill `ilq train` with SIGXFSZ, saying nothing. Now the
+/// error names the file, the checkpoint before it stays as it was, and the same command resumes.
+#[test]
+fn a_write_error_at_a_checkpoint_names_the_file_and_keeps_the_last_checkpoint() {
+    let dir = std::env::temp_dir().join(format!("ilq-cli-fault-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let data = dir.join("hopper-random-v2.hdf5");
+    let out = ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "2000", "--seed", "3", "--out", data.to_str().unwrap(), "--quiet"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let config = dir.join("bc.toml");
+    std::fs::write(&config, "[run]\neval_every = 100\neval_episodes = 1\n").unwrap();
+    let run = dir.join("run");
+    let args = |steps: &str| -> Vec<String> {
+        ["train", "--algo", "bc", "--dataset", data.to_str().unwrap(), "--env", "hopper", "--config", config.to_str().unwrap(), "--steps", steps, "--seed", "0", "--out", run.to_str().unwrap(), "--quiet"].map(String::from).to_vec()
+    };
+    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args("300")).args(["--stop-after", "100"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let state = std::fs::read(run.join("state.safetensors")).unwrap();
+    let policy = std::fs::read(run.join("policy.safetensors")).unwrap();
+    assert!(policy.len() > 100 * 1024, "the policy file is larger than the limit below");
+    // 100 blocks of 1 KiB: room for metrics.csv, not for the policy export at step 200.
+    let limited = format!("ulimit -f 100 && exec \"$0\" \"$@\"");
+    let out = Command::new("bash").arg("-c").arg(limited).arg(env!("CARGO_BIN_EXE_ilq")).args(args("300")).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "an error, not a signal: {stderr}");
+    assert!(stderr.contains(&run.display().to_string()) && stderr.contains("File too large"), "{stderr}");
+    assert_eq!(std::fs::read(run.join("state.safetensors")).unwrap(), state, "the last checkpoint is untouched");
+    assert_eq!(std::fs::read(run.join("policy.safetensors")).unwrap(), policy, "the last export is untouched");
+    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args("300")).output().unwrap();
+    assert!(out.status.success(), "the same command resumes: {}", String::from_utf8_lossy(&out.stderr));
+    let p = ilq(&["progress", run.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&p.stdout).contains("finished 300 steps"), "{}", String::from_utf8_lossy(&p.stdout));
 }

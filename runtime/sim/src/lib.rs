@@ -10,7 +10,7 @@ pub mod eval;
 pub mod latency;
 pub mod policy;
 pub mod score;
-pub mod sigpipe;
+pub mod signals;
 pub mod stdout;
 
 pub use env::{Env, EnvKind, Healthy, Step, MAX_EPISODE_STEPS};

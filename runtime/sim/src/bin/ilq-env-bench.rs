@@ -49,7 +49,7 @@ fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn main() -> ExitCode {
-    ilq_sim::sigpipe::restore_default();
+    ilq_sim::signals::restore_default_sigpipe();
     match run(Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -153,7 +153,8 @@ fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn main() -> ExitCode {
-    ilq_sim::sigpipe::restore_default();
+    ilq_sim::signals::restore_default_sigpipe();
+    ilq_sim::signals::ignore_sigxfsz();
     match run(Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
