@@ -153,7 +153,7 @@ fn a_write_error_at_a_checkpoint_names_the_file_and_keeps_the_last_checkpoint() 
     let policy = std::fs::read(run.join("policy.safetensors")).unwrap();
     assert!(policy.len() > 100 * 1024, "the policy file is larger than the limit below");
     // 100 blocks of 1 KiB: room for metrics.csv, not for the policy export at step 200.
-    let limited = format!("ulimit -f 100 && exec \"$0\" \"$@\"");
+    let limited = "ulimit -f 100 && exec \"$0\" \"$@\"";
     let out = Command::new("bash").arg("-c").arg(limited).arg(env!("CARGO_BIN_EXE_ilq")).args(args("300")).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "an error, not a signal: {stderr}");
