@@ -165,3 +165,30 @@ fn a_write_error_at_a_checkpoint_names_the_file_and_keeps_the_last_checkpoint() 
     let p = ilq(&["progress", run.to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&p.stdout).contains("finished 300 steps"), "{}", String::from_utf8_lossy(&p.stdout));
 }
+
+/// `ilq collect` killed with SIGKILL at several points, then run again: the file it writes is the
+/// one an uninterrupted run writes, and a kill never leaves a partial file under the final name.
+#[test]
+fn a_collect_killed_at_any_point_then_rerun_writes_the_same_file() {
+    let dir = std::env::temp_dir().join(format!("ilq-cli-kill-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let args = |out: &std::path::Path| ["collect", "--env", "hopper", "--level", "random", "--transitions", "40000", "--seed", "7", "--out", out.to_str().unwrap(), "--quiet"].map(String::from);
+    let straight = dir.join("straight.hdf5");
+    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&straight)).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let want = ilq_trainer::stage_cache::sha256_file(&straight).unwrap();
+    let killed = dir.join("killed.hdf5");
+    for ms in [150, 600, 1500] {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).spawn().unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(ms));
+        let _ = child.kill();
+        let _ = child.wait();
+        if killed.exists() {
+            assert_eq!(ilq_trainer::stage_cache::sha256_file(&killed).unwrap(), want, "killed after {ms} ms: a file under the final name is the whole file");
+        }
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(ilq_trainer::stage_cache::sha256_file(&killed).unwrap(), want);
+}
