@@ -1,6 +1,6 @@
 """Private Python venvs under .deps/ for the scripts and tests that compare against Python tools.
 
-    pyvenv.ensure("gym")    .deps/venv-gym: gymnasium[mujoco]==1.4.0, mujoco==3.17.0 and h5py
+    pyvenv.ensure("gym")    .deps/venv-gym: gymnasium[mujoco]==1.4.0, mujoco==3.17.0, h5py, onnxruntime
     pyvenv.ensure("torch")  .deps/venv-torch: PyTorch 2.15.0 (the libtorch of `tch`), about 3 GB
 
 `ensure` creates the venv from PyPI on first use (or when its package list changed) and re-runs
@@ -13,7 +13,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = {
-    "gym": ["gymnasium[mujoco]==1.4.0", "mujoco==3.17.0", "numpy", "h5py"],
+    "gym": ["gymnasium[mujoco]==1.4.0", "mujoco==3.17.0", "numpy", "h5py", "onnxruntime==1.31.1"],
     "torch": ["torch==2.15.0", "numpy"],
 }
 
