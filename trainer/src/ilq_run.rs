@@ -10,7 +10,7 @@ use tch::Device;
 use crate::checkpoint::{self, Tensors};
 use crate::dataset::{D4rlData, Transitions};
 use crate::diffusion::DiffusionBehavior;
-use crate::dynamics::Dynamics;
+use crate::dynamics::{Dynamics, DynamicsReport};
 use crate::ilq::{Ilq, IlqConfig};
 use crate::learner::AlgoConfig;
 use crate::train::{RunOrigin, RunState};
@@ -40,6 +40,13 @@ impl IlqRunDir {
         let mut d = Dynamics::new(self.cfg.dynamics.clone(), o, a, device);
         d.load(&self.dir.join("pretrained/dynamics.safetensors")).with_context(|| format!("{}: the dynamics stage is not trained yet or not readable", self.dir.display()))?;
         Ok(d)
+    }
+
+    /// What the dynamics stage's training recorded (`pretrained/dynamics.json`).
+    pub fn dynamics_report(&self) -> anyhow::Result<DynamicsReport> {
+        let path = self.dir.join("pretrained/dynamics.json");
+        let text = std::fs::read_to_string(&path).with_context(|| format!("{}: not readable", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("{}: not a dynamics report (epochs, holdout_mse, elites)", path.display()))
     }
 
     pub fn diffusion(&self, device: Device) -> anyhow::Result<DiffusionBehavior> {

@@ -118,8 +118,9 @@ fn check_trace(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Res
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let at = |steps: &[usize], v: &[f64]| mean(&steps.iter().map(|&t| v[t]).collect::<Vec<_>>());
     let (dynamics_trace_mse, dynamics_holdout_mse) = match &cfg {
-        AlgoConfig::Ilq(_) => {
-            let (trace_mse, holdout) = dynamics_errors(run_dir, trace)?;
+        AlgoConfig::Ilq(c) => {
+            let run = crate::ilq_run::IlqRunDir { dir: run_dir.to_path_buf(), origin: origin.clone(), cfg: c.clone() };
+            let (trace_mse, holdout) = dynamics_errors(&run, trace)?;
             (Some(trace_mse), Some(holdout))
         }
         _ => (None, None),
@@ -142,8 +143,7 @@ fn check_trace(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Res
 
 /// The ILQ run's dynamics elites on the trace steps that have a next step in the same episode,
 /// against the mean holdout MSE of the elites that training recorded.
-fn dynamics_errors(run_dir: &Path, trace: &Trace) -> anyhow::Result<(f64, f64)> {
-    let run = crate::ilq_run::IlqRunDir::open(run_dir, "dynamics ensemble")?;
+fn dynamics_errors(run: &crate::ilq_run::IlqRunDir, trace: &Trace) -> anyhow::Result<(f64, f64)> {
     let dynamics = run.dynamics(Device::Cpu)?;
     let (o, a) = run.dims();
     let obs = Tensor::from_slice(&trace.obs).view([-1, o]).to_kind(Kind::Float);
@@ -155,11 +155,9 @@ fn dynamics_errors(run_dir: &Path, trace: &Trace) -> anyhow::Result<(f64, f64)> 
     let rew = Tensor::from_slice(&trace.reward).to_kind(Kind::Float).index_select(0, &t).unsqueeze(1);
     let target = Tensor::cat(&[rew, &s2 - &s], 1);
     let trace_mse = (dynamics.elite_mean(&s, &act) - target.unsqueeze(0)).square().mean(Kind::Double).double_value(&[]);
-    let path = run_dir.join("pretrained/dynamics.json");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("{}: not readable", path.display()))?;
-    let report: crate::dynamics::DynamicsReport = serde_json::from_str(&text).with_context(|| format!("{}: not a dynamics report", path.display()))?;
+    let report = run.dynamics_report()?;
     let holdout: Vec<f64> = dynamics.elites.iter().filter_map(|&e| report.holdout_mse.get(e as usize).copied()).collect();
-    anyhow::ensure!(holdout.len() == dynamics.elites.len(), "{}: no holdout_mse for every elite {:?}", path.display(), dynamics.elites);
+    anyhow::ensure!(holdout.len() == dynamics.elites.len(), "{}: pretrained/dynamics.json has no holdout_mse for every elite {:?}", run.dir.display(), dynamics.elites);
     Ok((trace_mse, holdout.iter().sum::<f64>() / holdout.len() as f64))
 }
 
