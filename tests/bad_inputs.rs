@@ -11,7 +11,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use ilq_trainer::checkpoint::{self, Tensors};
 use ilq_trainer::dataset::{D4rlData, Infos};
+use tch::Tensor;
 
 /// `target/<profile>/<name>`, where cargo put this test's executable under `deps/`.
 fn binary(name: &str) -> PathBuf {
@@ -51,30 +53,6 @@ fn tiny_data() -> D4rlData {
     }
 }
 
-/// The bytes of a safetensors file with tensor `name`'s data replaced by `f(values)`.
-fn edit_tensor(bytes: &[u8], name: &str, f: impl Fn(&mut [f32])) -> Vec<u8> {
-    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
-    let offsets = &header[name]["data_offsets"];
-    let (s, e) = (8 + n + offsets[0].as_u64().unwrap() as usize, 8 + n + offsets[1].as_u64().unwrap() as usize);
-    let mut values: Vec<f32> = bytes[s..e].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
-    f(&mut values);
-    let mut out = bytes.to_vec();
-    out[s..e].copy_from_slice(&values.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>());
-    out
-}
-
-/// The bytes of a safetensors file with its header replaced by `header` (data unchanged).
-fn with_header(bytes: &[u8], header: &str) -> Vec<u8> {
-    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    [&(header.len() as u64).to_le_bytes()[..], header.as_bytes(), &bytes[8 + n..]].concat()
-}
-
-fn header_text(bytes: &[u8]) -> String {
-    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    String::from_utf8(bytes[8..8 + n].to_vec()).unwrap()
-}
-
 type Setup = Box<dyn Fn(&Path)>;
 
 struct Case {
@@ -96,9 +74,27 @@ fn policy_bytes() -> Vec<u8> {
     std::fs::read(root().join("models/hopper-medium.safetensors")).unwrap()
 }
 
-/// A policy file `p.safetensors` in the case folder made from the published hopper-medium one.
+/// A policy file `p.safetensors` in the case folder: the published hopper-medium one's bytes, edited.
 fn policy(edit: impl Fn(Vec<u8>) -> Vec<u8> + 'static) -> impl Fn(&Path) {
     move |d: &Path| std::fs::write(d.join("p.safetensors"), edit(policy_bytes())).unwrap()
+}
+
+/// A policy file `p.safetensors` in the case folder: the published hopper-medium one with its
+/// tensors or metadata edited, written as a well-formed safetensors file.
+fn policy_tensors(edit: impl Fn(&mut Tensors) + 'static) -> impl Fn(&Path) {
+    move |d: &Path| {
+        let mut t = Tensors::load(&root().join("models/hopper-medium.safetensors")).unwrap();
+        edit(&mut t);
+        let tensors: Vec<(String, Tensor)> = t.tensors.iter().map(|(k, v)| (k.clone(), v.shallow_clone())).collect();
+        checkpoint::save(&d.join("p.safetensors"), &tensors, &t.metadata).unwrap();
+    }
+}
+
+/// Sets element `i` of tensor `name` (flattened) to `v`.
+fn set(t: &mut Tensors, name: &str, i: i64, v: f64) {
+    let x = t.tensors[name].copy();
+    let _ = x.view([-1]).get(i).fill_(v);
+    t.tensors.insert(name.into(), x);
 }
 
 fn data(edit: impl Fn(&mut D4rlData) + 'static) -> impl Fn(&Path) {
@@ -173,24 +169,25 @@ fn cases() -> Vec<Case> {
             b
         })),
         case("policy of 4 bytes", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors"], policy(|_| vec![1, 2, 3, 4])),
-        case("policy obs_std of 0", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "obs_std"], policy(|b| edit_tensor(&b, "obs_std", |v| v[3] = 0.0))),
-        case("policy obs_std negative", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "obs_std"], policy(|b| edit_tensor(&b, "obs_std", |v| v[0] = -1.0))),
-        case("policy weight NaN", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "layers.0.kernel"], policy(|b| edit_tensor(&b, "layers.0.kernel", |v| v[5] = f32::NAN))),
-        case("policy bias infinite", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "layers.1.bias"], policy(|b| edit_tensor(&b, "layers.1.bias", |v| v[0] = f32::INFINITY))),
-        case("policy layer count wrong", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "layers"], policy(|b| {
-            let h = header_text(&b).replacen("\"layers\":\"3\"", "\"layers\":\"7\"", 1);
-            assert!(h.contains("\"layers\":\"7\""), "{h}");
-            with_header(&b, &h)
+        case("policy obs_std of 0", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "obs_std"], policy_tensors(|t| set(t, "obs_std", 3, 0.0))),
+        case("policy obs_std negative", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "obs_std"], policy_tensors(|t| set(t, "obs_std", 0, -1.0))),
+        case("policy weight NaN", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "layers.0.kernel"], policy_tensors(|t| set(t, "layers.0.kernel", 5, f64::NAN))),
+        case("policy bias infinite", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "layers.1.bias"], policy_tensors(|t| set(t, "layers.1.bias", 0, f64::INFINITY))),
+        case("policy layer count wrong", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "layers"], policy_tensors(|t| {
+            assert_eq!(t.metadata.insert("layers".into(), "7".into()).as_deref(), Some("3"));
         })),
-        case("policy a tensor missing", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "obs_mean"], policy(|b| {
-            let h = header_text(&b).replacen("\"obs_mean\"", "\"obs_meen\"", 1);
-            with_header(&b, &h)
+        case("policy a tensor missing", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "obs_mean"], policy_tensors(|t| {
+            let x = t.tensors.remove("obs_mean").unwrap();
+            t.tensors.insert("obs_meen".into(), x);
         })),
-        case("policy tensor of another dtype", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "obs_mean"], policy(|b| {
-            let h = header_text(&b);
-            let i = h.find("\"obs_mean\"").unwrap();
-            let j = i + h[i..].find("F32").unwrap();
-            with_header(&b, &format!("{}I32{}", &h[..j], &h[j + 3..]))
+        case("policy tensor of another dtype", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "obs_mean"], policy(|mut b| {
+            // checkpoint::save writes f32 only: the dtype is changed in place in the header.
+            let n = u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
+            let header = String::from_utf8(b[8..8 + n].to_vec()).unwrap();
+            let at = header.find("\"obs_mean\"").unwrap();
+            let j = 8 + at + header[at..].find("F32").unwrap();
+            b[j..j + 3].copy_from_slice(b"I32");
+            b
         })),
         case("onnx file corrupt", EVAL, &["--policy", "{d}/p.onnx", "--env", "hopper", "--backend", "onnx"], 1, &["{d}/p.onnx"], |d| std::fs::write(d.join("p.onnx"), b"\x08\x07garbage").unwrap()),
         case("onnx file missing", EVAL, &["--policy", "{d}/absent.onnx", "--env", "hopper", "--backend", "onnx"], 1, &["{d}/absent.onnx"], nothing),
@@ -236,6 +233,11 @@ fn cases() -> Vec<Case> {
         case("config 0 behavior samples", ILQ, &ilq_train(&["--config", "{d}/config.toml", "--steps", "10"]), 1, &["m_samples = 0"], config("m_samples = 0\n")),
         case("config gamma of 1", ILQ, &ilq_train(&["--config", "{d}/config.toml", "--steps", "10"]), 1, &["gamma = 1", "[0, 1)"], config("gamma = 1.0\n")),
         case("config OOD next states with stored samples", ILQ, &ilq_train(&["--config", "{d}/config.toml", "--steps", "10"]), 1, &["ood_next_states = true needs behavior_samples = \"fresh\""], config("ood_next_states = true\n")),
+        case("layered configs with a bad value", ILQ, &ilq_train(&["--config", "{d}/task.toml", "--config", "{d}/row.toml", "--steps", "10"]), 1, &["{d}/task.toml + {d}/row.toml: eta = 2", "expected a value in [0, 1]"], |d| {
+            tiny_data().write(&d.join("data.hdf5")).unwrap();
+            std::fs::write(d.join("task.toml"), "eta = 0.9\n[run]\neval_every = 5\n").unwrap();
+            std::fs::write(d.join("row.toml"), "eta = 2.0\n[run]\neval_episodes = 1\n").unwrap();
+        }),
         case("config file missing", ILQ, &train(&["--config", "{d}/absent.toml", "--steps", "10"]), 1, &["{d}/absent.toml"], |d| tiny_data().write(&d.join("data.hdf5")).unwrap()),
         // ilq: options.
         case("unknown algorithm", ILQ, &["train", "--algo", "dqn", "--dataset", "{d}/data.hdf5", "--env", "hopper", "--out", "{d}/run"], 2, &["dqn"], data(|_| ())),
