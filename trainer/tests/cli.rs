@@ -7,6 +7,14 @@ fn ilq(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_ilq")).args(args).output().unwrap()
 }
 
+/// An empty folder of this test process under the temp dir.
+fn fresh_dir(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("ilq-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
 fn assert_refused(args: &[&str], expected: &str) {
     let out = ilq(args);
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -17,7 +25,7 @@ fn assert_refused(args: &[&str], expected: &str) {
 
 #[test]
 fn collect_random_then_dataset_info() {
-    let dir = std::env::temp_dir().join(format!("ilq-cli-test-{}", std::process::id()));
+    let dir = fresh_dir("test");
     let file = dir.join("walker2d-random-v2.hdf5");
     let out = ilq(&["collect", "--env", "walker2d", "--level", "random", "--transitions", "3000", "--seed", "2", "--out", file.to_str().unwrap(), "--quiet"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -135,9 +143,7 @@ fn a_regenerated_dataset_has_the_same_bytes_on_any_cpu() {
 /// error names the file, the checkpoint before it stays as it was, and the same command resumes.
 #[test]
 fn a_write_error_at_a_checkpoint_names_the_file_and_keeps_the_last_checkpoint() {
-    let dir = std::env::temp_dir().join(format!("ilq-cli-fault-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir("fault");
     let data = dir.join("hopper-random-v2.hdf5");
     let out = ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "2000", "--seed", "3", "--out", data.to_str().unwrap(), "--quiet"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -170,9 +176,7 @@ fn a_write_error_at_a_checkpoint_names_the_file_and_keeps_the_last_checkpoint() 
 /// one an uninterrupted run writes, and a kill never leaves a partial file under the final name.
 #[test]
 fn a_collect_killed_at_any_point_then_rerun_writes_the_same_file() {
-    let dir = std::env::temp_dir().join(format!("ilq-cli-kill-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir("kill");
     let args = |out: &std::path::Path| ["collect", "--env", "hopper", "--level", "random", "--transitions", "40000", "--seed", "7", "--out", out.to_str().unwrap(), "--quiet"].map(String::from);
     let straight = dir.join("straight.hdf5");
     let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&straight)).output().unwrap();
