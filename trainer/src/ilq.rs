@@ -519,15 +519,15 @@ mod tests {
             n += 1;
         }
         assert_eq!(n, 12, "the paper's 12 MuJoCo tasks");
-        // tools/ilq-diagnosis appends a row's fields to a task's config, the row's top-level keys
-        // replacing the task's.
-        let task: toml::Table = toml::from_str(&std::fs::read_to_string(dir.join("hopper-medium.toml")).unwrap()).unwrap();
+        // tools/ilq-diagnosis layers a row on a task's config (`--config TASK --config ROW`).
         for entry in std::fs::read_dir(dir.join("diagnosis")).unwrap() {
             let path = entry.unwrap().path();
             let row: toml::Table = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-            let mut merged = task.clone();
-            merged.extend(row.clone());
-            let cfg = from_toml(&toml::to_string(&merged).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            let layers = [dir.join("hopper-medium.toml"), path.clone()];
+            let cfg = match crate::learner::AlgoConfig::read_layers(crate::learner::Algo::Ilq, &layers).unwrap_or_else(|e| panic!("{e:#}")) {
+                crate::learner::AlgoConfig::Ilq(c) => c,
+                other => panic!("{other:?}"),
+            };
             let delta = row.get("delta").and_then(|v| v.as_float()).unwrap_or(-2.0);
             assert_eq!(cfg.delta, delta, "{}: the task's values stay unless the row sets them", path.display());
             if let Some(eta) = row.get("eta").and_then(|v| v.as_float()) {

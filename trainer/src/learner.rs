@@ -201,6 +201,26 @@ impl AlgoConfig {
         AlgoConfig::from_toml(algo, &text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
     }
 
+    /// The config of `paths` read in order, each file's keys replacing those of the files before
+    /// it (tables merge key by key): a task's config and then a variant's changes. No file: the
+    /// defaults.
+    pub fn read_layers(algo: Algo, paths: &[std::path::PathBuf]) -> anyhow::Result<AlgoConfig> {
+        match paths {
+            [] => Ok(AlgoConfig::default_for(algo)),
+            [one] => AlgoConfig::read(algo, one),
+            _ => {
+                let mut merged = toml::Table::new();
+                for p in paths {
+                    let text = std::fs::read_to_string(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+                    merge_toml(&mut merged, toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?);
+                }
+                let names = paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" + ");
+                let text = toml::to_string(&merged).map_err(|e| anyhow::anyhow!("{names}: {e}"))?;
+                AlgoConfig::from_toml(algo, &text).map_err(|e| anyhow::anyhow!("{names}: {e}"))
+            }
+        }
+    }
+
     pub fn to_toml(&self) -> String {
         let r = match self {
             AlgoConfig::Bc(c) => toml::to_string(c),
@@ -280,9 +300,32 @@ impl AlgoConfig {
     }
 }
 
+/// `from`'s keys into `into`, replacing values and merging tables key by key.
+fn merge_toml(into: &mut toml::Table, from: toml::Table) {
+    for (k, v) in from {
+        match (into.get_mut(&k), v) {
+            (Some(toml::Value::Table(a)), toml::Value::Table(b)) => merge_toml(a, b),
+            (_, v) => {
+                into.insert(k, v);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn layered_configs_replace_keys_and_merge_tables() {
+        let dir = std::env::temp_dir().join(format!("ilq-layers-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (a, b) = (dir.join("task.toml"), dir.join("row.toml"));
+        std::fs::write(&a, "eta = 0.9\ndelta = 1.0\n[run]\neval_every = 5\n").unwrap();
+        std::fs::write(&b, "eta = 0.5\n[run]\neval_episodes = 3\n").unwrap();
+        let AlgoConfig::Ilq(c) = AlgoConfig::read_layers(Algo::Ilq, &[a, b]).unwrap() else { panic!("an ilq config") };
+        assert_eq!((c.eta, c.delta, c.run.eval_every, c.run.eval_episodes), (0.5, 1.0, 5, 3));
+    }
 
     #[test]
     fn every_algorithm_parses_its_defaults_back() {
@@ -306,3 +349,4 @@ mod tests {
         }
     }
 }
+

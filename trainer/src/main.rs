@@ -304,9 +304,10 @@ struct TrainArgs {
     #[arg(long, default_value = "ilq", conflicts_with = "resume")]
     algo: Algo,
     /// A TOML file of the algorithm's config fields (for ILQ e.g.
-    /// trainer/configs/hopper-medium.toml; the paper defaults otherwise).
+    /// trainer/configs/hopper-medium.toml; the paper defaults otherwise). Repeated, the files
+    /// are layered: each one's keys replace those of the files before it.
     #[arg(long, conflicts_with = "resume")]
-    config: Option<PathBuf>,
+    config: Vec<PathBuf>,
     /// Continue the run in this folder (a killed or --stop-after run) with the dataset, env,
     /// seed and config it was started with; --steps may extend it.
     #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["dataset", "env", "out", "seed"])]
@@ -345,10 +346,7 @@ fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
             (origin.dataset, origin.env, cfg, origin.seed, dir)
         }
         None => {
-            let mut cfg = match &config {
-                Some(p) => AlgoConfig::read(algo, p)?,
-                None => AlgoConfig::default_for(algo),
-            };
+            let mut cfg = AlgoConfig::read_layers(algo, &config)?;
             if let Some(n) = steps {
                 cfg = cfg.with_steps(n);
             }
