@@ -189,6 +189,10 @@ fn cases() -> Vec<Case> {
             b[j..j + 3].copy_from_slice(b"I32");
             b
         })),
+        case("policy with a tensor beyond the actor's", EVAL, &["--policy", "{d}/p.safetensors", "--env", "hopper"], 1, &["{d}/p.safetensors", "tensor `critic.w0` is not part of an ilq-policy/1 policy"], policy_tensors(|t| {
+            let x = t.tensors["obs_mean"].copy();
+            t.tensors.insert("critic.w0".into(), x);
+        })),
         case("onnx file corrupt", EVAL, &["--policy", "{d}/p.onnx", "--env", "hopper", "--backend", "onnx"], 1, &["{d}/p.onnx"], |d| std::fs::write(d.join("p.onnx"), b"\x08\x07garbage").unwrap()),
         case("onnx file missing", EVAL, &["--policy", "{d}/absent.onnx", "--env", "hopper", "--backend", "onnx"], 1, &["{d}/absent.onnx"], nothing),
         // ilq: datasets.
@@ -238,6 +242,10 @@ fn cases() -> Vec<Case> {
             std::fs::write(d.join("task.toml"), "eta = 0.9\n[run]\neval_every = 5\n").unwrap();
             std::fs::write(d.join("row.toml"), "eta = 2.0\n[run]\neval_episodes = 1\n").unwrap();
         }),
+        case("failed start into missing parent folders", ILQ, &["train", "--algo", "bc", "--dataset", "{d}/data.hdf5", "--env", "hopper", "--out", "{d}/a/b/run", "--steps", "10"], 1, &["{d}/data.hdf5", "`observations` has shape [64, 17]"], data(|t| {
+            t.obs_dim = 17;
+            t.observations = vec![0.1; 64 * 17];
+        })),
         case("config file missing", ILQ, &train(&["--config", "{d}/absent.toml", "--steps", "10"]), 1, &["{d}/absent.toml"], |d| tiny_data().write(&d.join("data.hdf5")).unwrap()),
         // ilq: options.
         case("unknown algorithm", ILQ, &["train", "--algo", "dqn", "--dataset", "{d}/data.hdf5", "--env", "hopper", "--out", "{d}/run"], 2, &["dqn"], data(|_| ())),
@@ -315,9 +323,10 @@ fn every_bad_input_gets_a_named_error_and_changes_nothing() {
         if !wrong.is_empty() {
             failures.push(format!("{} ({} {}): {}\n  stderr: {stderr}", c.name, c.bin, args.join(" "), wrong.join("; ")));
         }
-        // The report shows the case folder as DIR and the first line of the error.
+        // The report shows the case folder as DIR and the error's line (a note before it, such
+        // as a created folder, is not the error).
         let shown = |s: &str| s.replace(&dir, "DIR").replace('|', "\\|");
-        let first = stderr.lines().find(|l| !l.trim().is_empty()).unwrap_or("");
+        let first = stderr.lines().find(|l| l.contains("error:")).or_else(|| stderr.lines().find(|l| !l.trim().is_empty())).unwrap_or("");
         table.push_str(&format!("| {} | `{} {}` | {} | {} |\n", c.name, c.bin, shown(&args.join(" ")), out.status.code().map_or("signal".into(), |c| c.to_string()), shown(first.trim())));
     }
     let _ = std::fs::remove_dir_all(&base);
@@ -326,7 +335,7 @@ fn every_bad_input_gets_a_named_error_and_changes_nothing() {
         "# Reliability: bad inputs and what they get\n\nWritten by `tests/bad_inputs.rs` (part of `cargo test --workspace --release`); do not edit by hand. \
          Each case runs one command on one bad input in a fresh folder (DIR). Every case exits with the code shown, names the file or option and what was expected \
          (the test checks the words), does not panic, and leaves every file in DIR as it was (the test compares the bytes before and after).\n\n\
-         | case | command | exit | first line of stderr |\n|---|---|---|---|\n{table}"
+         | case | command | exit | the error (stderr) |\n|---|---|---|---|\n{table}"
     );
     let path = root().join("results/reliability.md");
     if std::fs::read_to_string(&path).ok().as_deref() != Some(md.as_str()) {

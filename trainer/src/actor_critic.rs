@@ -26,8 +26,9 @@ pub struct ActorCritic {
     alpha_opt: Adam,
 }
 
-fn twin_critic(vs: &VarStore, obs_dim: i64, act_dim: i64, hidden: &[i64]) -> Mlp {
-    Mlp::relu(vs, obs_dim + act_dim, hidden, 1, Some(2))
+/// The twin critics as every learner of this module builds them (and `ilq value-check` reads them).
+pub fn twin_critic(vs: &VarStore, obs_dim: i64, act_dim: i64, hidden: &[i64], layer_norm: bool) -> Mlp {
+    Mlp::relu(vs, obs_dim + act_dim, hidden, 1, Some(2)).with_layer_norm(layer_norm)
 }
 
 /// Q-values `[2, ...]` of twin critics `net` for observations and actions whose leading
@@ -41,13 +42,14 @@ pub fn q(net: &Mlp, obs: &Tensor, act: &Tensor) -> Tensor {
 }
 
 impl ActorCritic {
-    /// `lrs` = (actor, critic, temperature) learning rates.
-    pub fn new(obs_dim: i64, act_dim: i64, hidden: &[i64], lrs: (f64, f64, f64), device: Device) -> ActorCritic {
+    /// `lrs` = (actor, critic, temperature) learning rates; `critic_layer_norm` normalises the
+    /// critics' hidden layers (see [`Mlp::with_layer_norm`]).
+    pub fn new(obs_dim: i64, act_dim: i64, hidden: &[i64], lrs: (f64, f64, f64), critic_layer_norm: bool, device: Device) -> ActorCritic {
         let actor_vs = VarStore::new(device);
         let actor = GaussianActor::new(&actor_vs.root(), obs_dim, hidden, act_dim);
         let critic_vs = VarStore::new(device);
-        let critic = twin_critic(&critic_vs, obs_dim, act_dim, hidden);
-        let target = Target::of(&critic_vs, |vs| twin_critic(vs, obs_dim, act_dim, hidden));
+        let critic = twin_critic(&critic_vs, obs_dim, act_dim, hidden, critic_layer_norm);
+        let target = Target::of(&critic_vs, |vs| twin_critic(vs, obs_dim, act_dim, hidden, critic_layer_norm));
         let alpha_vs = VarStore::new(device);
         let log_alpha = alpha_vs.root().var("log_alpha", &[1], tch::nn::Init::Const(0.0));
         ActorCritic {

@@ -225,9 +225,7 @@ impl ExportedPolicy {
             PathBuf::from(s)
         };
         let (st, onnx) = (with_ext(".safetensors"), with_ext(".onnx"));
-        if let Some(dir) = prefix.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
-        }
+        crate::atomic::create_parents(prefix, "--out").with_context(|| format!("{}", prefix.display()))?;
         self.write_safetensors(&st)?;
         self.write_onnx(&onnx).with_context(|| format!("{}", onnx.display()))?;
         Ok((st, onnx))

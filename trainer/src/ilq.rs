@@ -115,6 +115,8 @@ pub struct IlqConfig {
     pub frozen_precision: FrozenPrecision,
     /// Cosine learning-rate schedule (the paper: Adroit only).
     pub cosine_schedule: bool,
+    /// Layer normalisation in the critics' hidden layers (false; the paper does not say).
+    pub critic_layer_norm: bool,
     pub run: RunConfig,
     pub dynamics: DynamicsConfig,
     pub diffusion: DiffusionConfig,
@@ -143,6 +145,7 @@ impl Default for IlqConfig {
             behavior_samples: BehaviorSamples::Stored,
             frozen_precision: FrozenPrecision::Auto,
             cosine_schedule: false,
+            critic_layer_norm: false,
             run: RunConfig::default(),
             dynamics: DynamicsConfig::default(),
             diffusion: DiffusionConfig::default(),
@@ -273,7 +276,7 @@ pub struct Ilq {
 
 impl Ilq {
     pub fn new(cfg: IlqConfig, obs_dim: i64, act_dim: i64, device: Device) -> Ilq {
-        let ac = ActorCritic::new(obs_dim, act_dim, &cfg.hidden, (cfg.actor_lr, cfg.critic_lr, cfg.alpha_lr), device);
+        let ac = ActorCritic::new(obs_dim, act_dim, &cfg.hidden, (cfg.actor_lr, cfg.critic_lr, cfg.alpha_lr), cfg.critic_layer_norm, device);
         let precision = cfg.frozen_precision.resolve(device);
         Ilq { cfg, ac, precision }
     }

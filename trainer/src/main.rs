@@ -282,9 +282,7 @@ fn collect_cmd(env: String, level: String, out: PathBuf, transitions: Option<usi
     let t0 = Instant::now();
     let data = collect::collect(&req)?;
     let secs = t0.elapsed().as_secs_f64();
-    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
-    }
+    ilq_sim::atomic::create_parents(&out, "--out").with_context(|| format!("{}", out.display()))?;
     data.write(&out)?;
     let s = data.summary(&out, kind);
     ilq_sim::say!(
@@ -479,6 +477,7 @@ fn value_check_cmd(run: &std::path::Path, trace: &std::path::Path, json: bool) -
     if let (Some(t), Some(h)) = (v.dynamics_trace_mse, v.dynamics_holdout_mse) {
         ilq_sim::say!("  dynamics elites' MSE of (reward, state change): {t:.5} on the trace's steps, {h:.5} on the dataset's holdout");
     }
+    ilq_sim::say!("  the trace's actions against this run's policy: up to {:.2e} apart", v.trace_action_gap);
     if json {
         ilq_sim::say!("{}", serde_json::to_string(&v)?);
     }

@@ -54,6 +54,8 @@ pub struct Mlp {
     layers: Vec<(Tensor, Tensor)>,
     activation: Activation,
     members: Option<i64>,
+    /// Layer normalisation (without learnt scale and shift) before each hidden activation.
+    layer_norm: bool,
 }
 
 impl Mlp {
@@ -72,7 +74,15 @@ impl Mlp {
                 (p.var(&format!("w{i}"), &ws, init), p.var(&format!("b{i}"), &bs, init))
             })
             .collect();
-        Mlp { layers, activation, members }
+        Mlp { layers, activation, members, layer_norm: false }
+    }
+
+    /// The same MLP with each hidden layer's pre-activations normalised over its units when
+    /// `on`: the output is then bounded by the last layer's weights at any input, so a critic
+    /// cannot extrapolate far above its training values outside the data.
+    pub fn with_layer_norm(mut self, on: bool) -> Mlp {
+        self.layer_norm = on;
+        self
     }
 
     /// `x`: `[B, in]`, or for an ensemble `[E, B, in]` (a `[B, in]` input is shared by all
@@ -99,6 +109,9 @@ impl Mlp {
                 None => b.addmm(&h, &w),
             };
             if i < last {
+                if self.layer_norm {
+                    h = h.layer_norm([*h.size().last().expect("a hidden layer has units")], None::<Tensor>, None::<Tensor>, 1e-5, false);
+                }
                 h = self.activation.apply(&h);
             }
         }
@@ -249,6 +262,25 @@ mod tests {
             assert!(!h.requires_grad());
             assert_eq!((net.forward(&x) - &f).abs().max().double_value(&[]), 0.0, "f32 again outside the closure");
         }
+    }
+
+    /// A critic with layer norm gives inputs 1000x outside its range a value of the same size as
+    /// at its range; without it the value grows with the input.
+    #[test]
+    fn layer_norm_bounds_the_output_far_from_the_inputs() {
+        tch::manual_seed(3);
+        let vs = VarStore::new(Device::Cpu);
+        let plain = Mlp::new(&(vs.root() / "plain"), &[6, 32, 32, 1], Activation::Relu, Some(2));
+        let normed = Mlp::new(&(vs.root() / "normed"), &[6, 32, 32, 1], Activation::Relu, Some(2)).with_layer_norm(true);
+        let x = Tensor::randn([64, 6], (Kind::Float, Device::Cpu));
+        let far = &x * 1000.0;
+        let size = |net: &Mlp, x: &Tensor| net.forward(x).abs().max().double_value(&[]);
+        assert!(size(&plain, &far) > 100.0 * size(&plain, &x));
+        assert!(size(&normed, &far) < 10.0 * size(&normed, &x));
+        let h = normed.forward(&x);
+        assert_eq!(h.size(), [2, 64, 1]);
+        let bf = frozen(Precision::Bf16, || normed.forward(&x));
+        assert!((&bf - &h).abs().max().double_value(&[]) < 0.05 * h.abs().max().double_value(&[]) + 1e-3);
     }
 
     #[test]

@@ -68,7 +68,7 @@ pub struct Sac {
 
 impl Sac {
     pub fn new(cfg: SacConfig, obs_dim: i64, act_dim: i64, device: Device) -> Sac {
-        let ac = ActorCritic::new(obs_dim, act_dim, &cfg.hidden, (cfg.actor_lr, cfg.critic_lr, cfg.alpha_lr), device);
+        let ac = ActorCritic::new(obs_dim, act_dim, &cfg.hidden, (cfg.actor_lr, cfg.critic_lr, cfg.alpha_lr), false, device);
         Sac { cfg, ac }
     }
 

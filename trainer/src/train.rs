@@ -309,6 +309,7 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     req.config.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
     let run = req.config.run().clone();
     let created = !req.out.exists();
+    let parents = crate::atomic::create_parents(&req.out, "--out").with_context(|| format!("{}", req.out.display()))?;
     std::fs::create_dir_all(&req.out).with_context(|| format!("{}", req.out.display()))?;
     let lock = crate::run_lock::lock(&req.out)?;
     let result = train_locked(req, &run);
@@ -317,6 +318,14 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     if result.is_err() && created && std::fs::read_dir(&req.out).is_ok_and(|d| d.filter_map(|e| e.ok()).all(|e| e.file_name() == crate::run_lock::LOCK_FILE)) {
         drop(lock);
         let _ = std::fs::remove_dir_all(&req.out);
+        // And the folders created above it, each only while empty.
+        if let Some(top) = parents {
+            for d in req.out.ancestors().skip(1) {
+                if std::fs::remove_dir(d).is_err() || d == top {
+                    break;
+                }
+            }
+        }
     }
     result
 }

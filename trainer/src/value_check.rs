@@ -13,7 +13,6 @@ use tch::{Device, Kind, Tensor};
 use crate::checkpoint::Tensors;
 use crate::coverage::Trace;
 use crate::learner::AlgoConfig;
-use crate::nets::Mlp;
 use crate::rng::TrainRng;
 use crate::train::RunOrigin;
 
@@ -43,7 +42,14 @@ pub struct ValueCheck {
     /// where the policy goes.
     pub dynamics_trace_mse: Option<f64>,
     pub dynamics_holdout_mse: Option<f64>,
+    /// The largest |pi(s_t) - a_t| over the trace, pi the run's exported policy: 0 for a trace of
+    /// that policy, above `SAME_POLICY_TOLERANCE` for another policy's (accepted, with a warning).
+    pub trace_action_gap: f64,
 }
+
+/// The action gap below which a trace is taken as the run's own policy's (its CSV holds every
+/// digit; an ONNX Runtime trace of the same weights differs in rounding only).
+pub const SAME_POLICY_TOLERANCE: f64 = 1e-3;
 
 /// Uniform random actions per trace step for `q_random_mean`.
 pub const RANDOM_ACTIONS: i64 = 32;
@@ -65,7 +71,30 @@ pub fn discounted_returns(rewards: &[f64], episode: &[usize], gamma: f64) -> Vec
 pub fn check(run_dir: &Path, trace_path: &Path) -> anyhow::Result<ValueCheck> {
     let origin = origin(run_dir)?;
     let trace = Trace::read(trace_path, origin.env.obs_dim(), origin.env.act_dim())?;
-    check_trace(run_dir, &origin, &trace)
+    let v = check_trace(run_dir, &origin, &trace)?;
+    if v.trace_action_gap > SAME_POLICY_TOLERANCE {
+        eprintln!(
+            "warning: {}: its actions are not those of {} (up to {:.3} apart): Q is evaluated at the trace's actions, so q_mean - q_random_mean is about the policy that made the trace",
+            trace_path.display(),
+            run_dir.join("policy.safetensors").display(),
+            v.trace_action_gap
+        );
+    }
+    Ok(v)
+}
+
+/// max_t |pi(s_t) - a_t| with pi the run's exported policy.
+fn trace_action_gap(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Result<f64> {
+    use ilq_sim::policy::Policy as _;
+    let mut policy = ilq_sim::backends::RuntimePolicy::load(&run_dir.join("policy.safetensors"), origin.env)?;
+    let (o, a) = (origin.env.obs_dim(), origin.env.act_dim());
+    let mut action = vec![0.0; a];
+    let mut gap = 0.0f64;
+    for (obs, logged) in trace.obs.chunks(o).zip(trace.act.chunks(a)) {
+        policy.act(obs, &mut action).map_err(|e| anyhow::anyhow!("{}: {e}", run_dir.join("policy.safetensors").display()))?;
+        gap = action.iter().zip(logged).fold(gap, |g, (x, y)| g.max((x - y).abs()));
+    }
+    Ok(gap)
 }
 
 /// [`check`] on a fresh trace: `episodes` deterministic episodes of the run's exported policy from
@@ -85,16 +114,16 @@ fn origin(run_dir: &Path) -> anyhow::Result<RunOrigin> {
 
 fn check_trace(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Result<ValueCheck> {
     let cfg = AlgoConfig::read(origin.algorithm, &run_dir.join("config.toml"))?;
-    let (gamma, hidden) = match &cfg {
-        AlgoConfig::Ilq(c) => (c.gamma, &c.hidden),
-        AlgoConfig::Td3bc(c) => (c.gamma, &c.hidden),
-        AlgoConfig::Iql(c) => (c.gamma, &c.hidden),
+    let (gamma, hidden, layer_norm) = match &cfg {
+        AlgoConfig::Ilq(c) => (c.gamma, &c.hidden, c.critic_layer_norm),
+        AlgoConfig::Td3bc(c) => (c.gamma, &c.hidden, false),
+        AlgoConfig::Iql(c) => (c.gamma, &c.hidden, false),
         AlgoConfig::Bc(_) => bail!("{}: bc learns no critic", run_dir.display()),
     };
     let (o, a) = (origin.env.obs_dim(), origin.env.act_dim());
     // The twin critics as the learners build them; loading checks every shape.
     let vs = VarStore::new(Device::Cpu);
-    let net = Mlp::relu(&vs, (o + a) as i64, hidden, 1, Some(2));
+    let net = crate::actor_critic::twin_critic(&vs, o as i64, a as i64, hidden, layer_norm);
     Tensors::load(&run_dir.join("state.safetensors"))?.load_into(&vs, "critic.")?;
     // The critics see states as the policy does: normalised by the statistics it was exported with.
     let policy = Tensors::load(&run_dir.join("policy.safetensors"))?;
@@ -138,6 +167,7 @@ fn check_trace(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Res
         return_last: (!falls.is_empty()).then(|| at(&falls, &g)),
         dynamics_trace_mse,
         dynamics_holdout_mse,
+        trace_action_gap: trace_action_gap(run_dir, origin, trace)?,
     })
 }
 

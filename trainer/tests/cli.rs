@@ -26,9 +26,12 @@ fn assert_refused(args: &[&str], expected: &str) {
 #[test]
 fn collect_random_then_dataset_info() {
     let dir = fresh_dir("test");
-    let file = dir.join("walker2d-random-v2.hdf5");
+    // Into a folder that is not there yet: created, and said so (a mistyped --out shows at once).
+    let file = dir.join("new/walker2d-random-v2.hdf5");
     let out = ilq(&["collect", "--env", "walker2d", "--level", "random", "--transitions", "3000", "--seed", "2", "--out", file.to_str().unwrap(), "--quiet"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains(&format!("note: --out {}: created the missing folder {}", file.display(), dir.join("new").display())), "{stderr}");
     let out = ilq(&["dataset", "info", file.to_str().unwrap(), "--json"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let stdout = String::from_utf8_lossy(&out.stdout);

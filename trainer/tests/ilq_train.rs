@@ -148,6 +148,15 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
                 (Algo::Ilq, ..) => panic!("an ilq run's check has the dynamics errors: {v:?}"),
                 (_, t, h) => assert_eq!((t, h), (None, None), "{algo}: no dynamics"),
             }
+            assert_eq!(v.trace_action_gap, 0.0, "{algo}: the trace is of the run's own policy");
+            // Another policy's trace (all-zero actions) is checked too, and the gap says so.
+            let mut zero_csv = ilq_sim::eval::TraceCsv::new(EnvKind::Hopper);
+            let mut env = ilq_sim::eval::seeded_env(EnvKind::Hopper, &ilq_sim::env::default_mjcf_dir(), 4).unwrap();
+            ilq_sim::eval::evaluate_traced(&mut env, &mut ilq_sim::policy::Zero, 1, &mut |r| zero_csv.push(r)).unwrap();
+            let other = straight.join("zero-trace.csv");
+            std::fs::write(&other, zero_csv.as_str()).unwrap();
+            let v = value_check::check(&straight, &other).unwrap();
+            assert!(v.trace_action_gap > value_check::SAME_POLICY_TOLERANCE, "{algo}: {v:?}");
         }
         (_, r) => panic!("{algo}: {r:?}"),
     }

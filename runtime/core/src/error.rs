@@ -35,6 +35,8 @@ pub enum Error {
     /// f32 data that does not start on a 4-byte boundary (align the buffer: see `Aligned`).
     Misaligned { tensor: Name },
     MissingTensor { tensor: Name },
+    /// A tensor the format does not have (a policy file holds nothing but the actor).
+    UnexpectedTensor { tensor: Name },
     WrongDtype { tensor: Name },
     WrongShape { tensor: Name, expected: [usize; 2], got: [usize; 2] },
     NotFinite { tensor: Name, index: usize },
@@ -66,6 +68,7 @@ impl fmt::Display for Error {
             Error::BadOffsets { tensor } => write!(f, "tensor `{tensor}`: data_offsets do not match its shape or the file"),
             Error::Misaligned { tensor } => write!(f, "tensor `{tensor}`: data is not 4-byte aligned in memory"),
             Error::MissingTensor { tensor } => write!(f, "tensor `{tensor}` is missing"),
+            Error::UnexpectedTensor { tensor } => write!(f, "tensor `{tensor}` is not part of an {} policy (expected obs_mean, obs_std, layers.<i>.kernel, layers.<i>.bias, action_low, action_high)", crate::policy::FORMAT),
             Error::WrongDtype { tensor } => write!(f, "tensor `{tensor}` is not F32"),
             Error::WrongShape { tensor, expected, got } => write!(f, "tensor `{tensor}` has shape {got:?}, expected {expected:?}"),
             Error::NotFinite { tensor, index } => write!(f, "tensor `{tensor}` element {index} is not finite"),

@@ -48,6 +48,17 @@ fn layer_name(i: usize, part: &str) -> heapless::String<48> {
     s
 }
 
+/// Whether `tensor` is one of the format's tensors for a policy of `n_layers` layers.
+fn is_policy_tensor(tensor: &str, n_layers: usize) -> bool {
+    let layer = || {
+        let (i, part) = tensor.strip_prefix("layers.")?.split_once('.')?;
+        let i: usize = i.parse().ok().filter(|&i| i < n_layers)?;
+        // The written form only: "layers.01.kernel" parses as layer 1 but is not its name.
+        ((part == "kernel" || part == "bias") && layer_name(i, part) == tensor).then_some(())
+    };
+    matches!(tensor, "obs_mean" | "obs_std" | "action_low" | "action_high") || layer().is_some()
+}
+
 fn vector<'a>(st: &SafeTensors<'a>, tensor: &str, len: usize) -> Result<&'a [f32], Error> {
     let (v, info) = st.f32s(tensor)?;
     if info.shape.as_slice() != [len] {
@@ -82,6 +93,9 @@ impl<'a, const W: usize> Policy<'a, W> {
         let (obs_dim, act_dim, n_layers) = (meta_usize(st, "obs_dim")?, meta_usize(st, "act_dim")?, meta_usize(st, "layers")?);
         if n_layers == 0 || n_layers > MAX_LAYERS {
             return Err(Error::BadMetadata { key: name("layers") });
+        }
+        if let Some((extra, _)) = st.tensors().find(|(t, _)| !is_policy_tensor(t, n_layers)) {
+            return Err(Error::UnexpectedTensor { tensor: name(extra) });
         }
         let mut layers = heapless::Vec::new();
         let mut width = obs_dim;

@@ -151,3 +151,19 @@ fn a_standard_deviation_of_zero_or_below_is_not_positive() {
         assert_eq!(e.to_string(), "tensor `obs_std`: element 3 is not positive (a standard deviation must be above 0)");
     }
 }
+
+/// A policy file with tensors beyond the actor's (critic weights, a stray copy) loaded silently.
+#[test]
+fn extra_tensors_are_refused_by_name() {
+    for extra in ["critic.w0", "layers.3.kernel", "layers.01.kernel", "layers.0.weight"] {
+        let e = load(&small(|t, _| t.push((extra.into(), vec![2], vec![0.0, 1.0])))).unwrap_err();
+        assert_eq!(e, Error::UnexpectedTensor { tensor: extra.try_into().unwrap() }, "{extra}");
+        assert!(e.to_string().starts_with(&format!("tensor `{extra}` is not part of an ilq-policy/1 policy")), "{e}");
+    }
+    // A layer the metadata does not count is extra too.
+    let e = load(&small(|_, m| {
+        m.insert("layers".into(), "2".into());
+    }))
+    .unwrap_err();
+    assert!(matches!(&e, Error::UnexpectedTensor { tensor } if tensor.starts_with("layers.2.")), "{e}");
+}
