@@ -138,6 +138,69 @@ fn describe(t: &TypeDescriptor) -> String {
     format!("{t}")
 }
 
+/// One array as a file stores it: its shape and its values, row-major, not yet checked.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Array<T> {
+    pub shape: Vec<usize>,
+    pub values: Vec<T>,
+}
+
+/// A D4RL file's arrays before any check, as [`D4rlData::from_arrays`] takes them: `read`
+/// loads them from HDF5 (where only the dtypes are checked), the fuzz target builds them in
+/// memory. Flags are numbers whatever their stored type (bool as 0 or 1).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Arrays {
+    pub observations: Array<f32>,
+    pub actions: Array<f32>,
+    pub rewards: Array<f32>,
+    pub terminals: Array<f64>,
+    pub timeouts: Array<f64>,
+    pub next_observations: Option<Array<f32>>,
+    pub qpos: Option<Array<f64>>,
+    pub qvel: Option<Array<f64>>,
+    pub action_log_probs: Option<Array<f32>>,
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// The rows and width of the float array `key` of shape `shape`: `rows` rows if given, each
+/// `width` wide (`None`: 1-D, also `(N, 1)`; `Some(0)`: any width), every value finite.
+fn check_floats<T: Copy + Into<f64>>(path: &Path, key: &str, a: &Array<T>, rows: Option<usize>, width: Option<usize>) -> Result<(usize, usize), DatasetError> {
+    let (n, w) = match (a.shape.as_slice(), width) {
+        ([n], None) => (*n, 1),
+        ([n, 1], None) => (*n, 1),
+        ([n, w], Some(want)) if *w == want => (*n, *w),
+        ([n, w], Some(0)) => (*n, *w),
+        (_, None) => return Err(shape_err(path, key, a.shape.clone(), "(N,)".into())),
+        (_, Some(want)) => {
+            let expected = if want == 0 { "(N, D)".to_string() } else { format!("(N, {want})") };
+            return Err(shape_err(path, key, a.shape.clone(), expected));
+        }
+    };
+    if let Some(rows) = rows
+        && n != rows
+    {
+        return Err(shape_err(path, key, a.shape.clone(), format!("{rows} rows like `observations`")));
+    }
+    if n.checked_mul(w) != Some(a.values.len()) {
+        return Err(DatasetError::Read { path: path.into(), key: key.into(), reason: format!("{} values for shape {:?}", a.values.len(), a.shape) });
+    }
+    if let Some(i) = a.values.iter().position(|v| !(*v).into().is_finite()) {
+        return Err(DatasetError::NotFinite { path: path.into(), key: key.into(), row: i / w, col: i % w, value: a.values[i].into() });
+    }
+    Ok((n, w))
+}
+
+/// Flags of shape `(rows,)` or `(rows, 1)`, each 0 or 1 (0.5 or 2 used to be read as true).
+fn check_flags(path: &Path, key: &str, a: &Array<f64>, rows: usize) -> Result<Vec<bool>, DatasetError> {
+    if !(a.shape == [rows] || a.shape == [rows, 1]) || a.values.len() != rows {
+        return Err(shape_err(path, key, a.shape.clone(), format!("({rows},) like `rewards`")));
+    }
+    match a.values.iter().position(|&x| x != 0.0 && x != 1.0) {
+        Some(row) => Err(DatasetError::Value { path: path.into(), key: key.into(), row, value: a.values[row], expected: "0 or 1".into() }),
+        None => Ok(a.values.iter().map(|&x| x == 1.0).collect()),
+    }
+}
+
 struct Reader<'a> {
     path: &'a Path,
     file: hdf5::File,
@@ -163,55 +226,29 @@ impl Reader<'_> {
         ds.dtype().and_then(|t| t.to_descriptor()).map_err(|e| self.read_err(key, e))
     }
 
-    /// A float array (f32 or f64 in the file) of `rows` rows, each `width` wide (`None`: 1-D).
-    fn floats<T: hdf5::H5Type + Copy + Into<f64>>(&self, key: &str, ds: &hdf5::Dataset, rows: Option<usize>, width: Option<usize>) -> Result<(Vec<T>, usize, usize), DatasetError> {
+    /// A float array (f32 or f64 in the file), converted to `T`.
+    fn floats<T: hdf5::H5Type>(&self, key: &str, ds: &hdf5::Dataset) -> Result<Array<T>, DatasetError> {
         let t = self.descriptor(key, ds)?;
         if !matches!(t, TypeDescriptor::Float(FloatSize::U4) | TypeDescriptor::Float(FloatSize::U8)) {
             return Err(DatasetError::Dtype { path: self.path.into(), key: key.into(), got: describe(&t), expected: "float32 or float64".into() });
         }
-        let shape = ds.shape();
-        let (n, w) = match (shape.as_slice(), width) {
-            ([n], None) => (*n, 1),
-            ([n, 1], None) => (*n, 1),
-            ([n, w], Some(want)) if *w == want => (*n, *w),
-            ([n, w], Some(0)) => (*n, *w),
-            (_, None) => return Err(shape_err(self.path, key, shape, "(N,)".into())),
-            (_, Some(want)) => {
-                let expected = if want == 0 { "(N, D)".to_string() } else { format!("(N, {want})") };
-                return Err(shape_err(self.path, key, shape, expected));
-            }
-        };
-        if let Some(rows) = rows
-            && n != rows
-        {
-            return Err(shape_err(self.path, key, shape, format!("{rows} rows like `observations`")));
-        }
-        let values: Vec<T> = ds.read_raw().map_err(|e| self.read_err(key, e))?;
-        if let Some(i) = values.iter().position(|v| !(*v).into().is_finite()) {
-            return Err(DatasetError::NotFinite { path: self.path.into(), key: key.into(), row: i / w, col: i % w, value: values[i].into() });
-        }
-        Ok((values, n, w))
+        Ok(Array { shape: ds.shape(), values: ds.read_raw().map_err(|e| self.read_err(key, e))? })
     }
 
-    /// Flags stored as bool (h5py's enum), integers or floats (older D4RL files), `rows` long.
-    fn flags(&self, key: &str, ds: &hdf5::Dataset, rows: usize) -> Result<Vec<bool>, DatasetError> {
-        let shape = ds.shape();
-        if !(shape == [rows] || shape == [rows, 1]) {
-            return Err(shape_err(self.path, key, shape, format!("({rows},) like `rewards`")));
-        }
-        let bad = |got: String| DatasetError::Dtype { path: self.path.into(), key: key.into(), got, expected: "bool, integer or float".into() };
+    fn optional_floats<T: hdf5::H5Type>(&self, key: &str) -> Result<Option<Array<T>>, DatasetError> {
+        self.dataset(key)?.map(|ds| self.floats(key, &ds)).transpose()
+    }
+
+    /// Flags stored as bool (h5py's enum), integers or floats (older D4RL files), as numbers.
+    fn flags(&self, key: &str, ds: &hdf5::Dataset) -> Result<Array<f64>, DatasetError> {
         let read = |e| self.read_err(key, e);
-        // 0.5 or 2 used to be read as true without a word.
-        let zero_or_one = |v: Vec<f64>| match v.iter().position(|&x| x != 0.0 && x != 1.0) {
-            Some(row) => Err(DatasetError::Value { path: self.path.into(), key: key.into(), row, value: v[row], expected: "0 or 1".into() }),
-            None => Ok(v.iter().map(|&x| x == 1.0).collect()),
+        let values = match self.descriptor(key, ds)? {
+            TypeDescriptor::Boolean => ds.read_raw::<bool>().map_err(read)?.into_iter().map(f64::from).collect(),
+            TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => ds.read_raw::<i64>().map_err(read)?.into_iter().map(|v| v as f64).collect(),
+            TypeDescriptor::Float(_) => ds.read_raw::<f64>().map_err(read)?,
+            other => return Err(DatasetError::Dtype { path: self.path.into(), key: key.into(), got: describe(&other), expected: "bool, integer or float".into() }),
         };
-        match self.descriptor(key, ds)? {
-            TypeDescriptor::Boolean => ds.read_raw::<bool>().map_err(read),
-            TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => zero_or_one(ds.read_raw::<i64>().map_err(read)?.iter().map(|&v| v as f64).collect()),
-            TypeDescriptor::Float(_) => zero_or_one(ds.read_raw::<f64>().map_err(read)?),
-            other => Err(bad(describe(&other))),
-        }
+        Ok(Array { shape: ds.shape(), values })
     }
 
     /// Scalar entries under `metadata/`, as text; arrays (policy weights) are skipped.
@@ -272,31 +309,56 @@ impl D4rlData {
         }
         let file = hdf5::File::open(path).map_err(|e| DatasetError::Open { path: path.into(), reason: format!("not an HDF5 file ({e})") })?;
         let r = Reader { path, file };
+        let floats = |key: &str| r.floats(key, &r.required(key)?);
+        let flags = |key: &str| r.flags(key, &r.required(key)?);
+        let arrays = Arrays {
+            observations: floats("observations")?,
+            actions: floats("actions")?,
+            rewards: floats("rewards")?,
+            terminals: flags("terminals")?,
+            timeouts: flags("timeouts")?,
+            next_observations: r.optional_floats("next_observations")?,
+            qpos: r.optional_floats("infos/qpos")?,
+            qvel: r.optional_floats("infos/qvel")?,
+            action_log_probs: r.optional_floats("infos/action_log_probs")?,
+            metadata: r.metadata(),
+        };
+        D4rlData::from_arrays(path, arrays, env)
+    }
+
+    /// Every check of [`D4rlData::read`] but the dtypes, on arrays in memory (named after `path`
+    /// in errors); with `env`, the dimensions are checked against it.
+    pub fn from_arrays(path: &Path, a: Arrays, env: Option<EnvKind>) -> Result<D4rlData, DatasetError> {
         let want = |d: Option<usize>| Some(d.unwrap_or(0));
-        let (observations, n, obs_dim) = r.floats::<f32>("observations", &r.required("observations")?, None, want(env.map(|e| e.obs_dim())))?;
+        let (n, obs_dim) = check_floats(path, "observations", &a.observations, None, want(env.map(|e| e.obs_dim())))?;
         // An empty file used to pass, and its statistics came out as min inf, max -inf.
         if n == 0 {
             return Err(DatasetError::Shape { path: path.into(), key: "observations".into(), got: vec![0, obs_dim], expected: "at least one row".into() });
         }
-        let (actions, _, act_dim) = r.floats::<f32>("actions", &r.required("actions")?, Some(n), want(env.map(|e| e.act_dim())))?;
-        let (rewards, _, _) = r.floats::<f32>("rewards", &r.required("rewards")?, Some(n), None)?;
-        let terminals = r.flags("terminals", &r.required("terminals")?, n)?;
-        let timeouts = r.flags("timeouts", &r.required("timeouts")?, n)?;
-        let next_observations = match r.dataset("next_observations")? {
-            Some(ds) => Some(r.floats::<f32>("next_observations", &ds, Some(n), Some(obs_dim))?.0),
-            None => None,
-        };
-        let mut infos = Infos::default();
-        if let Some(ds) = r.dataset("infos/qpos")? {
-            infos.qpos = Some(r.floats::<f64>("infos/qpos", &ds, Some(n), want(env.map(|e| e.nq())))?.0);
+        let (_, act_dim) = check_floats(path, "actions", &a.actions, Some(n), want(env.map(|e| e.act_dim())))?;
+        check_floats(path, "rewards", &a.rewards, Some(n), None)?;
+        let terminals = check_flags(path, "terminals", &a.terminals, n)?;
+        let timeouts = check_flags(path, "timeouts", &a.timeouts, n)?;
+        let optional = |key: &str, x: &Option<Array<_>>, width: Option<usize>| x.as_ref().map(|x| check_floats(path, key, x, Some(n), width)).transpose();
+        optional("next_observations", &a.next_observations, Some(obs_dim))?;
+        optional("infos/action_log_probs", &a.action_log_probs, None)?;
+        for (key, x, dim) in [("infos/qpos", &a.qpos, env.map(|e| e.nq())), ("infos/qvel", &a.qvel, env.map(|e| e.nv()))] {
+            if let Some(x) = x {
+                check_floats(path, key, x, Some(n), want(dim))?;
+            }
         }
-        if let Some(ds) = r.dataset("infos/qvel")? {
-            infos.qvel = Some(r.floats::<f64>("infos/qvel", &ds, Some(n), want(env.map(|e| e.nv())))?.0);
-        }
-        if let Some(ds) = r.dataset("infos/action_log_probs")? {
-            infos.action_log_probs = Some(r.floats::<f32>("infos/action_log_probs", &ds, Some(n), None)?.0);
-        }
-        Ok(D4rlData { obs_dim, act_dim, observations, actions, rewards, terminals, timeouts, next_observations, infos, metadata: r.metadata() })
+        Ok(D4rlData {
+            obs_dim,
+            act_dim,
+            observations: a.observations.values,
+            actions: a.actions.values,
+            rewards: a.rewards.values,
+            terminals,
+            timeouts,
+            next_observations: a.next_observations.map(|x| x.values),
+            infos: Infos { qpos: a.qpos.map(|x| x.values), qvel: a.qvel.map(|x| x.values), action_log_probs: a.action_log_probs.map(|x| x.values) },
+            metadata: a.metadata,
+        })
     }
 
     /// Writes the D4RL layout (atomically: temp file, then rename).
