@@ -285,6 +285,9 @@ fn snapshot(d: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     out
 }
 
+/// Where the part of results/reliability.md that this test does not write begins.
+const KEPT_FROM: &str = "\n## Fuzzing";
+
 #[test]
 fn every_bad_input_gets_a_named_error_and_changes_nothing() {
     let cases = cases();
@@ -332,13 +335,16 @@ fn every_bad_input_gets_a_named_error_and_changes_nothing() {
     let _ = std::fs::remove_dir_all(&base);
     assert!(failures.is_empty(), "{} of {} cases failed:\n{}", failures.len(), cases.len(), failures.join("\n"));
     let md = format!(
-        "# Reliability: bad inputs and what they get\n\nWritten by `tests/bad_inputs.rs` (part of `cargo test --workspace --release`); do not edit by hand. \
+        "# Reliability: bad inputs and what they get\n\nThe table is written by `tests/bad_inputs.rs` (part of `cargo test --workspace --release`); do not edit it by hand (the sections after it are kept as they are). \
          Each case runs one command on one bad input in a fresh folder (DIR). Every case exits with the code shown, names the file or option and what was expected \
          (the test checks the words), does not panic, and leaves every file in DIR as it was (the test compares the bytes before and after).\n\n\
          | case | command | exit | the error (stderr) |\n|---|---|---|---|\n{table}"
     );
     let path = root().join("results/reliability.md");
-    if std::fs::read_to_string(&path).ok().as_deref() != Some(md.as_str()) {
+    // The sections after the table (fuzzing, faults) are written from other runs: kept as they are.
+    let old = std::fs::read_to_string(&path).unwrap_or_default();
+    let md = md + old.find(KEPT_FROM).map_or("", |i| &old[i..]);
+    if old != md {
         let tmp = path.with_extension("md.tmp");
         std::fs::write(&tmp, &md).unwrap();
         std::fs::rename(&tmp, &path).unwrap();

@@ -168,11 +168,13 @@ fn check_floats<T: Copy + Into<f64>>(path: &Path, key: &str, a: &Array<T>, rows:
     let (n, w) = match (a.shape.as_slice(), width) {
         ([n], None) => (*n, 1),
         ([n, 1], None) => (*n, 1),
-        ([n, w], Some(want)) if *w == want => (*n, *w),
-        ([n, w], Some(0)) => (*n, *w),
+        ([n, w], Some(want)) if want > 0 && *w == want => (*n, *w),
+        // Any width but 0: an array of empty rows has nothing to learn from (found by fuzzing:
+        // its state statistics divided by the width).
+        ([n, w], Some(0)) if *w > 0 => (*n, *w),
         (_, None) => return Err(shape_err(path, key, a.shape.clone(), "(N,)".into())),
         (_, Some(want)) => {
-            let expected = if want == 0 { "(N, D)".to_string() } else { format!("(N, {want})") };
+            let expected = if want == 0 { "(N, D) with D >= 1".to_string() } else { format!("(N, {want})") };
             return Err(shape_err(path, key, a.shape.clone(), expected));
         }
     };

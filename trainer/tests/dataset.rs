@@ -279,3 +279,21 @@ fn flags_other_than_0_and_1_and_empty_files_are_refused() {
     let e = D4rlData::read(&p, None).unwrap_err().to_string();
     assert!(e.contains("`observations` has shape [0, 11], expected at least one row"), "{e}");
 }
+
+/// Found by fuzzing `D4rlData::from_arrays`: observations of shape (N, 0) passed every check and
+/// the state statistics then panicked.
+#[test]
+fn observations_of_width_zero_are_refused() {
+    use ilq_trainer::dataset::{Array, Arrays};
+    let n = 4;
+    let arrays = Arrays {
+        observations: Array { shape: vec![n, 0], values: vec![] },
+        actions: Array { shape: vec![n, 1], values: vec![0.0; n] },
+        rewards: Array { shape: vec![n], values: vec![0.0; n] },
+        terminals: Array { shape: vec![n], values: vec![0.0; n] },
+        timeouts: Array { shape: vec![n], values: vec![0.0; n] },
+        ..Arrays::default()
+    };
+    let e = D4rlData::from_arrays(Path::new("x.hdf5"), arrays, None).unwrap_err().to_string();
+    assert_eq!(e, "x.hdf5: `observations` has shape [4, 0], expected (N, D) with D >= 1");
+}
