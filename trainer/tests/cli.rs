@@ -199,3 +199,49 @@ fn a_collect_killed_at_any_point_then_rerun_writes_the_same_file() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(ilq_trainer::stage_cache::sha256_file(&killed).unwrap(), want);
 }
+
+/// `ilq train --algo ilq` SIGKILLed at moments spread over its run (the dynamics epochs, the
+/// diffusion steps, the behavior samples, the first updates) and started again each time ends
+/// with the pre-trained stages and the learner state of an uninterrupted run, bit for bit: a
+/// stage is reused only once whole, and a kill while one is written leaves none half-written.
+#[test]
+fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
+    let dir = fresh_dir("kill-pretrain");
+    let data = dir.join("data.hdf5");
+    let out = ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "4000", "--seed", "3", "--out", data.to_str().unwrap(), "--quiet"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let config = dir.join("config.toml");
+    std::fs::write(&config, "hidden = [32, 32]\nm_samples = 4\n[run]\nsteps = 200\neval_every = 100\neval_episodes = 1\n[dynamics]\nhidden = 32\nmax_epochs = 6\n[diffusion]\nhidden = 32\ntrain_steps = 1500\n").unwrap();
+    let args = |run: &std::path::Path| {
+        ["--threads", "1", "train", "--algo", "ilq", "--dataset", data.to_str().unwrap(), "--env", "hopper", "--config", config.to_str().unwrap(), "--seed", "1", "--no-pretrained-cache", "--quiet", "--out", run.to_str().unwrap()].map(String::from)
+    };
+    let straight = dir.join("straight");
+    let t0 = std::time::Instant::now();
+    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&straight)).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let whole = t0.elapsed();
+    let killed = dir.join("killed");
+    for frac in [0.1, 0.3, 0.5, 0.7] {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).stderr(std::process::Stdio::null()).spawn().unwrap();
+        std::thread::sleep(whole.mul_f64(frac));
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for f in ["pretrained/dynamics.safetensors", "pretrained/diffusion.safetensors", "pretrained/behavior_samples.safetensors"] {
+        let hash = |run: &std::path::Path| ilq_trainer::stage_cache::sha256_file(&run.join(f)).unwrap_or_else(|e| panic!("{}: {e}", run.join(f).display()));
+        assert_eq!(hash(&killed), hash(&straight), "{f}");
+    }
+    // The learner state's and the policy's metadata hold wall times; their tensors must be equal.
+    for f in ["state.safetensors", "policy.safetensors"] {
+        let load = |run: &std::path::Path| ilq_trainer::checkpoint::Tensors::load(&run.join(f)).unwrap();
+        let (a, b) = (load(&killed), load(&straight));
+        let names = |t: &ilq_trainer::checkpoint::Tensors| t.tensors.keys().cloned().collect::<std::collections::BTreeSet<_>>();
+        assert_eq!(names(&a), names(&b), "{f}");
+        for (name, t) in &a.tensors {
+            assert!(t.equal(&b.tensors[name]), "{f}: {name} differs; metadata {:?} against {:?}", a.metadata, b.metadata);
+        }
+    }
+    assert!(!killed.join("pretrained/dynamics-partial.safetensors").exists() && !killed.join("pretrained/diffusion-partial.safetensors").exists());
+}
