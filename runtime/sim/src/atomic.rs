@@ -44,6 +44,19 @@ pub fn write_json(path: &Path, v: &impl serde::Serialize) -> std::io::Result<()>
     write(path, text.as_bytes()).map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))
 }
 
+/// Creates the folders missing above `path` (an output that a command is about to write), saying
+/// so on stderr for `option`: a mistyped `--out` then shows at once instead of silently growing a
+/// new tree. Returns the topmost folder it created, for a failed start to remove again.
+pub fn create_parents(path: &Path, option: &str) -> std::io::Result<Option<PathBuf>> {
+    let Some(parent) = path.parent().filter(|d| !d.as_os_str().is_empty()) else { return Ok(None) };
+    let topmost = parent.ancestors().take_while(|d| !d.as_os_str().is_empty() && !d.exists()).last().map(Path::to_path_buf);
+    if topmost.is_some() {
+        std::fs::create_dir_all(parent)?;
+        eprintln!("note: {option} {}: created the missing folder {}", path.display(), parent.display());
+    }
+    Ok(topmost)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -73,17 +86,4 @@ mod tests {
         let leftovers: Vec<_> = std::fs::read_dir(&dir).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains(".tmp-")).collect();
         assert!(leftovers.is_empty());
     }
-}
-
-/// Creates the folders missing above `path` (an output that a command is about to write), saying
-/// so on stderr for `option`: a mistyped `--out` then shows at once instead of silently growing a
-/// new tree. Returns the topmost folder it created, for a failed start to remove again.
-pub fn create_parents(path: &Path, option: &str) -> std::io::Result<Option<PathBuf>> {
-    let Some(parent) = path.parent().filter(|d| !d.as_os_str().is_empty()) else { return Ok(None) };
-    let topmost = parent.ancestors().take_while(|d| !d.as_os_str().is_empty() && !d.exists()).last().map(Path::to_path_buf);
-    if topmost.is_some() {
-        std::fs::create_dir_all(parent)?;
-        eprintln!("note: {option} {}: created the missing folder {}", path.display(), parent.display());
-    }
-    Ok(topmost)
 }
