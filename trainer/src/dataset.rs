@@ -163,7 +163,7 @@ pub struct Arrays {
 }
 
 /// The rows and width of the float array `key` of shape `shape`: `rows` rows if given, each
-/// `width` wide (`None`: 1-D, also `(N, 1)`; `Some(0)`: any width), every value finite.
+/// `width` wide (`None`: 1-D, also `(N, 1)`; `Some(0)`: any width above 0), every value finite.
 fn check_floats<T: Copy + Into<f64>>(path: &Path, key: &str, a: &Array<T>, rows: Option<usize>, width: Option<usize>) -> Result<(usize, usize), DatasetError> {
     let (n, w) = match (a.shape.as_slice(), width) {
         ([n], None) => (*n, 1),

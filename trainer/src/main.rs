@@ -478,6 +478,14 @@ fn value_check_cmd(run: &std::path::Path, trace: &std::path::Path, json: bool) -
         ilq_sim::say!("  dynamics elites' MSE of (reward, state change): {t:.5} on the trace's steps, {h:.5} on the dataset's holdout");
     }
     ilq_sim::say!("  the trace's actions against this run's policy: up to {:.2e} apart", v.trace_action_gap);
+    if v.trace_action_gap > ilq_trainer::value_check::SAME_POLICY_TOLERANCE {
+        eprintln!(
+            "warning: {}: its actions are not those of {} (up to {:.3} apart): Q is evaluated at the trace's actions, so q_mean - q_random_mean is about the policy that made the trace",
+            trace.display(),
+            run.join("policy.safetensors").display(),
+            v.trace_action_gap
+        );
+    }
     if json {
         ilq_sim::say!("{}", serde_json::to_string(&v)?);
     }

@@ -43,7 +43,7 @@ pub struct ValueCheck {
     pub dynamics_trace_mse: Option<f64>,
     pub dynamics_holdout_mse: Option<f64>,
     /// The largest |pi(s_t) - a_t| over the trace, pi the run's exported policy: 0 for a trace of
-    /// that policy, above `SAME_POLICY_TOLERANCE` for another policy's (accepted, with a warning).
+    /// that policy, above `SAME_POLICY_TOLERANCE` for another policy's (`ilq value-check` warns).
     pub trace_action_gap: f64,
 }
 
@@ -71,16 +71,7 @@ pub fn discounted_returns(rewards: &[f64], episode: &[usize], gamma: f64) -> Vec
 pub fn check(run_dir: &Path, trace_path: &Path) -> anyhow::Result<ValueCheck> {
     let origin = origin(run_dir)?;
     let trace = Trace::read(trace_path, origin.env.obs_dim(), origin.env.act_dim())?;
-    let v = check_trace(run_dir, &origin, &trace)?;
-    if v.trace_action_gap > SAME_POLICY_TOLERANCE {
-        eprintln!(
-            "warning: {}: its actions are not those of {} (up to {:.3} apart): Q is evaluated at the trace's actions, so q_mean - q_random_mean is about the policy that made the trace",
-            trace_path.display(),
-            run_dir.join("policy.safetensors").display(),
-            v.trace_action_gap
-        );
-    }
-    Ok(v)
+    check_trace(run_dir, &origin, &trace)
 }
 
 /// max_t |pi(s_t) - a_t| with pi the run's exported policy.
