@@ -65,22 +65,40 @@ fn tch_onnx_and_the_runtime_agree_to_1e5() {
     }
 }
 
+/// Every kernel against the scalar one on an exported [256, 256] actor, one observation at a
+/// time and batched (37 rows: whole row blocks and a rest). A kernel this CPU lacks is reported
+/// on stderr and fails the test under CI (`CI` set), so it cannot pass as scalar vs scalar.
 #[test]
-fn the_scalar_and_simd_kernels_agree() {
+fn every_kernel_agrees_with_scalar_one_at_a_time_and_batched() {
+    use ilq_core::Kernel;
     let actor = random_actor(EnvKind::Walker2d, &[256, 256], 7);
-    let p = ExportedPolicy::from_actor(&actor);
     let dir = std::env::temp_dir().join(format!("ilq-kernel-test-{}", std::process::id()));
-    let (st, _) = p.write(&dir.join("walker")).unwrap();
+    let (st, _) = ExportedPolicy::from_actor(&actor).write(&dir.join("walker")).unwrap();
     let rt = RuntimePolicy::load(&st, EnvKind::Walker2d).unwrap();
-    let fast = rt.core().clone();
-    let scalar = rt.core().clone().with_kernel(ilq_core::Kernel::Scalar).unwrap();
-    let obs: Vec<f32> = (0..17).map(|i| (i as f32 * 0.7).sin() * 2.0).collect();
-    let (mut a, mut b) = ([0.0f32; 6], [0.0f32; 6]);
-    fast.forward(&obs, &mut a).unwrap();
-    scalar.forward(&obs, &mut b).unwrap();
-    for j in 0..6 {
-        assert!((a[j] - b[j]).abs() < 1e-5, "{:?} vs {:?}", a, b);
+    let scalar = rt.core().clone().with_kernel(Kernel::Scalar).unwrap();
+    const N: usize = 37;
+    let obs: Vec<f32> = (0..N * 17).map(|i| (i as f32 * 0.7).sin() * 2.0).collect();
+    let mut expect = vec![0.0f32; N * 6];
+    for (o, a) in obs.chunks(17).zip(expect.chunks_mut(6)) {
+        scalar.forward(o, a).unwrap();
     }
+    for kernel in Kernel::ALL {
+        let Some(p) = rt.core().clone().with_kernel(kernel) else {
+            eprintln!("SKIPPED: this CPU has no {kernel:?}; its kernel was not compared");
+            assert!(std::env::var_os("CI").is_none(), "CI runs on a CPU with {kernel:?}");
+            continue;
+        };
+        let (mut one, mut batched) = (vec![0.0f32; N * 6], vec![0.0f32; N * 6]);
+        for (o, a) in obs.chunks(17).zip(one.chunks_mut(6)) {
+            p.forward(o, a).unwrap();
+        }
+        let mut scratch = vec![0.0f32; p.scratch_len(N)];
+        assert_eq!(p.forward_batch(&obs, &mut batched, &mut scratch).unwrap(), N);
+        for (j, e) in expect.iter().enumerate() {
+            assert!((one[j] - e).abs() < 1e-5 && (batched[j] - e).abs() < 1e-5, "{kernel:?} action {j}: {} and {} (batched) vs {e}", one[j], batched[j]);
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]

@@ -1,11 +1,12 @@
-//! `ilq bench`: batch-1 and batch-256 actor inference of one exported policy in the runtime
+//! `ilq bench`: actor inference at batches 1 to 256 of one exported policy in the runtime
 //! (ilq-core), ONNX Runtime (one thread) and libtorch, interleaved in rounds after a warm-up.
 
 use std::path::Path;
 use std::time::Instant;
 
 use anyhow::Context;
-use ilq_sim::backends::{self, OnnxPolicy, RuntimePolicy};
+use ilq_core::Kernel;
+use ilq_sim::backends::{self, OnnxPolicy, RuntimePolicy, MAX_WIDTH};
 use ilq_sim::latency::percentile_sorted;
 use ilq_sim::EnvKind;
 use serde::Serialize;
@@ -59,35 +60,64 @@ impl TchPolicy {
     }
 }
 
+/// The batch sizes timed: one controller, and vectorized evaluation of many environments.
+pub const BATCHES: [usize; 4] = [1, 8, 32, 256];
+
+/// What runs a timed call.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Backend {
+    /// `ilq-core` with one kernel (the detected one, and the slower ones this CPU has, so that
+    /// one machine measures what a CPU with only those would run).
+    Runtime(Kernel),
+    Onnx,
+    Torch,
+}
+
+impl Backend {
+    fn label(self) -> &'static str {
+        match self {
+            Backend::Runtime(k) if k == Kernel::detect() => "runtime",
+            Backend::Runtime(Kernel::Avx512) => "runtime-avx512",
+            Backend::Runtime(Kernel::Avx2) => "runtime-avx2",
+            Backend::Runtime(Kernel::Scalar) => "runtime-scalar",
+            Backend::Onnx => "onnx",
+            Backend::Torch => "tch",
+        }
+    }
+}
+
 /// Everything the timed calls touch, allocated once.
 struct Bench {
-    runtime: RuntimePolicy,
+    /// The runtime's policy with each kernel this CPU has, borrowing from `_runtime`'s bytes.
+    cores: Vec<(Kernel, ilq_core::Policy<'static, MAX_WIDTH>)>,
+    _runtime: RuntimePolicy,
     onnx: OnnxPolicy,
     torch: TchPolicy,
     obs: Vec<f32>,
     out: Vec<f32>,
-    obs_t1: Tensor,
-    obs_t256: Tensor,
+    scratch: Vec<f32>,
+    obs_t: Vec<Tensor>,
     o: usize,
     a: usize,
 }
 
-const CASES: [(&str, usize); 6] = [("runtime", 1), ("onnx", 1), ("tch", 1), ("runtime", 256), ("onnx", 256), ("tch", 256)];
-
 impl Bench {
-    fn call(&mut self, backend: &str, batch: usize) -> anyhow::Result<()> {
+    fn call(&mut self, backend: Backend, batch: usize) -> anyhow::Result<()> {
         let (o, a) = (self.o, self.a);
-        match (backend, batch) {
-            ("runtime", 1) => self.runtime.core().forward(&self.obs[..o], &mut self.out[..a])?,
-            ("runtime", _) => {
-                let core = self.runtime.core();
-                for (x, y) in self.obs.chunks_exact(o).zip(self.out.chunks_exact_mut(a)) {
-                    core.forward(x, y)?;
+        let (obs, out) = (&self.obs[..batch * o], &mut self.out[..batch * a]);
+        match backend {
+            Backend::Runtime(k) => {
+                let core = &self.cores.iter().find(|(c, _)| *c == k).context("a kernel this CPU lacks")?.1;
+                if batch == 1 {
+                    core.forward(obs, out)?;
+                } else {
+                    core.forward_batch(obs, out, &mut self.scratch)?;
                 }
             }
-            ("onnx", n) => self.onnx.run_batch(&self.obs[..n * o], &mut self.out[..n * a]).map_err(|e| anyhow::anyhow!("{e}"))?,
-            (_, n) => {
-                let y = self.torch.forward(if n == 1 { &self.obs_t1 } else { &self.obs_t256 });
+            Backend::Onnx => self.onnx.run_batch(obs, out).map_err(|e| anyhow::anyhow!("{e}"))?,
+            Backend::Torch => {
+                let i = BATCHES.iter().position(|&b| b == batch).context("a batch size without a tensor")?;
+                let y = self.torch.forward(&self.obs_t[i]);
                 let _ = y.double_value(&[0, 0]);
             }
         }
@@ -95,33 +125,41 @@ impl Bench {
     }
 }
 
-/// Times `rounds` x `per_round` calls of each backend and batch size, interleaved.
+/// Times `rounds` x `per_round` calls of each backend and batch size, interleaved (batch `b`
+/// gets `per_round / b` calls per round, at least 10).
 pub fn run(prefix: &Path, env: EnvKind, rounds: usize, per_round: usize, warmup: usize) -> anyhow::Result<Vec<Row>> {
     let st = backends::sibling(prefix, "safetensors");
     let (o, a) = (env.obs_dim(), env.act_dim());
-    let obs: Vec<f32> = (0..256 * o).map(|i| ((i * 2654435761usize % 1000) as f32 / 250.0) - 2.0).collect();
+    let max = BATCHES[BATCHES.len() - 1];
+    let obs: Vec<f32> = (0..max * o).map(|i| ((i * 2654435761usize % 1000) as f32 / 250.0) - 2.0).collect();
+    let runtime = RuntimePolicy::load(&st, env)?;
+    let scratch = vec![0.0; runtime.core().scratch_len(max)];
+    let cores = Kernel::ALL.into_iter().rev().filter_map(|k| Some((k, runtime.core().clone().with_kernel(k)?))).collect();
     let mut b = Bench {
-        runtime: RuntimePolicy::load(&st, env)?,
+        cores,
+        _runtime: runtime,
         onnx: OnnxPolicy::load(&backends::sibling(prefix, "onnx"), env)?,
         torch: TchPolicy::load(&st)?,
-        obs_t1: Tensor::from_slice(&obs[..o]).reshape([1, o as i64]),
-        obs_t256: Tensor::from_slice(&obs).reshape([256, o as i64]),
+        obs_t: BATCHES.iter().map(|&n| Tensor::from_slice(&obs[..n * o]).reshape([n as i64, o as i64])).collect(),
         obs,
-        out: vec![0.0; 256 * a],
+        out: vec![0.0; max * a],
+        scratch,
         o,
         a,
     };
-    let mut samples: Vec<Vec<u64>> = vec![Vec::with_capacity(rounds * per_round); CASES.len()];
-    let mut allocs = [0usize; CASES.len()];
-    for (backend, batch) in CASES {
-        for _ in 0..warmup {
+    let mut backends: Vec<Backend> = b.cores.iter().map(|&(k, _)| Backend::Runtime(k)).collect();
+    backends.extend([Backend::Onnx, Backend::Torch]);
+    let cases: Vec<(Backend, usize)> = BATCHES.iter().flat_map(|&n| backends.iter().map(move |&k| (k, n))).collect();
+    let mut samples: Vec<Vec<u64>> = vec![Vec::with_capacity(rounds * per_round); cases.len()];
+    let mut allocs = vec![0usize; cases.len()];
+    for &(backend, batch) in &cases {
+        for _ in 0..(warmup / batch).max(10) {
             b.call(backend, batch)?;
         }
     }
     for _ in 0..rounds {
-        for (i, (backend, batch)) in CASES.into_iter().enumerate() {
-            let n = if batch == 1 { per_round } else { (per_round / 16).max(10) };
-            for _ in 0..n {
+        for (i, &(backend, batch)) in cases.iter().enumerate() {
+            for _ in 0..(per_round / batch).max(10) {
                 let t0 = Instant::now();
                 let (r, k) = alloc_count::counted(|| b.call(backend, batch));
                 samples[i].push(t0.elapsed().as_nanos() as u64);
@@ -130,14 +168,14 @@ pub fn run(prefix: &Path, env: EnvKind, rounds: usize, per_round: usize, warmup:
             }
         }
     }
-    Ok(CASES
+    Ok(cases
         .iter()
         .zip(samples.iter_mut())
         .zip(allocs)
-        .map(|(((backend, batch), s), k)| {
+        .map(|((&(backend, batch), s), k)| {
             s.sort_unstable();
             let us = |q| percentile_sorted(s, q).unwrap_or(0) as f64 / 1e3;
-            Row { backend, batch: *batch, p50_us: us(0.5), p99_us: us(0.99), allocs_per_call: k as f64 / s.len() as f64, calls: s.len() }
+            Row { backend: backend.label(), batch, p50_us: us(0.5), p99_us: us(0.99), allocs_per_call: k as f64 / s.len() as f64, calls: s.len() }
         })
         .collect())
 }

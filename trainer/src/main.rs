@@ -86,7 +86,7 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Batch-1 and batch-256 latency of an exported policy in the runtime, ONNX Runtime and libtorch.
+    /// Latency of an exported policy at batches 1, 8, 32 and 256 in the runtime (each kernel this CPU has), ONNX Runtime and libtorch.
     Bench {
         /// The export prefix (PREFIX.safetensors and PREFIX.onnx).
         #[arg(long, required_unless_present = "updates")]
@@ -99,7 +99,7 @@ enum Command {
         env: Option<String>,
         #[arg(long, default_value_t = 20)]
         rounds: usize,
-        /// Batch-1 calls per backend per round (batch 256: a sixteenth).
+        /// Batch-1 calls per backend per round (batch b: calls / b, at least 10).
         #[arg(long, default_value_t = 500)]
         calls: usize,
         /// One JSON array on the last line of stdout.

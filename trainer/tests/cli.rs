@@ -1,6 +1,7 @@
 //! The `ilq` command line end to end: collection into a file, `dataset info`, and refusals
 //! that name what was wrong (exit code 1, no panic).
 
+use std::path::Path;
 use std::process::{Command, Output};
 
 fn ilq(args: &[&str]) -> Output {
@@ -113,6 +114,29 @@ fn bench_updates_times_every_algorithm() {
     let p50 = |name: &str| rows.iter().find(|r| r["algorithm"] == name).unwrap()["p50_ms"].as_f64().unwrap();
     let ratio: f64 = String::from_utf8_lossy(&out.stdout).lines().find_map(|l| l.strip_prefix("ilq / sac (same sizes): ")).unwrap().parse().unwrap();
     assert!((ratio - p50("ilq") / p50("sac")).abs() < 0.01, "the ratio printed is ILQ's step over SAC's: {ratio}");
+}
+
+/// `ilq bench --policy` times every backend at every batch size, the runtime with each kernel
+/// this CPU has, and the runtime allocates nothing per call at any batch.
+#[test]
+fn bench_policy_times_every_backend_and_batch_and_the_runtime_allocates_nothing() {
+    let policy = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/ilq/hopper-medium");
+    let out = ilq(&["--threads", "1", "bench", "--policy", policy.to_str().unwrap(), "--rounds", "1", "--calls", "20", "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rows: Vec<serde_json::Value> = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
+    let kernels = ilq_core::Kernel::ALL.iter().filter(|k| k.is_supported()).count();
+    for batch in [1, 8, 32, 256] {
+        let at: Vec<&serde_json::Value> = rows.iter().filter(|r| r["batch"] == batch).collect();
+        let backends: Vec<&str> = at.iter().map(|r| r["backend"].as_str().unwrap()).collect();
+        assert_eq!(backends.len(), kernels + 2, "batch {batch}: {backends:?}");
+        assert!(backends.starts_with(&["runtime"]) && backends.ends_with(&["onnx", "tch"]), "batch {batch}: {backends:?}");
+        for r in &at {
+            assert!(r["p50_us"].as_f64().unwrap() > 0.0 && r["calls"].as_u64().unwrap() >= 10, "{r}");
+            if r["backend"].as_str().unwrap().starts_with("runtime") {
+                assert_eq!(r["allocs_per_call"], 0.0, "{r}");
+            }
+        }
+    }
 }
 
 /// A regenerated dataset is the same file whichever kernels the CPU would give MKL and ATen.

@@ -128,8 +128,8 @@ fn a_terminal_rows_successor_is_never_the_next_episodes_reset() {
 }
 
 fn python_with_h5py() -> Option<PathBuf> {
-    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("../.deps/venv-gym/bin/python");
-    [venv, PathBuf::from("python3")].into_iter().find(|py| {
+    let deps = Path::new(env!("CARGO_MANIFEST_DIR")).join("../.deps");
+    [deps.join("venv-h5py/bin/python"), deps.join("venv-gym/bin/python"), PathBuf::from("python3")].into_iter().find(|py| {
         Command::new(py).args(["-c", "import h5py"]).output().map(|o| o.status.success()).unwrap_or(false)
     })
 }
@@ -138,7 +138,8 @@ fn python_with_h5py() -> Option<PathBuf> {
 fn h5py_reads_our_files_like_d4rl_files() {
     let _turn = serial();
     let Some(py) = python_with_h5py() else {
-        eprintln!("skipped: no Python with h5py (tools/gym-fixtures creates .deps/venv-gym with it)");
+        eprintln!("SKIPPED: no Python with h5py (tools/setup creates .deps/venv-h5py with it)");
+        assert!(std::env::var_os("CI").is_none(), "CI runs tools/setup, which provides .deps/venv-h5py");
         return;
     };
     let path = tmp("h5py.hdf5");

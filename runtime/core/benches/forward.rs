@@ -15,7 +15,7 @@ fn forward(c: &mut Criterion) {
         let words = common::aligned(&file);
         let bytes = common::as_bytes(&words, file.len());
         let label = format!("{obs}-{}-{act}", hidden.iter().map(|h| h.to_string()).collect::<Vec<_>>().join("-"));
-        for kernel in [Kernel::Avx2, Kernel::Scalar] {
+        for kernel in Kernel::ALL {
             let Some(p) = Policy::<256>::load(bytes).unwrap().with_kernel(kernel) else { continue };
             let x: Vec<f32> = (0..obs).map(|i| (i as f32 * 0.3).sin()).collect();
             let mut a = vec![0.0f32; act];

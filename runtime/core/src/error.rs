@@ -49,6 +49,8 @@ pub enum Error {
     ObsLength { expected: usize, got: usize },
     ActionLength { expected: usize, got: usize },
     ObsNotFinite { index: usize },
+    /// The scratch of a batched call is shorter than `Policy::scratch_len` of its batch.
+    ScratchTooSmall { needed: usize, got: usize },
     /// `action_low[index] >= action_high[index]`, or their range overflows f32.
     BadActionBounds { index: usize },
     /// The network overflowed (huge weights): no action is written rather than a NaN or inf.
@@ -78,6 +80,7 @@ impl fmt::Display for Error {
             Error::TooWide { width, capacity } => write!(f, "a layer is {width} wide, this build holds at most {capacity}"),
             Error::ObsLength { expected, got } => write!(f, "observation has {got} values, the policy expects {expected}"),
             Error::ActionLength { expected, got } => write!(f, "action buffer has {got} values, the policy writes {expected}"),
+            Error::ScratchTooSmall { needed, got } => write!(f, "the scratch buffer has {got} values, this batch needs {needed} (Policy::scratch_len)"),
             Error::ObsNotFinite { index } => write!(f, "observation element {index} is not finite"),
             Error::BadActionBounds { index } => write!(f, "action bound {index}: expected action_low < action_high with a finite range"),
             Error::ActionNotFinite { index } => write!(f, "action element {index} overflowed to a non-finite value; nothing was written"),

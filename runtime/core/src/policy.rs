@@ -138,7 +138,7 @@ impl<'a, const W: usize> Policy<'a, W> {
 
     /// Forces a kernel (to compare them); refuses one the CPU lacks.
     pub fn with_kernel(mut self, kernel: Kernel) -> Option<Self> {
-        (kernel == Kernel::Scalar || Kernel::detect() == kernel).then(|| {
+        kernel.is_supported().then(|| {
             self.kernel = kernel;
             self
         })
@@ -161,35 +161,75 @@ impl<'a, const W: usize> Policy<'a, W> {
         self.env
     }
 
+    /// The widest activation the forward pass holds: the observation or any layer's output.
+    pub fn max_width(&self) -> usize {
+        self.layers.iter().map(|l| l.bias.len()).fold(self.obs_dim(), usize::max)
+    }
+
+    /// The scratch `f32`s [`Policy::forward_batch`] needs for `batch` observations.
+    pub fn scratch_len(&self, batch: usize) -> usize {
+        2 * batch * self.max_width()
+    }
+
     /// The deterministic action for `obs`, written into `action` (left unchanged on an error).
     pub fn forward(&self, obs: &[f32], action: &mut [f32]) -> Result<(), Error> {
         if obs.len() != self.obs_dim() {
             return Err(Error::ObsLength { expected: self.obs_dim(), got: obs.len() });
         }
-        if action.len() != self.act_dim() {
-            return Err(Error::ActionLength { expected: self.act_dim(), got: action.len() });
+        let (mut a, mut b) = ([0.0f32; W], [0.0f32; W]);
+        self.run(obs, 1, action, &mut a, &mut b)
+    }
+
+    /// The actions for `obs.len() / obs_dim` observations stored one after another (many
+    /// environments stepped together), written the same way into `action`, using `scratch`
+    /// (at least [`Policy::scratch_len`] values) for the activations. Returns the batch size.
+    /// Nothing is allocated; `action` is left unchanged on an error.
+    pub fn forward_batch(&self, obs: &[f32], action: &mut [f32], scratch: &mut [f32]) -> Result<usize, Error> {
+        let batch = obs.len() / self.obs_dim();
+        if obs.len() != batch * self.obs_dim() || batch == 0 {
+            return Err(Error::ObsLength { expected: batch.max(1) * self.obs_dim(), got: obs.len() });
+        }
+        let need = self.scratch_len(batch);
+        if scratch.len() < need {
+            return Err(Error::ScratchTooSmall { needed: need, got: scratch.len() });
+        }
+        let (a, b) = scratch[..need].split_at_mut(need / 2);
+        self.run(obs, batch, action, a, b).map(|()| batch)
+    }
+
+    /// The forward pass of `rows` observations through the ping-pong buffers `a` and `b`, each
+    /// at least `rows * max_width` long (the length of `obs` is checked by the caller).
+    fn run(&self, obs: &[f32], rows: usize, action: &mut [f32], a: &mut [f32], b: &mut [f32]) -> Result<(), Error> {
+        let (n_obs, n_act) = (self.obs_dim(), self.act_dim());
+        if action.len() != rows * n_act {
+            return Err(Error::ActionLength { expected: rows * n_act, got: action.len() });
         }
         if let Some(index) = obs.iter().position(|v| !v.is_finite()) {
             return Err(Error::ObsNotFinite { index });
         }
-        let (mut a, mut b) = ([0.0f32; W], [0.0f32; W]);
-        for (((x, o), m), s) in a.iter_mut().zip(obs).zip(self.obs_mean).zip(self.obs_std) {
-            *x = (o - m) / s;
+        for (x, o) in a.chunks_exact_mut(n_obs).zip(obs.chunks_exact(n_obs)) {
+            for (((x, o), m), s) in x.iter_mut().zip(o).zip(self.obs_mean).zip(self.obs_std) {
+                *x = (o - m) / s;
+            }
         }
-        let mut width = self.obs_dim();
+        let (mut a, mut b) = (a, b);
+        let mut width = n_obs;
         let last = self.layers.len() - 1;
         for (i, l) in self.layers.iter().enumerate() {
-            self.kernel.dense(l.kernel, l.bias, &a[..width], &mut b, i < last);
+            self.kernel.dense(l.kernel, l.bias, &a[..rows * width], b, rows, i < last);
             width = l.bias.len();
             core::mem::swap(&mut a, &mut b);
         }
-        for ((h, lo), hi) in a[..width].iter_mut().zip(self.action_low).zip(self.action_high) {
-            *h = lo + (libm::tanhf(*h) + 1.0) * 0.5 * (hi - lo);
+        let out = &mut a[..rows * n_act];
+        for row in out.chunks_exact_mut(n_act) {
+            for ((h, lo), hi) in row.iter_mut().zip(self.action_low).zip(self.action_high) {
+                *h = lo + (libm::tanhf(*h) + 1.0) * 0.5 * (hi - lo);
+            }
         }
-        if let Some(index) = a[..width].iter().position(|v| !v.is_finite()) {
+        if let Some(index) = out.iter().position(|v| !v.is_finite()) {
             return Err(Error::ActionNotFinite { index });
         }
-        action.copy_from_slice(&a[..width]);
+        action.copy_from_slice(out);
         Ok(())
     }
 }

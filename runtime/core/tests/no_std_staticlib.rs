@@ -22,7 +22,8 @@ fn the_core_builds_into_a_no_std_no_alloc_staticlib() {
     let lib = target.join("release/libilq_capi.a");
     let nm = Command::new("nm").args(["-u", "--format=just-symbols"]).arg(&lib).output();
     let Ok(nm) = nm else {
-        eprintln!("nm not found: built, symbol check skipped");
+        eprintln!("SKIPPED: nm not found (binutils): built, but the symbol check did not run");
+        assert!(std::env::var_os("CI").is_none(), "CI machines have nm");
         return;
     };
     let undefined = String::from_utf8_lossy(&nm.stdout);

@@ -139,6 +139,27 @@ fn bad_calls() {
     assert_eq!(p.forward(&[0.0, f32::INFINITY, 0.0, 0.0, 0.0], &mut a).unwrap_err(), Error::ObsNotFinite { index: 1 });
 }
 
+#[test]
+fn bad_batched_calls() {
+    let p = load(&small(|_, _| {})).unwrap();
+    assert_eq!(p.scratch_len(3), 2 * 3 * 8);
+    let (mut a, mut scratch) = ([7.0f32; 6], [0.0f32; 48]);
+    assert_eq!(p.forward_batch(&[0.0; 14], &mut a, &mut scratch).unwrap_err(), Error::ObsLength { expected: 10, got: 14 });
+    assert_eq!(p.forward_batch(&[], &mut a, &mut scratch).unwrap_err(), Error::ObsLength { expected: 5, got: 0 });
+    assert_eq!(p.forward_batch(&[0.0; 15], &mut a[..5], &mut scratch).unwrap_err(), Error::ActionLength { expected: 6, got: 5 });
+    assert_eq!(p.forward_batch(&[0.0; 15], &mut a, &mut scratch[..47]).unwrap_err(), Error::ScratchTooSmall { needed: 48, got: 47 });
+    let mut obs = [0.0f32; 15];
+    obs[12] = f32::NAN;
+    assert_eq!(p.forward_batch(&obs, &mut a, &mut scratch).unwrap_err(), Error::ObsNotFinite { index: 12 });
+    assert_eq!(a, [7.0; 6], "an error leaves the actions unchanged");
+    obs[12] = 0.0;
+    assert_eq!(p.forward_batch(&obs, &mut a, &mut scratch), Ok(3));
+    let mut one = [0.0f32; 2];
+    p.forward(&obs[..5], &mut one).unwrap();
+    // The same sums in another order (row blocks and single rows tile differently).
+    assert!(a[..2].iter().zip(one).all(|(b, o)| (b - o).abs() < 1e-5), "row 0 of the batch {a:?} is the single call's action {one:?}");
+}
+
 /// `obs_std` of 0 or -1 used to be "not finite".
 #[test]
 fn a_standard_deviation_of_zero_or_below_is_not_positive() {

@@ -37,7 +37,7 @@ fn counted<T>(f: impl FnOnce() -> T) -> (T, usize) {
 }
 
 #[test]
-fn load_and_1000_forward_passes_allocate_nothing() {
+fn load_1000_forward_passes_and_100_batched_ones_allocate_nothing() {
     let file = common::policy_file(17, &[256, 256, 256], 6, |_, _| {});
     let words = common::aligned(&file);
     let bytes = common::as_bytes(&words, file.len());
@@ -57,6 +57,12 @@ fn load_and_1000_forward_passes_allocate_nothing() {
     });
     assert!(sum.is_finite());
     assert_eq!(allocs, 0, "allocations during load + 1000 forward passes");
+    // Batched, with the caller's scratch.
+    let policy = Policy::<256>::load(bytes).unwrap();
+    let (obs, mut actions, mut scratch) = (vec![0.5f32; 64 * 17], vec![0.0f32; 64 * 6], vec![0.0f32; policy.scratch_len(64)]);
+    let (r, allocs) = counted(|| (0..100).try_for_each(|_| policy.forward_batch(&obs, &mut actions, &mut scratch).map(drop)));
+    r.unwrap();
+    assert_eq!(allocs, 0, "allocations during 100 batched forward passes of 64 observations");
     // The counter does count: a Vec allocates.
     let (_, n) = counted(|| vec![1u8; 10]);
     assert_eq!(n, 1);
