@@ -292,8 +292,8 @@ const KEPT_FROM: &str = "\n## Fuzzing";
 fn every_bad_input_gets_a_named_error_and_changes_nothing() {
     let cases = cases();
     assert!(cases.len() >= 60, "{} cases", cases.len());
-    let base = std::env::temp_dir().join(format!("ilq-bad-inputs-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&base);
+    let guard = tempfile::Builder::new().prefix("ilq-bad-inputs-").tempdir().unwrap();
+    let base = guard.path();
     let mut failures = Vec::new();
     let mut table = String::new();
     for (i, c) in cases.iter().enumerate() {
@@ -332,7 +332,6 @@ fn every_bad_input_gets_a_named_error_and_changes_nothing() {
         let first = stderr.lines().find(|l| l.contains("error:")).or_else(|| stderr.lines().find(|l| !l.trim().is_empty())).unwrap_or("");
         table.push_str(&format!("| {} | `{} {}` | {} | {} |\n", c.name, c.bin, shown(&args.join(" ")), out.status.code().map_or("signal".into(), |c| c.to_string()), shown(first.trim())));
     }
-    let _ = std::fs::remove_dir_all(&base);
     assert!(failures.is_empty(), "{} of {} cases failed:\n{}", failures.len(), cases.len(), failures.join("\n"));
     let md = format!(
         "# Reliability: bad inputs and what they get\n\nThe table is written by `tests/bad_inputs.rs` (part of `cargo test --workspace --release`); do not edit it by hand (the sections after it are kept as they are). \

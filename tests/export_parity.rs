@@ -28,7 +28,8 @@ fn torch_actions(a: &ActorFile, p: &ExportedPolicy, obs: &Tensor) -> Tensor {
 
 #[test]
 fn tch_onnx_and_the_runtime_agree_to_1e5() {
-    let dir = std::env::temp_dir().join(format!("ilq-export-test-{}", std::process::id()));
+    let guard = tempfile::Builder::new().prefix("ilq-export-test-").tempdir().unwrap();
+    let dir = guard.path();
     for (i, env) in EnvKind::ALL.into_iter().enumerate() {
         let actor = random_actor(env, &[256, 256, 256], i as i64);
         let (o, a) = (env.obs_dim(), env.act_dim());
@@ -72,7 +73,8 @@ fn tch_onnx_and_the_runtime_agree_to_1e5() {
 fn every_kernel_agrees_with_scalar_one_at_a_time_and_batched() {
     use ilq_core::Kernel;
     let actor = random_actor(EnvKind::Walker2d, &[256, 256], 7);
-    let dir = std::env::temp_dir().join(format!("ilq-kernel-test-{}", std::process::id()));
+    let guard = tempfile::Builder::new().prefix("ilq-kernel-test-").tempdir().unwrap();
+    let dir = guard.path();
     let (st, _) = ExportedPolicy::from_actor(&actor).write(&dir.join("walker")).unwrap();
     let rt = RuntimePolicy::load(&st, EnvKind::Walker2d).unwrap();
     let scalar = rt.core().clone().with_kernel(Kernel::Scalar).unwrap();
@@ -98,12 +100,12 @@ fn every_kernel_agrees_with_scalar_one_at_a_time_and_batched() {
             assert!((one[j] - e).abs() < 1e-5 && (batched[j] - e).abs() < 1e-5, "{kernel:?} action {j}: {} and {} (batched) vs {e}", one[j], batched[j]);
         }
     }
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn an_exported_policy_scores_what_the_trainer_measured() {
-    let dir = std::env::temp_dir().join(format!("ilq-export-eval-test-{}", std::process::id()));
+    let guard = tempfile::Builder::new().prefix("ilq-export-eval-test-").tempdir().unwrap();
+    let dir = guard.path();
     let mjcf = ilq_sim::env::default_mjcf_dir();
     for env in EnvKind::ALL {
         let actor = random_actor(env, &[64, 64], 11);

@@ -174,7 +174,8 @@ mod tests {
 
     #[test]
     fn state_saved_with_the_tensors_reads_back_and_a_missing_state_is_named() {
-        let dir = std::env::temp_dir().join(format!("ilq-checkpoint-{}", std::process::id()));
+        let guard = tempfile::Builder::new().prefix("ilq-checkpoint-").tempdir().unwrap();
+        let dir = guard.path().to_path_buf();
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("state.safetensors");
         assert!(read_state::<Value>(&path).unwrap().is_none());

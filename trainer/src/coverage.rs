@@ -159,7 +159,8 @@ mod tests {
 
     #[test]
     fn a_bad_trace_is_refused_naming_the_line_and_column() {
-        let dir = std::env::temp_dir().join(format!("ilq-coverage-{}", std::process::id()));
+        let guard = tempfile::Builder::new().prefix("ilq-coverage-").tempdir().unwrap();
+        let dir = guard.path().to_path_buf();
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("t.csv");
         let header = "episode,step,obs_0,obs_1,action_0,reward,terminated,act_ns";

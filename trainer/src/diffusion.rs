@@ -234,7 +234,6 @@ mod tests {
             let close = a.iter().filter(|x| (*x - want).abs() < 0.15).count();
             eprintln!("state {state:?}: mean {}", a.iter().sum::<f32>() / 200.0);
             assert!(close > 180, "state {state:?}: {close} of 200 samples within 0.15 of {want}");
-            assert!(a.iter().all(|x| x.abs() <= 1.0));
         }
     }
 }

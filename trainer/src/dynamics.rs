@@ -410,7 +410,15 @@ mod tests {
         let best = report.holdout_mse.iter().copied().fold(f64::INFINITY, f64::min);
         // The targets [r, s' - s] have variance about 0.4 (reward) and 0.003-0.01 (deltas).
         assert!(best < 0.01, "holdout MSE {report:?}");
-        assert!(report.elites.iter().all(|e| report.holdout_mse[*e as usize] <= report.holdout_mse.iter().copied().fold(0.0, f64::max)));
+        // The elites are distinct members with the smallest holdout MSEs: none is worse than
+        // the member left out.
+        let mut elites = report.elites.clone();
+        elites.sort();
+        elites.dedup();
+        assert_eq!(elites.len(), 2, "{report:?}");
+        let worst_elite = elites.iter().map(|&e| report.holdout_mse[e as usize]).fold(f64::NEG_INFINITY, f64::max);
+        let left_out = (0..3).find(|m| !elites.contains(m)).unwrap();
+        assert!(worst_elite <= report.holdout_mse[left_out as usize], "{report:?}");
 
         let test = data(500, 3);
         let obs = Tensor::from_slice(&test.obs).reshape([500, 3]);
@@ -425,7 +433,8 @@ mod tests {
         assert!((0.01..0.05).contains(&u), "uncertainty {u}");
 
         // Saved and loaded, it predicts the same.
-        let path = std::env::temp_dir().join(format!("ilq-dynamics-{}.safetensors", std::process::id()));
+        let guard = tempfile::Builder::new().prefix("ilq-dynamics-").tempdir().unwrap();
+        let path = guard.path().join("model.safetensors");
         model.save(&path).unwrap();
         let mut loaded = Dynamics::new(model.cfg.clone(), 3, 2, Device::Cpu);
         loaded.load(&path).unwrap();
@@ -450,7 +459,8 @@ mod tests {
             let report = model.train(&data(600, 2), &mut TrainRng::new(5), false, Some(&ckpt)).unwrap();
             (model, report)
         };
-        let root = std::env::temp_dir().join(format!("ilq-dynamics-resume-{}", std::process::id()));
+        let guard = tempfile::Builder::new().prefix("ilq-dynamics-resume-").tempdir().unwrap();
+        let root = guard.path().to_path_buf();
         let (straight_dir, killed_dir) = (root.join("straight"), root.join("killed"));
         std::fs::create_dir_all(&straight_dir).unwrap();
         std::fs::create_dir_all(&killed_dir).unwrap();

@@ -318,7 +318,8 @@ mod tests {
 
     #[test]
     fn layered_configs_replace_keys_and_merge_tables() {
-        let dir = std::env::temp_dir().join(format!("ilq-layers-{}", std::process::id()));
+        let guard = tempfile::Builder::new().prefix("ilq-layers-").tempdir().unwrap();
+        let dir = guard.path().to_path_buf();
         std::fs::create_dir_all(&dir).unwrap();
         let (a, b) = (dir.join("task.toml"), dir.join("row.toml"));
         std::fs::write(&a, "eta = 0.9\ndelta = 1.0\n[run]\neval_every = 5\n").unwrap();

@@ -86,7 +86,8 @@ pub fn plot_run(run_dir: &Path, title: &str) -> anyhow::Result<()> {
 mod tests {
     #[test]
     fn plots_a_metrics_file() {
-        let dir = std::env::temp_dir().join(format!("ilq-plots-{}", std::process::id()));
+        let guard = tempfile::Builder::new().prefix("ilq-plots-").tempdir().unwrap();
+        let dir = guard.path().to_path_buf();
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("metrics.csv"), "step,q_in,q_ood,y_img,y_lmt,gap_min,gap_max,eval_score\n100,1,2,3,4,-1,2,5.5\n200,2,3,4,5,-2,3,\n300,3,4,5,6,-1,1,9\n").unwrap();
         super::plot_run(&dir, "test").unwrap();

@@ -296,7 +296,8 @@ mod tests {
 
     #[test]
     fn table_of_seeds_and_paper_scores() {
-        let root = std::env::temp_dir().join(format!("ilq-report-{}", std::process::id()));
+        let guard = tempfile::Builder::new().prefix("ilq-report-").tempdir().unwrap();
+        let root = guard.path().to_path_buf();
         let _ = std::fs::remove_dir_all(&root);
         fake_run(&root, "hopper-medium", "ilq", 0, 60.0);
         fake_run(&root, "hopper-medium", "ilq", 1, 80.0);

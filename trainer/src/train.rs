@@ -585,7 +585,8 @@ mod tests {
         let data = Data::new(&t, None, Device::Cpu);
         let cfg = DiffusionConfig { hidden: 16, batch_size: 8, train_steps: 50, ..DiffusionConfig::default() };
         let key = StageKey { dataset_sha256: "test".into(), seed: 3, config: serde_json::to_value(&cfg).unwrap() };
-        let root = std::env::temp_dir().join(format!("ilq-diffusion-resume-{}", std::process::id()));
+        let guard = tempfile::Builder::new().prefix("ilq-diffusion-resume-").tempdir().unwrap();
+        let root = guard.path().to_path_buf();
         let (straight_dir, killed_dir) = (root.join("straight"), root.join("killed"));
         for d in [&straight_dir, &killed_dir] {
             std::fs::create_dir_all(d).unwrap();

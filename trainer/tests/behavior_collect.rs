@@ -9,10 +9,11 @@ use ilq_trainer::behavior::{self, BehaviorConfig};
 use ilq_trainer::collect::{self, CollectRequest, Level};
 use ilq_trainer::dataset::D4rlData;
 
+/// A path in this test process's folder: new and uniquely named (a reused PID never finds an
+/// old checkpoint).
 fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("ilq-behavior-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    static DIR: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| tempfile::Builder::new().prefix("ilq-behavior-test-").tempdir().unwrap()).path().join(name)
 }
 
 fn mjcf() -> PathBuf {

@@ -9,11 +9,9 @@ fn ilq(args: &[&str]) -> Output {
 }
 
 /// An empty folder of this test process under the temp dir.
-fn fresh_dir(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("ilq-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+/// A new, uniquely named folder, removed when the guard drops.
+fn fresh_dir(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new().prefix(&format!("ilq-cli-{name}-")).tempdir().unwrap()
 }
 
 fn assert_refused(args: &[&str], expected: &str) {
@@ -26,7 +24,8 @@ fn assert_refused(args: &[&str], expected: &str) {
 
 #[test]
 fn collect_random_then_dataset_info() {
-    let dir = fresh_dir("test");
+    let guard = fresh_dir("test");
+    let dir = guard.path();
     // Into a folder that is not there yet: created, and said so (a mistyped --out shows at once).
     let file = dir.join("new/walker2d-random-v2.hdf5");
     let out = ilq(&["collect", "--env", "walker2d", "--level", "random", "--transitions", "3000", "--seed", "2", "--out", file.to_str().unwrap(), "--quiet"]);
@@ -39,9 +38,33 @@ fn collect_random_then_dataset_info() {
     let v: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
     assert_eq!(v["env"], "walker2d", "from metadata/env: walker2d and halfcheetah share dimensions");
     assert_eq!(v["rows"], 3000);
-    assert_eq!(v["sha256"].as_str(), Some(ilq_trainer::stage_cache::sha256_file(&file).unwrap().as_str()));
-    let (mean, std) = ilq_trainer::dataset::D4rlData::read(&file, None).unwrap().qlearning().state_stats();
-    assert_eq!((v["obs_mean"].clone(), v["obs_std"].clone()), (serde_json::json!(mean), serde_json::json!(std)));
+    // Checked by other readers: coreutils' sha256sum, and numpy over the arrays h5py (D4RL's
+    // reader) sees: the rows d4rl.qlearning_dataset keeps (not the last, not a timed-out one),
+    // std + 1e-3 as TD3+BC normalises.
+    let sum = Command::new("sha256sum").arg(&file).output().unwrap();
+    assert_eq!(v["sha256"].as_str(), String::from_utf8_lossy(&sum.stdout).split_whitespace().next());
+    let script = "import sys, json, h5py, numpy as np\n\
+        f = h5py.File(sys.argv[1], 'r')\n\
+        keep = ~f['timeouts'][:-1].astype(bool)\n\
+        x = f['observations'][:-1][keep].astype(np.float64)\n\
+        print(json.dumps([x.mean(0).tolist(), (x.std(0) + 1e-3).tolist()]))";
+    let py = Path::new(env!("CARGO_MANIFEST_DIR")).join("../.deps/venv-h5py/bin/python");
+    match Command::new(&py).args(["-c", script]).arg(&file).output() {
+        Ok(o) if o.status.success() => {
+            let [mean, std]: [Vec<f64>; 2] = serde_json::from_slice(&o.stdout).unwrap();
+            for (key, want) in [("obs_mean", mean), ("obs_std", std)] {
+                let got: Vec<f64> = serde_json::from_value(v[key].clone()).unwrap();
+                assert_eq!(got.len(), 17, "{key}");
+                for (g, w) in got.iter().zip(&want) {
+                    assert!((g - w).abs() <= 1e-5 * (1.0 + w.abs()), "{key}: ilq {got:?}, numpy {want:?}");
+                }
+            }
+        }
+        other => {
+            eprintln!("SKIPPED: the numpy check of dataset info's statistics ({}: {other:?}; tools/setup creates it)", py.display());
+            assert!(std::env::var_os("CI").is_none(), "CI runs tools/setup, which provides .deps/venv-h5py");
+        }
+    }
     assert!(v["episodes"].as_u64().unwrap() > 10);
     // Uniform actions make Walker2d fall at once: D4RL's random level scores about 0.
     assert!(v["score_mean"].as_f64().unwrap().abs() < 5.0);
@@ -146,7 +169,8 @@ fn bench_policy_times_every_backend_and_batch_and_the_runtime_allocates_nothing(
 /// the bytes (on an AVX2 one the first two coincide anyway).
 #[test]
 fn a_regenerated_dataset_has_the_same_bytes_on_any_cpu() {
-    let dir = std::env::temp_dir().join(format!("ilq-cli-cpu-{}", std::process::id()));
+    let guard = fresh_dir("cpu");
+    let dir = guard.path();
     let behavior = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/behavior/hopper");
     let cpus: [&[(&str, &str)]; 3] = [&[], &[("MKL_CBWR", "AVX2")], &[("ATEN_CPU_CAPABILITY", "avx2"), ("MKL_CBWR", "AVX")]];
     let files: Vec<Vec<u8>> = cpus
@@ -163,14 +187,14 @@ fn a_regenerated_dataset_has_the_same_bytes_on_any_cpu() {
     for (vars, bytes) in cpus.iter().zip(&files).skip(1) {
         assert!(bytes == &files[0], "{vars:?} gave other bytes than the CPU's own kernels");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A write past the file-size limit used to kill `ilq train` with SIGXFSZ, saying nothing. Now the
 /// error names the file, the checkpoint before it stays as it was, and the same command resumes.
 #[test]
 fn a_write_error_at_a_checkpoint_names_the_file_and_keeps_the_last_checkpoint() {
-    let dir = fresh_dir("fault");
+    let guard = fresh_dir("fault");
+    let dir = guard.path();
     let data = dir.join("hopper-random-v2.hdf5");
     let out = ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "2000", "--seed", "3", "--out", data.to_str().unwrap(), "--quiet"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -203,7 +227,8 @@ fn a_write_error_at_a_checkpoint_names_the_file_and_keeps_the_last_checkpoint() 
 /// one an uninterrupted run writes, and a kill never leaves a partial file under the final name.
 #[test]
 fn a_collect_killed_at_any_point_then_rerun_writes_the_same_file() {
-    let dir = fresh_dir("kill");
+    let guard = fresh_dir("kill");
+    let dir = guard.path();
     let args = |out: &std::path::Path| ["collect", "--env", "hopper", "--level", "random", "--transitions", "40000", "--seed", "7", "--out", out.to_str().unwrap(), "--quiet"].map(String::from);
     let straight = dir.join("straight.hdf5");
     let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&straight)).output().unwrap();
@@ -230,7 +255,8 @@ fn a_collect_killed_at_any_point_then_rerun_writes_the_same_file() {
 /// stage is reused only once whole, and a kill while one is written leaves none half-written.
 #[test]
 fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
-    let dir = fresh_dir("kill-pretrain");
+    let guard = fresh_dir("kill-pretrain");
+    let dir = guard.path();
     let data = dir.join("data.hdf5");
     let out = ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "4000", "--seed", "3", "--out", data.to_str().unwrap(), "--quiet"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));

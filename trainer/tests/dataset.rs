@@ -17,10 +17,10 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
     HDF5.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// A path in this test process's folder: new and uniquely named.
 fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("ilq-dataset-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    static DIR: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| tempfile::Builder::new().prefix("ilq-dataset-test-").tempdir().unwrap()).path().join(name)
 }
 
 /// Hopper-shaped data: episode A ends by termination at row 2, episode B by timeout at row 5,

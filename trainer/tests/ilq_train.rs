@@ -35,10 +35,10 @@ eval_every = 100
 eval_episodes = 2
 "#;
 
+/// This test process's folder: new and uniquely named (a reused PID never finds an old run).
 fn dir() -> PathBuf {
-    let d = std::env::temp_dir().join(format!("ilq-train-test-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    static DIR: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| tempfile::Builder::new().prefix("ilq-train-test-").tempdir().unwrap()).path().to_path_buf()
 }
 
 fn dataset() -> PathBuf {
@@ -289,6 +289,30 @@ fn td3bc_runs_and_resumes_exactly() {
 #[test]
 fn iql_runs_and_resumes_exactly() {
     runs_and_resumes_exactly(Algo::Iql, &["q_values.svg"]);
+}
+
+/// Learning, not only running: BC on 10k transitions of the committed hopper medium behavior
+/// policy, 3000 steps: its last three evaluations score on average at least half of what the
+/// data's own episodes score (the random policy scores below 2), and more than its first.
+#[test]
+fn bc_learns_to_score_like_its_data() {
+    let _serial = LIBTORCH.lock().unwrap_or_else(|e| e.into_inner());
+    tch::set_num_threads(1);
+    let path = dir().join("hopper-medium-10k.hdf5");
+    let behavior = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/behavior/hopper");
+    let req = CollectRequest { env: EnvKind::Hopper, level: Level::Medium, behavior_dir: behavior, transitions: Some(10_000), seed: 3, mjcf_dir: ilq_sim::env::default_mjcf_dir(), progress: false };
+    let data = collect::collect(&req).unwrap();
+    data.write(&path).unwrap();
+    let data_score = data.summary(&path, EnvKind::Hopper).score_mean;
+    let out = dir().join("bc-learns");
+    let text = "hidden = [64, 64]\nbatch_size = 256\n[run]\neval_every = 500\neval_episodes = 5\n";
+    let config = AlgoConfig::from_toml(Algo::Bc, text).unwrap().with_steps(3000);
+    train::train(&TrainRequest { dataset: path, config, out: out.clone(), ..request(Algo::Bc, &out, 3000) }).unwrap();
+    let scores: Vec<f64> = std::fs::read_to_string(out.join("metrics.csv")).unwrap().lines().skip(1).map(|l| l.rsplit(',').next().unwrap().parse().unwrap()).collect();
+    let (first, last3) = (scores[0], scores[scores.len() - 3..].iter().sum::<f64>() / 3.0);
+    eprintln!("data {data_score:.1}, BC evaluations {scores:?}");
+    assert!(data_score > 15.0, "the medium data score {data_score}");
+    assert!(last3 >= 0.5 * data_score && last3 > first, "BC's evaluations {scores:?} against the data's {data_score}");
 }
 
 /// A run resumed on a dataset file whose bytes changed since it started is refused, and its

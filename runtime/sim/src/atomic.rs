@@ -65,7 +65,8 @@ mod tests {
     /// target never written) or a device node.
     #[test]
     fn only_a_regular_file_is_replaced() {
-        let dir = std::env::temp_dir().join(format!("ilq-atomic-{}", std::process::id()));
+        let guard = tempfile::Builder::new().prefix("ilq-atomic-").tempdir().unwrap();
+        let dir = guard.path().to_path_buf();
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         let file = dir.join("trace.csv");

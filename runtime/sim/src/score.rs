@@ -62,19 +62,28 @@ pub fn normalized_score(task: &str, episode_return: f64) -> Result<f64, SimError
 mod tests {
     use super::*;
 
+    /// Every task's constants against D4RL's literal values (its REF_MIN_SCORE and REF_MAX_SCORE,
+    /// as the project's notes on D4RL list them), and the score is 0 and 100 there.
     #[test]
-    fn reference_returns_map_to_0_and_100() {
-        for task in [
-            "hopper-medium-v2",
-            "halfcheetah-medium-replay-v2",
-            "walker2d-expert-v2",
-            "maze2d-large-dense-v1",
-            "maze2d-umaze-v1",
-            "pen-cloned-v1",
+    fn reference_returns_are_d4rls_literal_values() {
+        for (task, min, max) in [
+            ("hopper-medium-v2", -20.272305, 3234.3),
+            ("hopper-random", -20.272305, 3234.3),
+            ("halfcheetah-medium-replay-v2", -280.178953, 12135.0),
+            ("walker2d-expert-v2", 1.629008, 4592.3),
+            ("maze2d-umaze-v1", 23.85, 161.86),
+            ("maze2d-umaze-dense-v1", 68.537689, 193.66285642381482),
+            ("maze2d-medium-v1", 13.13, 277.39),
+            ("maze2d-medium-dense-v1", 44.264742, 297.4552547777125),
+            ("maze2d-large-v1", 6.7, 273.99),
+            ("maze2d-large-dense-v1", 30.569041, 303.4857382709002),
+            ("pen-human-v1", 96.262799, 3076.8331017826877),
+            ("pen-cloned-v0", 96.262799, 3076.8331017826877),
         ] {
             let r = ref_returns(task).unwrap();
-            assert!((r.normalize(r.min)).abs() < 1e-12, "{task}");
-            assert!((r.normalize(r.max) - 100.0).abs() < 1e-9, "{task}");
+            assert_eq!((r.min, r.max), (min, max), "{task}");
+            assert_eq!(normalized_score(task, min).unwrap(), 0.0, "{task}");
+            assert!((normalized_score(task, max).unwrap() - 100.0).abs() < 1e-9, "{task}");
         }
     }
 

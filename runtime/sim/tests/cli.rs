@@ -33,8 +33,8 @@ fn json_report_of_a_random_policy() {
 
 #[test]
 fn trace_has_one_row_per_control_step_and_adds_up_to_the_returns() {
-    let dir = std::env::temp_dir().join(format!("ilq-eval-trace-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let guard = tempfile::Builder::new().prefix("ilq-eval-trace-").tempdir().unwrap();
+    let dir = guard.path();
     let path = dir.join("trace.csv");
     let out = ilq_eval(&["--policy", "random", "--env", "hopper", "--episodes", "3", "--seed", "4", "--json", "--trace", path.to_str().unwrap()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -57,7 +57,6 @@ fn trace_has_one_row_per_control_step_and_adds_up_to_the_returns() {
         assert_eq!(ep.iter().map(|r| r[17]).collect::<Vec<_>>(), [vec![0.0; len - 1], vec![1.0]].concat());
         assert!(ep[0][2] > 1.2 && ep[0][2] < 1.3, "the first observation is a reset state (z about 1.25)");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A full standard output (`ilq-eval --json > /dev/full`) used to panic in `println!` (exit 101).
@@ -84,9 +83,14 @@ fn a_closed_output_pipe_ends_the_process_quietly() {
 }
 
 /// Every policy published under models/ilq/ scores, through ilq-eval, what its run logged at
-/// its last evaluation (same initial states).
+/// its last evaluation (same initial states), run from its `.safetensors` by the runtime and
+/// from its `.onnx` by ONNX Runtime, and stays on its feet for more than a few steps (a score
+/// floor of 1: a policy that falls at once scores below it). Within 1 point, not exactly: the
+/// 1000-step closed loop amplifies the last-bit differences between kernels (the run logged its
+/// score with the runtime's AVX2 kernel; AVX-512 and ONNX Runtime sum in other orders), measured
+/// up to 0.42 (walker2d-medium, ONNX Runtime).
 #[test]
-fn published_ilq_policies_score_what_their_runs_logged() {
+fn published_ilq_policies_score_what_their_runs_logged_in_both_formats() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let mut checked = 0;
     for entry in std::fs::read_dir(root.join("models/ilq")).unwrap() {
@@ -98,16 +102,19 @@ fn published_ilq_policies_score_what_their_runs_logged() {
         let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(root.join(format!("results/runs/{task}/ilq-seed0/summary.json"))).unwrap()).unwrap();
         let logged = summary["eval_scores"].as_array().unwrap().last().unwrap().as_f64().unwrap();
         let seed = summary["eval_seed"].to_string();
-        let out = ilq_eval(&["--policy", path.to_str().unwrap(), "--env", &task, "--seed", &seed, "--json"]);
-        assert!(out.status.success(), "{task}: {}", String::from_utf8_lossy(&out.stderr));
-        let v = last_json(&out);
-        let score = v["score_mean"].as_f64().unwrap();
-        assert!((score - logged).abs() < 1e-3, "{task}: ilq-eval scores {score}, the run logged {logged}");
-        let steps = summary["steps"].to_string();
-        assert_eq!((v["metadata"]["algorithm"].as_str(), v["metadata"]["step"].as_str()), (Some("ilq"), Some(steps.as_str())), "{task}: what ilq-eval says it ran");
+        for (file, backend) in [(path.clone(), "runtime"), (path.with_extension("onnx"), "onnx")] {
+            let out = ilq_eval(&["--policy", file.to_str().unwrap(), "--backend", backend, "--env", &task, "--seed", &seed, "--json"]);
+            assert!(out.status.success(), "{task} {backend}: {}", String::from_utf8_lossy(&out.stderr));
+            let v = last_json(&out);
+            let score = v["score_mean"].as_f64().unwrap();
+            assert!((score - logged).abs() < 1.0, "{task}: ilq-eval --backend {backend} scores {score}, the run logged {logged}");
+            assert!(score > 1.0, "{task} {backend}: score {score}");
+            let steps = summary["steps"].to_string();
+            assert_eq!((v["metadata"]["algorithm"].as_str(), v["metadata"]["step"].as_str()), (Some("ilq"), Some(steps.as_str())), "{task} {backend}: what ilq-eval says it ran");
+        }
         checked += 1;
     }
-    assert!(checked >= 1, "models/ilq/ holds the published ILQ policies");
+    assert!(checked >= 4, "models/ilq/ holds the four published ILQ policies");
 }
 
 fn assert_refused(args: &[&str], expected: &str) {

@@ -121,20 +121,19 @@ fn unknown_env_names_are_refused() {
 
 #[test]
 fn missing_and_malformed_mjcf_files_name_the_file() {
-    let dir = std::env::temp_dir().join(format!("ilq-mjcf-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let e = Env::new(EnvKind::Hopper, &dir, 0).err().unwrap();
+    let guard = tempfile::Builder::new().prefix("ilq-mjcf-test-").tempdir().unwrap();
+    let dir = guard.path();
+    let e = Env::new(EnvKind::Hopper, dir, 0).err().unwrap();
     assert!(matches!(e, SimError::MjcfMissing { .. }));
     assert!(e.to_string().contains(&dir.join("hopper.xml").display().to_string()), "{e}");
 
     std::fs::write(dir.join("hopper.xml"), "<mujoco><worldbody><body></mujoco>").unwrap();
-    let e = Env::new(EnvKind::Hopper, &dir, 0).err().unwrap();
+    let e = Env::new(EnvKind::Hopper, dir, 0).err().unwrap();
     assert!(matches!(e, SimError::MjcfInvalid { .. }), "{e}");
     assert!(e.to_string().contains("hopper.xml could not be loaded by MuJoCo"), "{e}");
 
     // A valid model of the wrong robot.
     std::fs::copy(default_mjcf_dir().join("walker2d.xml"), dir.join("hopper.xml")).unwrap();
-    let e = Env::new(EnvKind::Hopper, &dir, 0).err().unwrap();
+    let e = Env::new(EnvKind::Hopper, dir, 0).err().unwrap();
     assert!(e.to_string().contains("(9, 9, 6), hopper expects (6, 6, 3)"), "{e}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
