@@ -56,8 +56,10 @@ fn training_saves_evaluated_actors_and_the_learner_state() {
     assert_eq!(csv.lines().count(), 5, "header + one row per checkpoint:\n{csv}");
 }
 
+/// A run stopped at a checkpoint continues from it. Nothing is killed here (a kill of behavior
+/// training is not tested; `ilq train`'s kill tests are in cli.rs).
 #[test]
-fn a_killed_run_resumes_with_or_without_its_replay_file() {
+fn a_stopped_run_continues_with_or_without_its_replay_file() {
     let dir = tmp("resume");
     behavior::train(&dir, &tiny(200), &mjcf(), tch::Device::Cpu, false).unwrap();
     // Continue to 300 from the saved state and replay buffer.

@@ -298,3 +298,56 @@ fn observations_of_width_zero_are_refused() {
     let e = D4rlData::from_arrays(Path::new("x.hdf5"), arrays, None).unwrap_err().to_string();
     assert_eq!(e, "x.hdf5: `observations` has shape [4, 0], expected (N, D) with D >= 1");
 }
+
+/// A file as D4RL's own tools leave it, written by h5py: float64 observations, actions and
+/// rewards, integer (uint8) flags, `next_observations`, random values over 3 episodes (one ends
+/// by termination, one by timeout, the last unfinished). Read here, its transitions are what
+/// `d4rl.qlearning_dataset` computes (its loop, written out in numpy in the script: D4RL itself
+/// does not install from PyPI), except where this project differs on purpose: a terminal row's
+/// successor comes from `next_observations`, not from the next row (the next episode's reset).
+#[test]
+fn a_file_in_d4rls_own_layout_reads_as_qlearning_dataset_gives_it() {
+    let _turn = serial();
+    let Some(py) = python_with_h5py() else {
+        eprintln!("SKIPPED: no Python with h5py (tools/setup creates .deps/venv-h5py with it)");
+        assert!(std::env::var_os("CI").is_none(), "CI runs tools/setup, which provides .deps/venv-h5py");
+        return;
+    };
+    let path = tmp("d4rl-layout.hdf5");
+    let script = r#"
+import sys, json, h5py, numpy as np
+rng = np.random.default_rng(5)
+n = 40
+obs = rng.normal(size=(n, 11))
+nxt = np.concatenate([obs[1:], rng.normal(size=(1, 11))])
+term = np.zeros(n, np.uint8); tout = np.zeros(n, np.uint8)
+term[12] = 1; tout[29] = 1
+nxt[12] = rng.normal(size=11)  # the env's last state, not row 13 (the next reset)
+with h5py.File(sys.argv[1], 'w') as f:
+    f['observations'] = obs; f['next_observations'] = nxt
+    f['actions'] = rng.uniform(-1, 1, size=(n, 3)); f['rewards'] = rng.normal(size=n)
+    f['terminals'] = term; f['timeouts'] = tout
+# d4rl.qlearning_dataset(env, dataset, terminate_on_end=False)
+o, a, r, o2, d = [], [], [], [], []
+with h5py.File(sys.argv[1], 'r') as f:
+    ds = {k: f[k][:] for k in f}
+for i in range(n - 1):
+    if bool(ds['timeouts'][i]):
+        continue
+    o.append(ds['observations'][i].astype(np.float32)); o2.append(ds['observations'][i + 1].astype(np.float32))
+    a.append(ds['actions'][i].astype(np.float32)); r.append(np.float32(ds['rewards'][i])); d.append(bool(ds['terminals'][i]))
+    if d[-1]:
+        o2[-1] = ds['next_observations'][i].astype(np.float32)  # this project's one difference
+print(json.dumps({k: np.asarray(v, np.float64).ravel().tolist() for k, v in dict(obs=o, act=a, rew=r, next_obs=o2, done=d).items()}))
+"#;
+    let o = Command::new(&py).args(["-c", script, path.to_str().unwrap()]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let want: BTreeMap<String, Vec<f64>> = serde_json::from_slice(&o.stdout).unwrap();
+    let t = D4rlData::read(&path, Some(EnvKind::Hopper)).unwrap().qlearning();
+    assert!(t.terminal_successors);
+    assert_eq!(t.len(), 38, "40 rows, the last and the timed-out one dropped");
+    for (key, got) in [("obs", &t.obs), ("act", &t.act), ("rew", &t.rew), ("next_obs", &t.next_obs), ("done", &t.done)] {
+        let got: Vec<f64> = got.iter().map(|&v| v as f64).collect();
+        assert_eq!(got, want[key], "{key}");
+    }
+}

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use ilq_sim::EnvKind;
+use ilq_sim::{EnvKind, Policy};
 use ilq_trainer::checkpoint::Tensors;
 use ilq_trainer::collect::{self, CollectRequest, Level};
 use ilq_trainer::learner::{Algo, AlgoConfig};
@@ -115,6 +115,16 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let report = ilq_sim::eval::evaluate_seeded(EnvKind::Hopper, &ilq_sim::env::default_mjcf_dir(), 4 + train::EVAL_SEED_OFFSET, &mut policy, 2).unwrap();
     let score = ilq_sim::eval::mean_std(&report.scores()).0;
     assert!((score - logged).abs() < 1e-3, "{algo}: exported policy scores {score}, the run logged {logged}");
+    // The run's own ONNX file computes what its safetensors file does, normalisation included:
+    // ONNX Runtime against the runtime on 300 observations spread over [-2, 2].
+    let mut onnx = ilq_sim::backends::OnnxPolicy::load(&straight.join("policy.onnx"), EnvKind::Hopper).unwrap();
+    let (mut a, mut b) = ([0.0f64; 3], [0.0f64; 3]);
+    for i in 0..300 {
+        let obs: Vec<f64> = (0..11).map(|j| ((i * 11 + j) as f64 * 0.37).sin() * 2.0).collect();
+        policy.act(&obs, &mut a).unwrap();
+        onnx.act(&obs, &mut b).unwrap();
+        assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-5), "{algo}: runtime {a:?}, ONNX Runtime {b:?} at {obs:?}");
+    }
     // `ilq value-check` of a trace of the exported policy: the critics' Q against the returns.
     let mut csv = ilq_sim::eval::TraceCsv::new(EnvKind::Hopper);
     let mut env = ilq_sim::eval::seeded_env(EnvKind::Hopper, &ilq_sim::env::default_mjcf_dir(), 4 + train::EVAL_SEED_OFFSET).unwrap();
