@@ -271,12 +271,26 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let whole = t0.elapsed();
     let killed = dir.join("killed");
+    // The stage a kill lands in, from the files the run had finished by then.
+    let stage = |run: &std::path::Path| {
+        let done = |f: &str| run.join("pretrained").join(f).exists();
+        match (done("dynamics.safetensors"), done("diffusion.safetensors"), done("behavior_samples.safetensors")) {
+            (false, ..) => "dynamics",
+            (true, false, _) => "diffusion",
+            (true, true, false) => "sampling",
+            (true, true, true) => "ilq",
+        }
+    };
+    let mut stages = Vec::new();
     for frac in [0.1, 0.3, 0.5, 0.7] {
         let mut child = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).stderr(std::process::Stdio::null()).spawn().unwrap();
         std::thread::sleep(whole.mul_f64(frac));
         let _ = child.kill();
         let _ = child.wait();
+        stages.push(stage(&killed));
     }
+    eprintln!("kills landed in {stages:?}");
+    assert!(stages.contains(&"dynamics") && stages.contains(&"diffusion"), "kills landed in {stages:?}: the pre-training stages must be hit");
     let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     for f in ["pretrained/dynamics.safetensors", "pretrained/diffusion.safetensors", "pretrained/behavior_samples.safetensors"] {
