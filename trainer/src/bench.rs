@@ -268,7 +268,7 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
     let epoch_data = (rng.normal(&[rows as i64, o + a], device), rng.normal(&[rows as i64, 1 + o], device));
     let boot = rng.indices(rows, ensemble.cfg.members as usize * rows, device).view([ensemble.cfg.members, rows as i64]);
     // One timed step of algorithm `i` (learners, then the SACs, the diffusion model, the GEMM),
-    // synchronised by reading a scalar back.
+    // synchronised by reading a scalar back (and on a GPU by waiting for its queue).
     let names: Vec<&'static str> = learners.iter().map(|(n, _)| *n).chain(sacs.iter().map(|(n, _)| *n)).chain(["diffusion-behavior", "gemm-2560x256x256", "gemm-2560x256x256-bf16", EPOCH]).collect();
     let diffusion_at = learners.len() + sacs.len();
     let count = names.len();
@@ -289,6 +289,10 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
             ensemble_opt.steps_taken().into()
         };
         let _ = loss.double_value(&[]);
+        // The epoch's row reads back a CPU count: wait for the GPU's queue explicitly.
+        if let tch::Device::Cuda(d) = device {
+            tch::Cuda::synchronize(d as i64);
+        }
         t0.elapsed().as_secs_f64() * 1e3
     };
     let calls = |name: &str, n: usize| if name == EPOCH { 1 } else { n };
