@@ -316,6 +316,10 @@ impl Dynamics {
                 tensors.extend(opt.state("adam"));
                 let seconds_per_epoch = Some(t0.elapsed().as_secs_f64() / (epochs - first_epoch) as f64);
                 c.save(&tensors, &EpochState { key: c.key.clone(), epochs, stale, best: best.clone(), rng: rng.state(), optimizer_steps: opt.steps_taken(), seconds_per_epoch })?;
+                if ilq_sim::signals::stop_requested() && stale < self.cfg.patience && epochs < self.cfg.max_epochs {
+                    bar.abandon();
+                    return Err(crate::train::Stopped { dir: c.dir.clone(), stage: format!("in the dynamics stage after epoch {epochs} of at most {}", self.cfg.max_epochs) }.into());
+                }
             }
         }
         bar.finish_and_clear();

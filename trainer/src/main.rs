@@ -337,6 +337,8 @@ struct TrainArgs {
 }
 
 fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
+    // Training polls for SIGTERM and stops at a checkpoint; other commands keep the default.
+    ilq_sim::signals::stop_on_sigterm();
     let TrainArgs { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet, pretrained_cache, no_pretrained_cache } = args;
     let (dataset, env, cfg, seed, out) = match resume {
         Some(dir) => {
@@ -612,7 +614,13 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("ilq: error: {e:#}");
-            if e.downcast_ref::<ilq_trainer::run_lock::Busy>().is_some() { ExitCode::from(ilq_trainer::run_lock::Busy::EXIT_CODE) } else { ExitCode::FAILURE }
+            if e.downcast_ref::<ilq_trainer::run_lock::Busy>().is_some() {
+                ExitCode::from(ilq_trainer::run_lock::Busy::EXIT_CODE)
+            } else if e.downcast_ref::<ilq_trainer::train::Stopped>().is_some() {
+                ExitCode::from(ilq_trainer::train::Stopped::EXIT_CODE)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
 }

@@ -245,10 +245,15 @@ fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior,
         last_loss = diffusion.train_step(&data.obs.index_select(0, &idx), &data.act.index_select(0, &idx), &mut rng);
         step += 1;
         bar.inc(1);
-        if step % checkpoints.every == 0 && step < cfg.train_steps {
+        let stop = ilq_sim::signals::stop_requested() && step < cfg.train_steps;
+        if (step % checkpoints.every == 0 || stop) && step < cfg.train_steps {
             let steps_per_s = Some((step - first_step) as f64 / t0.elapsed().as_secs_f64());
             let progress = DiffusionProgress { key: key.clone(), step, rng: rng.state(), optimizer_steps: diffusion.optimizer_steps(), steps_per_s };
             checkpoint::save_with_state(&partial, &diffusion.state_tensors(), &progress)?;
+            if stop {
+                bar.abandon();
+                return Err(Stopped { dir: dir.to_path_buf(), stage: format!("in the diffusion stage at step {step} of {}", cfg.train_steps) }.into());
+            }
             if checkpoints.stop_after.is_some_and(|s| step >= s) {
                 bar.finish_and_clear();
                 return Ok(());
@@ -454,6 +459,11 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
             save(step, &rng, &scores, learner.as_ref())?;
             saved_at = Instant::now();
         }
+        if ilq_sim::signals::stop_requested() && step < run.steps {
+            save(step, &rng, &scores, learner.as_ref())?;
+            bar.abandon();
+            return Err(Stopped { dir: req.out.clone(), stage: format!("at step {step} of {}", run.steps) }.into());
+        }
     }
     bar.finish();
     let final_score = final_score(&scores);
@@ -463,6 +473,20 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         "wall_seconds": wall_before + t0.elapsed().as_secs_f64(), "commit": crate::export::COMMIT,
     }))?;
     Ok(final_score)
+}
+
+/// A run that stopped on SIGTERM after writing a checkpoint at `step` (of ILQ's training, or
+/// of the pre-training stage named): the same command resumes it.
+#[derive(Debug, thiserror::Error)]
+#[error("{}: stopped by SIGTERM {stage} (checkpoint written); the same command resumes", .dir.display())]
+pub struct Stopped {
+    pub dir: PathBuf,
+    pub stage: String,
+}
+
+impl Stopped {
+    /// 128 + SIGTERM, what a shell reports for a process the signal ended.
+    pub const EXIT_CODE: u8 = 143;
 }
 
 /// Where a run folder is (`ilq progress`), read from its checkpoints' states.

@@ -499,3 +499,40 @@ fn a_run_killed_between_evaluations_resumes_from_its_time_checkpoint() {
     assert!(seen_steps.iter().any(|s| s % 400 != 0), "some kill fell between evaluations: checkpoints at {seen_steps:?}");
     same_state(&straight, &killed);
 }
+
+/// SIGTERM (a scheduler's preemption or time limit) stops a run at a checkpoint of the step it
+/// reached, with exit code 143 and a message that says how to resume; the resumed run ends
+/// with the uninterrupted run's state, bit for bit.
+#[test]
+fn sigterm_checkpoints_and_the_resumed_run_ends_bit_identical() {
+    let _serial = LIBTORCH.lock().unwrap_or_else(|e| e.into_inner());
+    tch::set_num_threads(1);
+    // No time-cadence checkpoints: the one between evaluations is SIGTERM's.
+    let text = "hidden = [32, 32]\nbatch_size = 64\n[run]\neval_every = 400\neval_episodes = 1\ncheckpoint_minutes = 60.0\n";
+    let cfg = AlgoConfig::from_toml(Algo::Bc, text).unwrap().with_steps(800);
+    let straight = dir().join("bc-term-straight");
+    train::train(&TrainRequest { config: cfg, ..request(Algo::Bc, &straight, 800) }).unwrap();
+    let stopped = dir().join("bc-term-stopped");
+    let config = dir().join("bc-term.toml");
+    std::fs::write(&config, text).unwrap();
+    let data = dataset();
+    let args = ["--threads", "1", "train", "--quiet", "--algo", "bc", "--dataset", data.to_str().unwrap(), "--env", "hopper", "--steps", "800", "--seed", "4", "--config", config.to_str().unwrap(), "--out", stopped.to_str().unwrap()];
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_ilq")).args(args).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    // Once training has started (metrics.csv is written before the first step).
+    while !stopped.join("metrics.csv").exists() {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(150));
+    // SAFETY: a signal to the child this test spawned.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGTERM) }, 0);
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(143), "{stderr}");
+    assert!(stderr.contains("stopped by SIGTERM at step") && stderr.contains("the same command resumes"), "{stderr}");
+    let Ok(Progress::Training { step, .. }) = train::progress(&stopped) else { panic!("no checkpoint after SIGTERM: {stderr}") };
+    assert!(step > 0 && step < 800 && stderr.contains(&format!("at step {step} of 800")), "checkpoint at {step}: {stderr}");
+    eprintln!("SIGTERM checkpoint at step {step}");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_ilq")).args(["--threads", "1", "train", "--quiet", "--resume", stopped.to_str().unwrap()]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    same_state(&straight, &stopped);
+}
