@@ -13,7 +13,8 @@ use crate::diffusion::DiffusionBehavior;
 use crate::dynamics::{Dynamics, DynamicsReport};
 use crate::ilq::{Ilq, IlqConfig};
 use crate::learner::AlgoConfig;
-use crate::train::{RunOrigin, RunState};
+use crate::run_dir::RunState;
+use crate::train::RunOrigin;
 
 pub struct IlqRunDir {
     pub dir: PathBuf,
@@ -59,7 +60,7 @@ impl IlqRunDir {
     /// The actor, critics and targets of its latest checkpoint.
     pub fn learner(&self, device: Device) -> anyhow::Result<Ilq> {
         let (o, a) = self.dims();
-        let path = self.dir.join("state.safetensors");
+        let path = self.dir.join(crate::run_dir::STATE);
         let st: RunState = checkpoint::read_state(&path)?.with_context(|| format!("{}: no checkpoint yet", self.dir.display()))?;
         let mut ilq = Ilq::new(self.cfg.clone(), o, a, device);
         ilq.ac.load_state(&Tensors::load(&path)?, &st.optimizer_steps)?;

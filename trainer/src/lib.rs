@@ -29,6 +29,7 @@ pub mod progress;
 pub mod replay;
 pub mod report;
 pub mod rng;
+pub mod run_dir;
 pub mod run_lock;
 pub mod sac;
 pub mod stage_cache;

@@ -50,7 +50,7 @@ pub fn check(run_dir: &Path, states: usize, draws: usize, device: Device) -> any
     let n = (rows.len() / o) as i64;
     let obs = Tensor::from_slice(&rows).view([n, o as i64]).to_device(device);
     let m = run.cfg.m_samples;
-    let mut rng = TrainRng::new(run.origin.seed ^ 0x11a1);
+    let mut rng = TrainRng::stream(run.origin.seed, crate::rng::Stream::LimitationCheck);
     let y_lmt = |rng: &mut TrainRng| -> Tensor {
         let behavior = diffusion.sample_per_state(&obs, m, rng);
         tch::no_grad(|| limitation_value(&q(&target.net, &obs.unsqueeze(1).expand([n, m as i64, -1], false), &behavior)))

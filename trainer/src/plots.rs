@@ -5,21 +5,7 @@
 
 use std::path::Path;
 
-use anyhow::Context;
 use plotters::prelude::*;
-
-/// Columns of metrics.csv by name, parsed as floats (empty cells are NaN).
-fn columns(csv: &str) -> anyhow::Result<(Vec<String>, Vec<Vec<f64>>)> {
-    let mut lines = csv.lines();
-    let header: Vec<String> = lines.next().context("metrics.csv is empty")?.split(',').map(String::from).collect();
-    let rows = lines.map(|l| l.split(',').map(|v| v.parse().unwrap_or(f64::NAN)).collect()).collect();
-    Ok((header, rows))
-}
-
-fn series(header: &[String], rows: &[Vec<f64>], name: &str) -> Vec<(f64, f64)> {
-    let (Some(x), Some(y)) = (header.iter().position(|h| h == "step"), header.iter().position(|h| h == name)) else { return vec![] };
-    rows.iter().filter_map(|r| Some((*r.get(x)?, *r.get(y)?))).filter(|(_, v)| v.is_finite()).collect()
-}
 
 /// Named curves on one set of axes.
 type Lines<'a> = [(&'a str, Vec<(f64, f64)>)];
@@ -72,10 +58,9 @@ pub(crate) fn chart(path: &Path, panels: &[(&str, &str, &Lines)]) -> anyhow::Res
 
 /// Writes `score.svg` and `q_values.svg` next to `metrics.csv` in `run_dir`.
 pub fn plot_run(run_dir: &Path, title: &str) -> anyhow::Result<()> {
-    let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).with_context(|| format!("{}", run_dir.display()))?;
-    let (h, rows) = columns(&csv)?;
-    chart(&run_dir.join("score.svg"), &[(&format!("{title}: D4RL normalized score"), "score", &[("eval score", series(&h, &rows, "eval_score"))])])?;
-    let named = |names: &[&'static str]| -> Vec<(&'static str, Vec<(f64, f64)>)> { names.iter().map(|n| (*n, series(&h, &rows, n))).filter(|(_, s)| !s.is_empty()).collect() };
+    let m = crate::run_dir::RunDir::new(run_dir).metrics()?;
+    chart(&run_dir.join("score.svg"), &[(&format!("{title}: D4RL normalized score"), "score", &[("eval score", m.series("eval_score"))])])?;
+    let named = |names: &[&'static str]| -> Vec<(&'static str, Vec<(f64, f64)>)> { names.iter().map(|n| (*n, m.series(n))).filter(|(_, s)| !s.is_empty()).collect() };
     let q = named(&["q_in", "q_ood", "y_in", "y_ood", "y_img", "y_lmt", "gap_min", "gap_max", "v_mean", "adv_mean"]);
     // A fraction, on its own axes below the values.
     let binds = named(&["img_binds"]);

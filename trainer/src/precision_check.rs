@@ -62,7 +62,7 @@ pub fn check(run_dir: &Path, batches: usize, device: Device) -> anyhow::Result<P
     let data = Data::new(&run.transitions()?, None, device);
     let healthy = run.origin.env.healthy();
 
-    let mut rng = TrainRng::new(run.origin.seed ^ 0x0bf1);
+    let mut rng = TrainRng::stream(run.origin.seed, crate::rng::Stream::PrecisionCheck);
     let mut parts: [Vec<Tensor>; 8] = Default::default();
     for _ in 0..batches {
         let idx = rng.indices(data.n, cfg.batch_size, device);

@@ -8,12 +8,12 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 use ilq_sim::eval::mean_std;
-use serde::Deserialize;
 
 use crate::learner::Algo;
+use crate::run_dir::{self, RunDir};
 
-/// The fields of `summary.json` the report reads.
-#[derive(Deserialize)]
+/// What the report shows of a run: from its `summary.json`, or for a run in progress from its
+/// checkpoint's state.
 struct Summary {
     algorithm: Algo,
     steps: usize,
@@ -41,27 +41,14 @@ pub fn read_paper_scores(path: &Path) -> anyhow::Result<PaperScores> {
     toml::from_str(&text).with_context(|| format!("{}: expected [task] tables of `algorithm = score`", path.display()))
 }
 
-fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
-    serde_json::from_str(&std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?).with_context(|| format!("{}", path.display()))
-}
-
-/// The fields of an unfinished run's state (saved with its checkpoint) the report reads.
-#[derive(Deserialize)]
-struct Progress {
-    algorithm: Algo,
-    step: usize,
-    wall_seconds: f64,
-    eval_scores: Vec<f64>,
-}
-
 /// A finished run from its summary, or one in progress from its state, seed (the folder's
 /// `-seed<S>`) and planned steps (`config.toml`'s `run.steps`).
 fn read_run(dir: &Path) -> anyhow::Result<Run> {
-    let (summary, unfinished) = if dir.join("summary.json").is_file() {
-        (read_json::<Summary>(&dir.join("summary.json"))?, None)
+    let run = RunDir::new(dir);
+    let (summary, unfinished) = if let Some(s) = run.summary()? {
+        (Summary { algorithm: s.algorithm, steps: s.steps, seed: s.seed, final_score: s.final_score, wall_seconds: s.wall_seconds, commit: s.commit }, None)
     } else {
-        let state_path = dir.join("state.safetensors");
-        let p: Progress = crate::checkpoint::read_state(&state_path)?.with_context(|| format!("{}: missing", state_path.display()))?;
+        let p = run.state()?.with_context(|| format!("{}: missing", run.file(run_dir::STATE).display()))?;
         let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or_default();
         let seed = match name.rsplit_once("-seed").and_then(|(_, s)| s.parse().ok()) {
             Some(s) => s,
@@ -73,18 +60,11 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
         let summary = Summary { algorithm: p.algorithm, steps: p.step, seed, final_score: crate::train::final_score(&p.eval_scores), wall_seconds: p.wall_seconds, commit: "(in progress)".into() };
         (summary, Some(planned))
     };
-    let csv_path = dir.join("metrics.csv");
-    let csv = std::fs::read_to_string(&csv_path).with_context(|| format!("{}", csv_path.display()))?;
-    let mut lines = csv.lines();
-    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
-    let col = |name: &str| header.iter().position(|h| *h == name).with_context(|| format!("{}: no `{name}` column", csv_path.display()));
-    let (s, e) = (col("step")?, col("eval_score")?);
-    let curve = lines
-        .filter_map(|l| {
-            let v: Vec<&str> = l.split(',').collect();
-            Some((v.get(s)?.parse().ok()?, v.get(e)?.parse().ok()?))
-        })
-        .collect();
+    let metrics = run.metrics()?;
+    for column in ["step", "eval_score"] {
+        metrics.column(column).with_context(|| format!("{}", run.file(run_dir::METRICS).display()))?;
+    }
+    let curve = metrics.series("eval_score");
     Ok(Run { dir: dir.to_path_buf(), summary, unfinished, curve })
 }
 
@@ -98,9 +78,9 @@ fn runs(root: &Path) -> anyhow::Result<BTreeMap<String, Vec<Run>>> {
     };
     for task_dir in entries(root)? {
         let task = task_dir.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_string();
-        for run_dir in entries(&task_dir)? {
-            if run_dir.join("summary.json").is_file() || run_dir.join("state.safetensors").is_file() {
-                out.entry(task.clone()).or_default().push(read_run(&run_dir)?);
+        for folder in entries(&task_dir)? {
+            if run_dir::is_run(&folder) {
+                out.entry(task.clone()).or_default().push(read_run(&folder)?);
             }
         }
     }
@@ -286,11 +266,29 @@ pub fn splice(doc: &Path, generated: &str) -> anyhow::Result<()> {
 mod tests {
     use super::*;
 
+    /// The summary of a finished run as `ilq train` writes it.
+    fn summary(dir: &Path, algorithm: Algo, steps: usize, seed: u64, final_score: f64) {
+        std::fs::create_dir_all(dir).unwrap();
+        let s = run_dir::RunSummary {
+            algorithm,
+            env: "hopper".into(),
+            dataset: "data/hopper-medium-v2.hdf5".into(),
+            dataset_sha256: None,
+            steps,
+            seed,
+            final_score,
+            evaluations: 0,
+            eval_scores: vec![],
+            eval_seed: 1_000_003,
+            wall_seconds: 10.0,
+            commit: "abc".into(),
+        };
+        RunDir::new(dir).write_summary(&s).unwrap();
+    }
+
     fn fake_run(root: &Path, task: &str, algo: &str, seed: u64, score: f64) {
         let dir = root.join(task).join(format!("{algo}-seed{seed}"));
-        std::fs::create_dir_all(&dir).unwrap();
-        let s = serde_json::json!({"algorithm": algo, "steps": 1000, "seed": seed, "final_score": score, "wall_seconds": 10.0, "commit": "abc"});
-        std::fs::write(dir.join("summary.json"), s.to_string()).unwrap();
+        summary(&dir, serde_json::from_value(serde_json::json!(algo)).unwrap(), 1000, seed, score);
         std::fs::write(dir.join("metrics.csv"), format!("step,actor_loss,eval_score\n500,0.1,{}\n1000,0.1,{score}\n", score / 2.0)).unwrap();
     }
 
@@ -305,7 +303,7 @@ mod tests {
         // A TD3+BC run killed at step 500 of 1000.
         let dir = root.join("hopper-medium/td3bc-seed2");
         std::fs::create_dir_all(&dir).unwrap();
-        let state = serde_json::json!({"algorithm": "td3bc", "step": 500, "wall_seconds": 5.0, "eval_scores": [30.0, 40.0], "rng": {}});
+        let state = run_dir::RunState { algorithm: Algo::Td3bc, step: 500, rng: crate::rng::TrainRng::new(0).state(), optimizer_steps: vec![], wall_seconds: 5.0, eval_scores: vec![30.0, 40.0] };
         crate::checkpoint::save_with_state(&dir.join("state.safetensors"), &[("w".to_string(), tch::Tensor::from_slice(&[0.0f32]))], &state).unwrap();
         std::fs::write(dir.join("config.toml"), "alpha = 2.5\n[run]\nsteps = 1000\n").unwrap();
         std::fs::write(dir.join("metrics.csv"), "step,critic_loss,eval_score\n250,1,30\n500,1,40\n").unwrap();
@@ -322,8 +320,7 @@ mod tests {
         for (row, extra, scores) in [("fix", "", [10.0, 20.0, 30.0]), ("ood10", "ood_actions = 10\n", [40.0, 50.0, 90.0])] {
             let d = diag.join("hopper-medium").join(row);
             std::fs::create_dir_all(d.join("pretrained")).unwrap();
-            let s = serde_json::json!({"algorithm": "ilq", "steps": 15000, "seed": 0, "final_score": 0.0, "wall_seconds": 10.0, "commit": "abc"});
-            std::fs::write(d.join("summary.json"), s.to_string()).unwrap();
+            summary(&d, Algo::Ilq, 15000, 0, 0.0);
             std::fs::write(d.join("config.toml"), format!("eta = 0.9\n{extra}[run]\nsteps = 15000\n")).unwrap();
             std::fs::write(d.join("metrics.csv"), format!("step,eval_score\n5000,{}\n10000,{}\n15000,{}\n", scores[0], scores[1], scores[2])).unwrap();
             std::fs::write(d.join("pretrained/dynamics.key.json"), r#"{"config": {"targets": "next_observations"}}"#).unwrap();

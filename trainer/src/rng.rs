@@ -23,7 +23,38 @@ pub struct RngState {
     pub word_pos: String,
 }
 
+/// The independent random streams of a run, each its run seed XOR the stream's tag, so that a
+/// stage reused from the cache (or a check run after training) draws the same numbers as when
+/// it ran in line. The tags are the values the committed runs were made with.
+#[derive(Clone, Copy, Debug)]
+#[repr(u64)]
+pub enum Stream {
+    /// libtorch's global generator before the dynamics ensemble's weights are created.
+    DynamicsInit = 0x5a5a,
+    /// libtorch's global generator before the diffusion model's weights are created.
+    DiffusionInit = 0x5a5b,
+    DynamicsTraining = 0xd1ff_0000,
+    DiffusionTraining = 0xd1ff_0001,
+    BehaviorSamples = 0xd1ff_0002,
+    /// `ilq limitation-check`'s states and draws.
+    LimitationCheck = 0x11a1,
+    /// `ilq precision-check`'s batches.
+    PrecisionCheck = 0x0bf1,
+}
+
+impl Stream {
+    /// The seed of this stream for a run seeded `seed`.
+    pub fn seed(self, seed: u64) -> u64 {
+        seed ^ self as u64
+    }
+}
+
 impl TrainRng {
+    /// The generator of `stream` for a run seeded `seed`.
+    pub fn stream(seed: u64, stream: Stream) -> Self {
+        TrainRng::new(stream.seed(seed))
+    }
+
     pub fn new(seed: u64) -> Self {
         TrainRng { rng: ChaCha8Rng::seed_from_u64(seed), buf: Vec::new() }
     }

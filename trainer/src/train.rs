@@ -23,7 +23,8 @@ use crate::export::ExportedPolicy;
 use crate::ilq::{Behavior, BehaviorSamples, Ilq, IlqConfig, IlqRun};
 use crate::iql::Iql;
 use crate::learner::{Algo, AlgoConfig, Learner, RunConfig};
-use crate::rng::{RngState, TrainRng};
+use crate::rng::{RngState, Stream, TrainRng};
+use crate::run_dir::{self, RunDir, RunState, RunSummary};
 use crate::sac::Batch;
 use crate::stage_cache::{self, StageKey, Stages};
 use crate::td3bc::Td3Bc;
@@ -43,17 +44,6 @@ pub struct TrainRequest {
     /// The cache of ILQ pre-training stages shared between run folders (`stage_cache`); `None`:
     /// only the run's own `pretrained/`.
     pub pretrained_cache: Option<PathBuf>,
-}
-
-/// Where a run is: saved with its checkpoint, in `state.safetensors`'s metadata.
-#[derive(Serialize, Deserialize)]
-pub(crate) struct RunState {
-    algorithm: Algo,
-    step: usize,
-    rng: RngState,
-    pub(crate) optimizer_steps: Vec<i64>,
-    wall_seconds: f64,
-    eval_scores: Vec<f64>,
 }
 
 /// `run.json`: what a run was started on, so `ilq train --resume DIR` needs nothing else and a
@@ -170,7 +160,7 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
     std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
 
     // Weight initialisation draws from libtorch's global generator: seed it first.
-    tch::manual_seed(req.seed as i64 ^ 0x5a5a);
+    tch::manual_seed(Stream::DynamicsInit.seed(req.seed) as i64);
     let mut dynamics = Dynamics::new(cfg.dynamics.clone(), o, a, req.device);
     // The targets are part of the key: ensembles fitted before 2026-12-16 learnt the resets after
     // terminal rows as successors and are not reused.
@@ -182,7 +172,7 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
         let rows = transitions.for_dynamics();
         eprintln!("pre-training the dynamics ensemble ({} transitions, successors from {}) ...", rows.len(), transitions.dynamics_targets());
         let epochs = EpochCheckpoint { dir: dir.to_path_buf(), key: serde_json::to_value(&dyn_key)? };
-        let report: DynamicsReport = dynamics.train(&rows, &mut TrainRng::new(req.seed ^ 0xd1ff_0000), req.progress, Some(&epochs))?;
+        let report: DynamicsReport = dynamics.train(&rows, &mut TrainRng::stream(req.seed, Stream::DynamicsTraining), req.progress, Some(&epochs))?;
         dynamics.save(&dir.join("dynamics.safetensors"))?;
         crate::atomic::write_json(&dir.join("dynamics.json"), &report)?;
         crate::atomic::write_json(&dir.join("dynamics.key.json"), &dyn_key)?;
@@ -202,7 +192,7 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
         eprintln!("reusing the behavior samples in {}", dir.display());
         return Ok((dynamics, Behavior::Stored(t.get("samples", &[data.n as i64, cfg.m_samples as i64, a])?.to_device(req.device))));
     }
-    tch::manual_seed(req.seed as i64 ^ 0x5a5b);
+    tch::manual_seed(Stream::DiffusionInit.seed(req.seed) as i64);
     let mut diffusion = DiffusionBehavior::new(cfg.diffusion.clone(), o, a, req.device);
     if stages.find(&stage_cache::DIFFUSION, &diff_key) {
         diffusion.load(&dir.join("diffusion.safetensors"))?;
@@ -216,7 +206,7 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
     }
 
     // The behavior model is frozen from here on: sample its M actions per state once.
-    let samples = diffusion.sample_per_state(&data.obs, cfg.m_samples, &mut TrainRng::new(req.seed ^ 0xd1ff_0002));
+    let samples = diffusion.sample_per_state(&data.obs, cfg.m_samples, &mut TrainRng::stream(req.seed, Stream::BehaviorSamples));
     checkpoint::save(&samples_path, &[("samples".to_string(), samples.shallow_clone())], &Default::default())?;
     crate::atomic::write_json(&dir.join("behavior_samples.key.json"), &samples_key)?;
     stages.share(&stage_cache::SAMPLES, &samples_key);
@@ -227,7 +217,7 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
 fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior, data: &Data, (seed, device, progress): (u64, Device, bool), checkpoints: DiffusionCheckpoints) -> anyhow::Result<()> {
     let cfg = diffusion.cfg.clone();
     let partial = dir.join("diffusion-partial.safetensors");
-    let mut rng = TrainRng::new(seed ^ 0xd1ff_0001);
+    let mut rng = TrainRng::stream(seed, Stream::DiffusionTraining);
     let mut step = 0;
     if let Some(p) = checkpoint::read_state::<DiffusionProgress>(&partial)?.filter(|p| p.key == key) {
         diffusion.load_state(&Tensors::load(&partial)?, &p.optimizer_steps)?;
@@ -294,15 +284,6 @@ fn learner(req: &TrainRequest, dataset_sha256: &str, data: &Data, transitions: &
     })
 }
 
-/// The data rows of `metrics.csv` text whose step is at most `step`.
-fn metrics_up_to(text: &str, step: usize) -> String {
-    text.lines()
-        .skip(1)
-        .filter(|l| l.split(',').next().and_then(|s| s.parse::<usize>().ok()).is_some_and(|s| s <= step))
-        .map(|l| format!("{l}\n"))
-        .collect()
-}
-
 /// The final score as the paper reports it: the mean of the last 10 evaluations.
 pub fn final_score(scores: &[f64]) -> f64 {
     let tail = &scores[scores.len().saturating_sub(10)..];
@@ -339,8 +320,9 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
     let cfg = &req.config;
     let algo = cfg.algo();
     let config_path = req.out.join("config.toml");
-    let state_path = req.out.join("state.safetensors");
-    let saved_state: Option<RunState> = checkpoint::read_state(&state_path)?;
+    let dir = RunDir::new(&req.out);
+    let state_path = dir.file(run_dir::STATE);
+    let saved_state = dir.state()?;
     if let Some(st) = &saved_state {
         if st.algorithm != algo {
             bail!("{}: the run was started with --algo {}, not {algo}", req.out.display(), st.algorithm);
@@ -373,7 +355,7 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
     }
     // Finished before: nothing to load or train, and its summary (the commit and wall time that
     // trained it) stays as it is.
-    if let Some(st) = saved_state.as_ref().filter(|st| st.step >= run.steps && req.out.join("summary.json").is_file()) {
+    if let Some(st) = saved_state.as_ref().filter(|st| st.step >= run.steps && dir.file(run_dir::SUMMARY).is_file()) {
         return Ok(final_score(&st.eval_scores));
     }
     let raw = D4rlData::read(&req.dataset, Some(req.env))?;
@@ -410,10 +392,10 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         (step, wall_before, scores) = (st.step, st.wall_seconds, st.eval_scores);
         eprintln!("resuming {} at step {step}", req.out.display());
     }
-    let metrics_path = req.out.join("metrics.csv");
+    let metrics_path = dir.file(run_dir::METRICS);
     let header = format!("step,{},steps_per_s,eval_return,eval_score\n", names.join(","));
     // Rows a killed run logged after its last checkpoint are logged again by the resume.
-    let kept = std::fs::read_to_string(&metrics_path).map(|text| metrics_up_to(&text, step)).unwrap_or_default();
+    let kept = std::fs::read_to_string(&metrics_path).map(|text| run_dir::metrics_lines_up_to(&text, step)).unwrap_or_default();
     crate::atomic::write(&metrics_path, (header + &kept).as_bytes())?;
     let mut metrics = std::fs::OpenOptions::new().append(true).open(&metrics_path)?;
     let policy_prefix = req.out.join("policy");
@@ -467,11 +449,20 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
     }
     bar.finish();
     let final_score = final_score(&scores);
-    crate::atomic::write_json(&req.out.join("summary.json"), &serde_json::json!({
-        "algorithm": algo.name(), "env": req.env.name(), "dataset": req.dataset.display().to_string(), "dataset_sha256": dataset_sha256, "steps": step, "seed": req.seed,
-        "final_score": final_score, "evaluations": scores.len(), "eval_scores": scores, "eval_seed": req.seed.wrapping_add(EVAL_SEED_OFFSET),
-        "wall_seconds": wall_before + t0.elapsed().as_secs_f64(), "commit": crate::export::COMMIT,
-    }))?;
+    dir.write_summary(&RunSummary {
+        algorithm: algo,
+        env: req.env.name().into(),
+        dataset: req.dataset.clone(),
+        dataset_sha256: Some(dataset_sha256.to_string()),
+        steps: step,
+        seed: req.seed,
+        final_score,
+        evaluations: scores.len(),
+        eval_seed: req.seed.wrapping_add(EVAL_SEED_OFFSET),
+        eval_scores: scores,
+        wall_seconds: wall_before + t0.elapsed().as_secs_f64(),
+        commit: crate::export::COMMIT.into(),
+    })?;
     Ok(final_score)
 }
 
@@ -545,24 +536,15 @@ pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
     if !dir.is_dir() {
         bail!("{}: no such folder (expected the --out folder of `ilq train`)", dir.display());
     }
-    let summary = dir.join("summary.json");
-    if let Ok(text) = std::fs::read_to_string(&summary) {
-        #[derive(Deserialize)]
-        struct Summary {
-            steps: usize,
-            final_score: f64,
-        }
-        let s: Summary = serde_json::from_str(&text).with_context(|| format!("{}: expected {{steps, final_score, ...}}", summary.display()))?;
+    let run = RunDir::new(dir);
+    if let Some(s) = run.summary()? {
         return Ok(Progress::Finished { steps: s.steps, final_score: s.final_score });
     }
     let Some(origin) = RunOrigin::read(dir)? else { return Ok(Progress::Starting) };
     let cfg = AlgoConfig::read(origin.algorithm, &dir.join("config.toml"))?;
-    if let Some(st) = checkpoint::read_state::<RunState>(&dir.join("state.safetensors"))? {
+    if let Some(st) = run.state()? {
         // The last logged interval's speed: the `steps_per_s` column of metrics.csv's last row.
-        let metrics = std::fs::read_to_string(dir.join("metrics.csv")).unwrap_or_default();
-        let mut lines = metrics.lines();
-        let col = lines.next().and_then(|h| h.split(',').position(|c| c == "steps_per_s"));
-        let steps_per_s = col.and_then(|c| lines.last()?.split(',').nth(c)?.parse().ok());
+        let steps_per_s = run.metrics().ok().and_then(|m| m.last("steps_per_s"));
         return Ok(Progress::Training { step: st.step, steps: cfg.run().steps, steps_per_s });
     }
     let pre = dir.join("pretrained");

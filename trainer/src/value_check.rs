@@ -115,7 +115,7 @@ fn check_trace(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Res
     // The twin critics as the learners build them; loading checks every shape.
     let vs = VarStore::new(Device::Cpu);
     let net = crate::actor_critic::twin_critic(&vs, o as i64, a as i64, hidden, layer_norm);
-    Tensors::load(&run_dir.join("state.safetensors"))?.load_into(&vs, "critic.")?;
+    Tensors::load(&run_dir.join(crate::run_dir::STATE))?.load_into(&vs, "critic.")?;
     // The critics see states as the policy does: normalised by the statistics it was exported with.
     let policy = Tensors::load(&run_dir.join("policy.safetensors"))?;
     let (mean, std) = (policy.get("obs_mean", &[o as i64])?, policy.get("obs_std", &[o as i64])?);

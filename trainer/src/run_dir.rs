@@ -1,0 +1,169 @@
+//! The files of a run folder that its writer (`train`) and its readers (`ilq progress`, the
+//! report, the plots, the checks) share, each with one type: the checkpoint's state
+//! ([`RunState`], in `state.safetensors`'s metadata), `metrics.csv` ([`Metrics`], columns by
+//! name) and `summary.json` ([`RunSummary`]).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use serde::{Deserialize, Serialize};
+
+use crate::learner::Algo;
+use crate::rng::RngState;
+
+pub const STATE: &str = "state.safetensors";
+pub const METRICS: &str = "metrics.csv";
+pub const SUMMARY: &str = "summary.json";
+
+/// Where a run is: saved with its checkpoint, in `state.safetensors`'s metadata.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunState {
+    pub algorithm: Algo,
+    pub step: usize,
+    pub rng: RngState,
+    pub optimizer_steps: Vec<i64>,
+    pub wall_seconds: f64,
+    pub eval_scores: Vec<f64>,
+}
+
+/// `summary.json`, written once a run has finished.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunSummary {
+    pub algorithm: Algo,
+    pub env: String,
+    pub dataset: PathBuf,
+    /// Absent in runs finished before the dataset's hash was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dataset_sha256: Option<String>,
+    pub steps: usize,
+    pub seed: u64,
+    /// The mean of the last 10 evaluations (the paper's final score).
+    pub final_score: f64,
+    pub evaluations: usize,
+    pub eval_scores: Vec<f64>,
+    pub eval_seed: u64,
+    pub wall_seconds: f64,
+    pub commit: String,
+}
+
+/// A run folder.
+#[derive(Clone, Debug)]
+pub struct RunDir {
+    pub path: PathBuf,
+}
+
+impl RunDir {
+    pub fn new(path: impl Into<PathBuf>) -> RunDir {
+        RunDir { path: path.into() }
+    }
+
+    pub fn file(&self, name: &str) -> PathBuf {
+        self.path.join(name)
+    }
+
+    /// The checkpoint's state, `None` before the first checkpoint.
+    pub fn state(&self) -> anyhow::Result<Option<RunState>> {
+        Ok(crate::checkpoint::read_state(&self.file(STATE))?)
+    }
+
+    /// `summary.json`, `None` while the run has not finished.
+    pub fn summary(&self) -> anyhow::Result<Option<RunSummary>> {
+        let path = self.file(SUMMARY);
+        match std::fs::read_to_string(&path) {
+            Ok(text) => Ok(Some(serde_json::from_str(&text).with_context(|| format!("{}: expected the summary `ilq train` writes", path.display()))?)),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e).with_context(|| format!("{}", path.display())),
+        }
+    }
+
+    /// Writes `summary.json` atomically.
+    pub fn write_summary(&self, summary: &RunSummary) -> anyhow::Result<()> {
+        Ok(crate::atomic::write_json(&self.file(SUMMARY), summary)?)
+    }
+
+    pub fn metrics(&self) -> anyhow::Result<Metrics> {
+        let path = self.file(METRICS);
+        Metrics::parse(&std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?).with_context(|| format!("{}", path.display()))
+    }
+}
+
+/// `metrics.csv`: a header of column names (`step` first) and one row per evaluation.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Metrics {
+    pub header: Vec<String>,
+    /// The cells as numbers; an empty or unparsable cell is NaN.
+    pub rows: Vec<Vec<f64>>,
+}
+
+impl Metrics {
+    pub fn parse(text: &str) -> anyhow::Result<Metrics> {
+        let mut lines = text.lines();
+        let header: Vec<String> = lines.next().context("empty: expected a header line")?.split(',').map(String::from).collect();
+        let rows = lines.map(|l| l.split(',').map(|v| v.parse().unwrap_or(f64::NAN)).collect()).collect();
+        Ok(Metrics { header, rows })
+    }
+
+    /// The index of column `name`.
+    pub fn column(&self, name: &str) -> anyhow::Result<usize> {
+        self.header.iter().position(|h| h == name).with_context(|| format!("no `{name}` column"))
+    }
+
+    /// `(step, value)` of column `name` on the rows where both are finite; empty without the column.
+    pub fn series(&self, name: &str) -> Vec<(f64, f64)> {
+        let (Ok(x), Ok(y)) = (self.column("step"), self.column(name)) else { return vec![] };
+        self.rows.iter().filter_map(|r| Some((*r.get(x)?, *r.get(y)?))).filter(|(s, v)| s.is_finite() && v.is_finite()).collect()
+    }
+
+    /// The value of column `name` in the last row.
+    pub fn last(&self, name: &str) -> Option<f64> {
+        let c = self.column(name).ok()?;
+        self.rows.last()?.get(c).copied().filter(|v| v.is_finite())
+    }
+}
+
+/// The data lines of `metrics.csv` text whose step is at most `step` (what a resume keeps of the
+/// rows a killed run logged), each with its newline.
+pub fn metrics_lines_up_to(text: &str, step: usize) -> String {
+    text.lines()
+        .skip(1)
+        .filter(|l| l.split(',').next().and_then(|s| s.parse::<usize>().ok()).is_some_and(|s| s <= step))
+        .map(|l| format!("{l}\n"))
+        .collect()
+}
+
+/// Whether `dir` looks like a run folder (a summary or a checkpoint).
+pub fn is_run(dir: &Path) -> bool {
+    dir.join(SUMMARY).is_file() || dir.join(STATE).is_file()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn metrics_columns_by_name_with_missing_cells_as_nan() {
+        let m = Metrics::parse("step,q,eval_score\n100,1.5,\n200,2.5,7\n").unwrap();
+        assert_eq!(m.series("eval_score"), [(200.0, 7.0)]);
+        assert_eq!(m.series("q"), [(100.0, 1.5), (200.0, 2.5)]);
+        assert!(m.series("absent").is_empty());
+        assert_eq!(m.last("eval_score"), Some(7.0));
+        assert!(m.column("absent").unwrap_err().to_string().contains("no `absent` column"));
+        assert_eq!(metrics_lines_up_to("step,q\n100,1\n200,2\n300,3\n", 200), "100,1\n200,2\n");
+        assert!(Metrics::parse("").is_err());
+    }
+
+    #[test]
+    fn summaries_without_the_dataset_hash_still_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = RunDir::new(dir.path());
+        assert_eq!(run.summary().unwrap(), None);
+        let old = r#"{"algorithm": "bc", "commit": "abc", "dataset": "d.hdf5", "env": "hopper", "eval_scores": [1.0], "eval_seed": 7, "evaluations": 1, "final_score": 1.0, "seed": 0, "steps": 10, "wall_seconds": 2.0}"#;
+        std::fs::write(run.file(SUMMARY), old).unwrap();
+        let s = run.summary().unwrap().unwrap();
+        assert_eq!((s.algorithm, s.dataset_sha256.as_deref(), s.steps), (Algo::Bc, None, 10));
+        run.write_summary(&s).unwrap();
+        assert_eq!(run.summary().unwrap().unwrap(), s, "written back the same");
+        std::fs::write(run.file(SUMMARY), "{}").unwrap();
+        assert!(format!("{:#}", run.summary().unwrap_err()).contains("summary.json: expected the summary"));
+    }
+}
