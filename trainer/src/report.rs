@@ -195,6 +195,12 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
     std::fs::create_dir_all(plots_dir).with_context(|| format!("{}", plots_dir.display()))?;
     let dir = |task: &str, row: &str| root.join(task).join(row);
     let base = tasks.iter().find_map(|t| config_of(&dir(t, &rows[0])).ok()).with_context(|| format!("{}: no run of the first row, {}", root.display(), rows[0]))?;
+    let defaults = {
+        let v: toml::Value = toml::from_str(&crate::learner::AlgoConfig::default_for(Algo::Ilq).to_toml()).context("ILQ's default config")?;
+        let mut out = BTreeMap::new();
+        flatten("", &v, &mut out);
+        out
+    };
     let mut md = format!("| row | config against `{}` | dynamics fitted to | {} |\n|---|---|---|{}\n", rows[0], tasks.join(" | "), "---|".repeat(tasks.len()));
     let mut curves: BTreeMap<&str, Vec<Curve>> = BTreeMap::new();
     let (mut evals, mut loops) = (String::new(), String::new());
@@ -208,7 +214,9 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
             };
             if changes.is_none() {
                 let c = config_of(&d)?;
-                let diff: Vec<String> = c.iter().filter(|(k, v)| base.get(*k) != Some(v)).map(|(k, v)| format!("{k} = {v}")).collect();
+                // A field the reference's file predates counts as the default it ran with.
+                let reference = |k: &String| base.get(k).or_else(|| defaults.get(k));
+                let diff: Vec<String> = c.iter().filter(|(k, v)| reference(k) != Some(v)).map(|(k, v)| format!("{k} = {v}")).collect();
                 changes = Some(if diff.is_empty() { "–".to_string() } else { diff.join(", ") });
                 fitted = Some(fitted_to(&d));
             }
@@ -317,7 +325,8 @@ mod tests {
 
         // The diagnosis: rows are variant folders, compared by config and scored up to a step.
         let diag = root.join("diagnosis");
-        for (row, extra, scores) in [("fix", "", [10.0, 20.0, 30.0]), ("ood10", "ood_actions = 10\n", [40.0, 50.0, 90.0])] {
+        // `same`: a field newer than the reference's file, at its default, is no difference.
+        for (row, extra, scores) in [("fix", "", [10.0, 20.0, 30.0]), ("ood10", "ood_actions = 10\n", [40.0, 50.0, 90.0]), ("same", "critic_layer_norm = false\n", [1.0, 2.0, 3.0])] {
             let d = diag.join("hopper-medium").join(row);
             std::fs::create_dir_all(d.join("pretrained")).unwrap();
             summary(&d, Algo::Ilq, 15000, 0, 0.0);
@@ -325,7 +334,8 @@ mod tests {
             std::fs::write(d.join("metrics.csv"), format!("step,eval_score\n5000,{}\n10000,{}\n15000,{}\n", scores[0], scores[1], scores[2])).unwrap();
             std::fs::write(d.join("pretrained/dynamics.key.json"), r#"{"config": {"targets": "next_observations"}}"#).unwrap();
         }
-        let md = diagnosis(&diag, &["fix".into(), "ood10".into(), "absent".into()], 10000, &root.join("plots-diag")).unwrap();
+        let md = diagnosis(&diag, &["fix".into(), "ood10".into(), "same".into(), "absent".into()], 10000, &root.join("plots-diag")).unwrap();
+        assert!(md.contains("| same | – | next_observations | 1.5 |"), "{md}");
         assert!(md.contains("| fix | – | next_observations | 15.0 |"), "{md}");
         assert!(md.contains("| ood10 | ood_actions = 10 | next_observations | 45.0 |"), "{md}");
         assert!(md.contains("| absent | – | – | – |"), "{md}");
