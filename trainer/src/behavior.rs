@@ -203,6 +203,13 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
             writeln!(log, "{step},{wall:.1},{rm:.3},{rs:.3},{sm:.3},{train_episodes},{recent:.3},{cl:.5},{al:.5},{alpha:.5},{q:.3},{sps:.1}")?;
             bar.set_message(format!("eval return {rm:.0} (score {sm:.1})"));
             interval_start = (Instant::now(), step);
+            // Each interval between checkpoints starts a fresh episode from an env seeded by
+            // its step, as a run resumed at this checkpoint does: a resume is then exact.
+            if step > 0 && step < cfg.total_steps {
+                env = Env::new(cfg.env, mjcf_dir, cfg.seed ^ step as u64)?;
+                obs = to_f32(env.obs());
+                ep_return = 0.0;
+            }
         }
         if step >= cfg.total_steps {
             break;

@@ -309,3 +309,37 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
     }
     assert!(!killed.join("pretrained/dynamics-partial.safetensors").exists() && !killed.join("pretrained/diffusion-partial.safetensors").exists());
 }
+
+/// Behavior training (`ilq behavior train`, online SAC) killed with SIGKILL at moments spread
+/// over the run, rerun each time, ends with the uninterrupted run's actors and learner state.
+#[test]
+fn behavior_training_killed_then_rerun_ends_as_an_uninterrupted_run() {
+    let guard = fresh_dir("kill-behavior");
+    let dir = guard.path();
+    let args = |out: &std::path::Path| {
+        ["--threads", "1", "behavior", "train", "--env", "hopper", "--steps", "600", "--checkpoint-every", "200", "--learning-starts", "100", "--seed", "3", "--quiet", "--out", out.to_str().unwrap()].map(String::from)
+    };
+    let straight = dir.join("straight");
+    let t0 = std::time::Instant::now();
+    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&straight)).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let whole = t0.elapsed();
+    let killed = dir.join("killed");
+    for frac in [0.2, 0.45, 0.7] {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).stderr(std::process::Stdio::null()).spawn().unwrap();
+        std::thread::sleep(whole.mul_f64(frac));
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for f in ["actor-0000200.safetensors", "actor-0000400.safetensors", "actor-0000600.safetensors", "state.safetensors"] {
+        let load = |run: &std::path::Path| ilq_trainer::checkpoint::Tensors::load(&run.join(f)).unwrap_or_else(|e| panic!("{}: {e}", run.join(f).display()));
+        let (a, b) = (load(&killed), load(&straight));
+        let names = |t: &ilq_trainer::checkpoint::Tensors| t.tensors.keys().cloned().collect::<std::collections::BTreeSet<_>>();
+        assert_eq!(names(&a), names(&b), "{f}");
+        for (name, t) in &a.tensors {
+            assert!(t.equal(&b.tensors[name]), "{f}: {name} differs after the kills");
+        }
+    }
+}
