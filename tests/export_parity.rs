@@ -121,3 +121,31 @@ fn an_exported_policy_scores_what_the_trainer_measured() {
         }
     }
 }
+
+/// Every committed policy (models/*.safetensors, the behavior actors, and models/ilq/*, the
+/// published ILQ actors) loads in the runtime and its `.onnx` sibling in ONNX Runtime, and the
+/// two compute the same actions to 1e-5 on 200 observations spread over [-3, 3].
+#[test]
+fn every_committed_policy_runs_the_same_in_both_formats() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut checked = Vec::new();
+    for folder in ["models", "models/ilq"] {
+        let mut files: Vec<_> = std::fs::read_dir(root.join(folder)).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "safetensors")).collect();
+        files.sort();
+        for st in files {
+            let env_name = ilq_sim::backends::exported_metadata(&st).unwrap()["env"].clone();
+            let env: EnvKind = env_name.parse().unwrap();
+            let mut rt = RuntimePolicy::load(&st, env).unwrap();
+            let mut onnx = OnnxPolicy::load(&st.with_extension("onnx"), env).unwrap();
+            let (mut a, mut b) = (vec![0.0f64; env.act_dim()], vec![0.0f64; env.act_dim()]);
+            for i in 0..200 {
+                let obs: Vec<f64> = (0..env.obs_dim()).map(|j| ((i * 31 + j * 7) as f64 * 0.173).sin() * 3.0).collect();
+                rt.act(&obs, &mut a).unwrap();
+                onnx.act(&obs, &mut b).unwrap();
+                assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-5), "{}: runtime {a:?}, ONNX Runtime {b:?}", st.display());
+            }
+            checked.push(st.file_stem().unwrap().to_string_lossy().into_owned());
+        }
+    }
+    assert!(checked.len() >= 10, "the six behavior actors and four ILQ policies: {checked:?}");
+}
