@@ -24,6 +24,7 @@ pub struct BcConfig {
     pub batch_size: usize,
     /// Normalise states by the dataset's mean and std (true, as TD3+BC's BC).
     pub normalize_states: bool,
+    /// The run's schedule (the `[run]` table).
     pub run: RunConfig,
 }
 

@@ -24,6 +24,7 @@ use crate::sac::{Sac, SacConfig};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BehaviorConfig {
+    /// The env SAC interacts with.
     pub env: EnvKind,
     /// Environment steps (one gradient update per step after `learning_starts`).
     pub total_steps: usize,
@@ -33,8 +34,11 @@ pub struct BehaviorConfig {
     pub checkpoint_every: usize,
     /// Deterministic evaluation episodes per checkpoint.
     pub eval_episodes: usize,
+    /// Transitions the replay buffer holds (the oldest are replaced).
     pub replay_capacity: usize,
+    /// Seeds the networks, the env and every random draw of the run.
     pub seed: u64,
+    /// The SAC learner (rlkit's sizes and rates).
     pub sac: SacConfig,
 }
 

@@ -18,8 +18,9 @@ use crate::rng::TrainRng;
 pub struct DiffusionConfig {
     /// Diffusion steps K (5).
     pub steps: usize,
-    /// "vp" schedule bounds (0.1, 10).
+    /// Lower bound of the "vp" variance schedule (0.1).
     pub beta_min: f64,
+    /// Upper bound of the "vp" variance schedule (10).
     pub beta_max: f64,
     /// Hidden width of the 3 Mish layers of the noise-prediction network (256).
     pub hidden: i64,

@@ -22,25 +22,32 @@ pub struct DynamicsConfig {
     pub members: i64,
     /// Members used for prediction, those with the lowest holdout MSE (5).
     pub elites: usize,
-    /// Hidden width (200) and number of hidden layers (4), swish activations.
+    /// Hidden width of each member (200), swish activations.
     pub hidden: i64,
+    /// Hidden layers of each member (4).
     pub hidden_layers: usize,
     /// L2 weight decay per layer, input to output (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4).
     pub weight_decay: Vec<f64>,
     /// Adam learning rate (1e-3).
     pub lr: f64,
+    /// Minibatch size of each member (256).
     pub batch_size: usize,
-    /// Holdout: this fraction of the data, at most `max_holdout` samples (0.2, 1000).
+    /// Holdout: this fraction of the data (0.2), at most `max_holdout` samples.
     pub holdout_ratio: f64,
+    /// The holdout's size cap (1000).
     pub max_holdout: usize,
-    /// Epoch budget (40, ILQ paper) and early stopping: stop after `patience` epochs in which no
-    /// member improved its holdout MSE by more than `min_improvement` (relative; 5, 1%).
+    /// Epoch budget (40, ILQ paper).
     pub max_epochs: usize,
+    /// Early stopping after this many epochs in a row in which no member improved its holdout
+    /// MSE by more than `min_improvement` (5).
     pub patience: usize,
+    /// The relative holdout improvement that counts (1%).
     pub min_improvement: f64,
-    /// Initial log-variance bounds (0.5, -10) and the weight of their penalty (0.01).
+    /// Initial upper bound of the predicted log-variance (0.5; learnt, penalised).
     pub max_logvar_init: f64,
+    /// Initial lower bound of the predicted log-variance (-10; learnt, penalised).
     pub min_logvar_init: f64,
+    /// Weight of the log-variance bounds' penalty in the loss (0.01).
     pub logvar_bound_coef: f64,
 }
 

@@ -94,8 +94,9 @@ pub struct IlqConfig {
     pub alpha_lr: f64,
     /// Entropy target; `None` means -act_dim (SAC).
     pub target_entropy: Option<f64>,
-    /// Discount gamma (0.99) and target update rate tau (0.005).
+    /// Discount gamma (0.99).
     pub gamma: f64,
+    /// Target-critic update rate tau (0.005).
     pub tau: f64,
     /// Minibatch size (256).
     pub batch_size: usize,
@@ -117,8 +118,11 @@ pub struct IlqConfig {
     pub cosine_schedule: bool,
     /// Layer normalisation in the critics' hidden layers (false; the paper does not say).
     pub critic_layer_norm: bool,
+    /// The run's schedule (the `[run]` table).
     pub run: RunConfig,
+    /// The dynamics ensemble of the imagined step (the `[dynamics]` table).
     pub dynamics: DynamicsConfig,
+    /// The behavior diffusion model of the limitation value (Eq. 8, the `[diffusion]` table).
     pub diffusion: DiffusionConfig,
 }
 

@@ -27,19 +27,23 @@ pub struct IqlConfig {
     pub temperature: f64,
     /// Hidden widths of the actor, the value and each critic (256, 256).
     pub hidden: Vec<i64>,
-    /// Learning rates (3e-4 each).
+    /// Actor learning rate (3e-4).
     pub actor_lr: f64,
+    /// Critic learning rate (3e-4).
     pub critic_lr: f64,
+    /// Value-network learning rate (3e-4).
     pub value_lr: f64,
     /// Cosine decay of the actor's learning rate over the run (true).
     pub actor_cosine_schedule: bool,
-    /// Discount (0.99) and target-critic update rate (0.005).
+    /// Discount (0.99).
     pub gamma: f64,
+    /// Target-critic update rate (0.005).
     pub tau: f64,
     /// Scale rewards by 1000 / (max - min episode return) of the dataset (true).
     pub scale_rewards: bool,
     /// Minibatch size (256).
     pub batch_size: usize,
+    /// The run's schedule (the `[run]` table).
     pub run: RunConfig,
 }
 

@@ -23,13 +23,12 @@ use crate::td3bc::Td3BcConfig;
 pub struct RunConfig {
     /// Gradient steps (1e6, as every paper here).
     pub steps: usize,
-    /// Closed-loop evaluation every this many steps (5000) with this many deterministic
-    /// episodes (10).
+    /// Closed-loop evaluation every this many steps (5000).
     pub eval_every: usize,
+    /// Deterministic episodes per evaluation (10).
     pub eval_episodes: usize,
     /// A checkpoint also this many minutes after the last one (5), so that a run killed between
-    /// evaluations loses minutes, not up to `eval_every` steps (a run shorter than that used to
-    /// start over from zero).
+    /// evaluations loses minutes, not up to `eval_every` steps.
     pub checkpoint_minutes: f64,
 }
 

@@ -22,14 +22,17 @@ pub struct Td3BcConfig {
     pub alpha: f64,
     /// Hidden widths of the actor and each critic (256, 256).
     pub hidden: Vec<i64>,
-    /// Learning rates (3e-4, 3e-4).
+    /// Actor learning rate (3e-4).
     pub actor_lr: f64,
+    /// Critic learning rate (3e-4).
     pub critic_lr: f64,
-    /// Discount (0.99) and target update rate (0.005).
+    /// Discount (0.99).
     pub gamma: f64,
+    /// Target update rate (0.005).
     pub tau: f64,
-    /// Target policy smoothing: noise std and clip (0.2, 0.5).
+    /// Target policy smoothing: the std of its noise (0.2).
     pub policy_noise: f64,
+    /// Target policy smoothing: the noise's clip (0.5).
     pub noise_clip: f64,
     /// Actor and target updates every this many critic updates (2).
     pub policy_freq: usize,
@@ -37,6 +40,7 @@ pub struct Td3BcConfig {
     pub batch_size: usize,
     /// Normalise states by the dataset's mean and std + 1e-3 (true).
     pub normalize_states: bool,
+    /// The run's schedule (the `[run]` table).
     pub run: RunConfig,
 }
 
