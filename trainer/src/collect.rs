@@ -62,9 +62,9 @@ impl FromStr for Level {
 
 /// Makes a regenerated dataset's bytes the same on every x86 CPU. MKL (libtorch's GEMM) and
 /// ATen pick their kernels by the CPU's instruction set, and AVX2 and AVX-512 sums differ in the
-/// last bits: the same command gave another file, with another sha256, on the next session's
-/// machine, and an ILQ run's pre-training checkpoints (keyed by it) started over. Collection is
-/// 21-46% slower for it. Call it before libtorch's first operation; it overrides the
+/// last bits: unpinned, the same command gives another file, with another sha256, on another
+/// CPU, and an ILQ run's pre-training checkpoints (keyed by it) start over. Collection is 21-46%
+/// slower for it. Call it before libtorch's first operation; it overrides the
 /// caller's `MKL_CBWR` and `ATEN_CPU_CAPABILITY`, since the bytes are what a dataset is.
 pub fn pin_cpu_kernels() {
     // SAFETY: called at the start of `main`, before any other thread exists.

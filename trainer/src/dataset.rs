@@ -192,7 +192,7 @@ fn check_floats<T: Copy + Into<f64>>(path: &Path, key: &str, a: &Array<T>, rows:
     Ok((n, w))
 }
 
-/// Flags of shape `(rows,)` or `(rows, 1)`, each 0 or 1 (0.5 or 2 used to be read as true).
+/// Flags of shape `(rows,)` or `(rows, 1)`, each 0 or 1 (0.5 or 2 is refused, not read as true).
 fn check_flags(path: &Path, key: &str, a: &Array<f64>, rows: usize) -> Result<Vec<bool>, DatasetError> {
     if !(a.shape == [rows] || a.shape == [rows, 1]) || a.values.len() != rows {
         return Err(shape_err(path, key, a.shape.clone(), format!("({rows},) like `rewards`")));
@@ -333,7 +333,7 @@ impl D4rlData {
     pub fn from_arrays(path: &Path, a: Arrays, env: Option<EnvKind>) -> Result<D4rlData, DatasetError> {
         let want = |d: Option<usize>| Some(d.unwrap_or(0));
         let (n, obs_dim) = check_floats(path, "observations", &a.observations, None, want(env.map(|e| e.obs_dim())))?;
-        // An empty file used to pass, and its statistics came out as min inf, max -inf.
+        // Refused: nothing can be trained on it, and its statistics would be min inf, max -inf.
         if n == 0 {
             return Err(DatasetError::Shape { path: path.into(), key: "observations".into(), got: vec![0, obs_dim], expected: "at least one row".into() });
         }

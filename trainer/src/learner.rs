@@ -60,8 +60,8 @@ pub fn widths(hidden: &[i64]) -> (bool, String) {
     )
 }
 
-/// The check of learning rates: finite and positive (`lr = inf` used to train into non-finite
-/// weights).
+/// The check of learning rates: finite and positive (`lr = inf` trains into non-finite weights,
+/// which would be blamed on the exported file only at the first evaluation).
 pub fn learning_rates(rates: &[(&str, f64)]) -> (bool, String) {
     let bad = rates.iter().find(|(_, r)| !(r.is_finite() && *r > 0.0));
     (bad.is_none(), bad.map_or_else(String::new, |(name, r)| format!("{name} = {r}: expected a finite positive learning rate")))

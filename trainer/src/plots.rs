@@ -80,7 +80,7 @@ mod tests {
         assert!(svg.contains("<svg") && svg.contains("eval score"));
         let q = std::fs::read_to_string(dir.join("q_values.svg")).unwrap();
         assert!(q.contains("y_lmt") && !q.contains("fraction of OOD rows"), "runs logged before img_binds get one panel");
-        // ILQ's metrics since 2026-12-16: the targets' means, and which side of the min binds.
+        // ILQ's metrics with the targets' means and which side of the min binds.
         std::fs::write(dir.join("metrics.csv"), "step,q_in,y_in,y_ood,y_img,y_lmt,img_binds,eval_score\n100,1,2,3,4,5,0.25,5.5\n200,2,3,4,5,6,0.5,7\n").unwrap();
         super::plot_run(&dir, "test").unwrap();
         let q = std::fs::read_to_string(dir.join("q_values.svg")).unwrap();

@@ -162,8 +162,8 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
     // Weight initialisation draws from libtorch's global generator: seed it first.
     tch::manual_seed(Stream::DynamicsInit.seed(req.seed) as i64);
     let mut dynamics = Dynamics::new(cfg.dynamics.clone(), o, a, req.device);
-    // The targets are part of the key: ensembles fitted before 2026-12-16 learnt the resets after
-    // terminal rows as successors and are not reused.
+    // The targets are part of the key: an ensemble fitted to the next rows (a terminal row's is
+    // the next episode's reset) is never reused for one fitted to the true successors.
     let dyn_key = key(serde_json::json!({ "model": &cfg.dynamics, "targets": transitions.dynamics_targets() }));
     if stages.find(&stage_cache::DYNAMICS, &dyn_key) {
         dynamics.load(&dir.join("dynamics.safetensors"))?;
@@ -331,7 +331,7 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         if saved.with_steps(run.steps) != *cfg {
             bail!("{}: the run was started with another configuration (see config.toml)", req.out.display());
         }
-        // A resume to fewer steps than done used to end at once, as if it had trained.
+        // Refused: the run would end at once, as if it had trained.
         if st.step > run.steps {
             bail!("{}: the run has done {} steps, more than --steps {}: a run is extended, never shortened (train into another --out for a shorter one)", req.out.display(), st.step, run.steps);
         }
@@ -345,7 +345,8 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
                 req.out.display(), saved.algorithm, saved.dataset.display(), saved.env, saved.seed, req.dataset.display(), req.env, req.seed
             );
         }
-        // A regenerated file used to be taken silently: its ILQ stage checkpoints started over.
+        // Other bytes under the same name: training on would mix two datasets in one run, and
+        // the stage checkpoints keyed by the hash would start over.
         if let Some(started) = saved.dataset_sha256.as_ref().filter(|s| **s != dataset_sha256) {
             bail!(
                 "{}: the run was started on {} with sha256 {started}, and that file now has sha256 {dataset_sha256} (regenerated or replaced since): put back the file it was started on, or train into another --out",

@@ -61,8 +61,8 @@ pub fn create_parents(path: &Path, option: &str) -> std::io::Result<Option<PathB
 mod tests {
     use super::*;
 
-    /// `ilq-eval --trace PATH` used to replace whatever was at PATH: a FIFO, a symlink (its
-    /// target never written) or a device node.
+    /// `ilq-eval --trace PATH` must not replace what is at PATH unless it is a regular file: a
+    /// FIFO, a symlink (its target would never be written) or a device node.
     #[test]
     fn only_a_regular_file_is_replaced() {
         let guard = tempfile::Builder::new().prefix("ilq-atomic-").tempdir().unwrap();

@@ -154,8 +154,8 @@ impl FromStr for EnvKind {
     type Err = SimError;
 
     /// Accepts the env name (`hopper`) or a D4RL task name of it: `<env>-<level>[-v<N>]` with a
-    /// D4RL level (`hopper-medium-replay-v2`). Anything after the env name used to be ignored,
-    /// so `hopper-bogus-v9` ran hopper without a word.
+    /// D4RL level (`hopper-medium-replay-v2`). Anything else after the env name is refused, so
+    /// that `hopper-bogus-v9` does not run hopper without a word.
     fn from_str(s: &str) -> Result<Self, SimError> {
         const LEVELS: [&str; 6] = ["random", "medium", "medium-replay", "medium-expert", "expert", "full-replay"];
         let unknown = || SimError::UnknownEnv(s.to_string());

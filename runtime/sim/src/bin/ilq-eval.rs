@@ -45,7 +45,8 @@ struct Args {
     trace: Option<PathBuf>,
 }
 
-/// `--episodes -1` used to be "unexpected argument".
+/// Parsed as a signed number first, so that `--episodes -1` gets this message rather than clap's
+/// "unexpected argument".
 fn at_least_one(s: &str) -> Result<usize, String> {
     match s.parse::<i64>() {
         Ok(n) if n >= 1 => Ok(n as usize),
@@ -75,7 +76,7 @@ fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow
         _ => {}
     }
     let named = PathBuf::from(spec);
-    // An explicit file of the other format used to be swapped silently for its sibling.
+    // An explicit file of the other format is refused, not swapped silently for its sibling.
     if let Some(given) = named.extension().and_then(|e| e.to_str()).filter(|e| ["safetensors", "onnx"].contains(e) && *e != ext) {
         bail!("--policy {spec} is a .{given} file, and --backend {backend} runs .{ext} files: pass --backend {}, or the prefix without an extension", if given == "onnx" { "onnx" } else { "runtime" });
     }
@@ -87,7 +88,7 @@ fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow
         if backend == "onnx" { (Box::new(OnnxPolicy::load(&file, env)?), "onnx") } else { (Box::new(RuntimePolicy::load(&file, env)?), "runtime") };
     let weights = backends::sibling(&file, "safetensors");
     let metadata = weights.exists().then(|| backends::exported_metadata(&weights)).transpose()?;
-    // Envs of the same sizes (halfcheetah and walker2d) used to run each other's policies.
+    // Envs of the same sizes (halfcheetah and walker2d) could run each other's policies.
     if let Some(exported) = metadata.as_ref().and_then(|m| m.get("env")) {
         match exported.parse::<EnvKind>() {
             Ok(kind) if kind == env => {}
