@@ -33,6 +33,7 @@ pub mod run_dir;
 pub mod run_lock;
 pub mod sac;
 pub mod stage_cache;
+pub mod sweep;
 pub mod system;
 pub mod td3bc;
 pub mod train;

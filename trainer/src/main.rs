@@ -86,6 +86,21 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// An experiment grid as Slurm job arrays: `--grid GRID.toml --out DIR` writes one `ilq train`
+    /// command per cell (DIR/cells.tsv), DIR/prepare.sh and DIR/slurm-<algo>.sh; `status DIR`
+    /// shows every cell's state.
+    #[command(args_conflicts_with_subcommands = true)]
+    Sweep {
+        #[command(subcommand)]
+        command: Option<SweepCommand>,
+        /// The grid: tasks, algorithms, seeds, steps, per-algorithm configs and resources
+        /// (grids/results.toml is the grid of results/README.md).
+        #[arg(long)]
+        grid: Option<PathBuf>,
+        /// The sweep folder (its runs go to DIR/runs/<task>/<algo>-seed<S>/).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Latency of an exported policy at batches 1, 8, 32 and 256 in the runtime (each kernel this CPU has), ONNX Runtime and libtorch.
     Bench {
         /// The export prefix (PREFIX.safetensors and PREFIX.onnx).
@@ -203,6 +218,17 @@ enum DatasetCommand {
         #[arg(long, default_value_t = 0.001)]
         quantile: f64,
         /// One JSON object on the last line of stdout.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum SweepCommand {
+    /// Every cell of a sweep folder: pending, its pre-training stage, its step or its final score.
+    Status {
+        dir: PathBuf,
+        /// One JSON object per cell.
         #[arg(long)]
         json: bool,
     },
@@ -540,6 +566,30 @@ fn precision_check_cmd(run: &std::path::Path, batches: usize, json: bool) -> any
     Ok(())
 }
 
+fn sweep_cmd(grid: Option<PathBuf>, out: Option<PathBuf>) -> anyhow::Result<()> {
+    let (Some(grid), Some(out)) = (grid, out) else { anyhow::bail!("ilq sweep needs --grid GRID.toml and --out DIR (or: ilq sweep status DIR)") };
+    let g = ilq_trainer::sweep::Grid::read(&grid)?;
+    let ilq = std::env::current_exe().context("the path of this ilq binary")?;
+    let out = std::path::absolute(&out).with_context(|| format!("{}", out.display()))?;
+    let workdir = std::env::current_dir().context("the current folder")?;
+    let cells = ilq_trainer::sweep::plan(&g, &ilq, &workdir, &out)?;
+    let algos: Vec<String> = g.algorithms.iter().map(|a| format!("sbatch {}/slurm-{a}.sh", out.display())).collect();
+    ilq_sim::say!("{}: {} cells ({} tasks x {} algorithms x {} seeds); run {}/prepare.sh once, then {}", out.display(), cells.len(), g.tasks.len(), g.algorithms.len(), g.seeds.len(), out.display(), algos.join("; "));
+    Ok(())
+}
+
+fn sweep_status_cmd(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    for (c, p) in ilq_trainer::sweep::status(dir)? {
+        if json {
+            ilq_sim::say!("{}", serde_json::json!({ "index": c.index, "task": c.task, "algorithm": c.algo, "seed": c.seed, "run": c.run, "progress": p }));
+        } else {
+            let state = p.map_or_else(|| "pending".to_string(), |p| p.to_string());
+            ilq_sim::say!("{:>4} {} {} seed {}: {state}", c.index, c.task, c.algo, c.seed);
+        }
+    }
+    Ok(())
+}
+
 fn progress_cmd(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
     for run in runs {
         let p = ilq_trainer::train::progress(run)?;
@@ -607,6 +657,8 @@ fn main() -> ExitCode {
         Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
         Command::Report { runs, paper, out, plots, diagnosis, steps } => report_cmd(&runs, &paper, &out, &plots, &diagnosis, steps),
         Command::Train(args) => train_cmd(args),
+        Command::Sweep { command: Some(SweepCommand::Status { dir, json }), .. } => sweep_status_cmd(&dir, json),
+        Command::Sweep { command: None, grid, out } => sweep_cmd(grid, out),
         Command::Bench { updates: true, rounds, calls, json, .. } => updates_cmd(rounds, calls, json),
         Command::Bench { policy, env, rounds, calls, json, .. } => bench_cmd(&policy.expect("clap requires --policy"), env, rounds, calls, json),
     };

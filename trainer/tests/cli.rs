@@ -343,3 +343,62 @@ fn behavior_training_killed_then_rerun_ends_as_an_uninterrupted_run() {
         }
     }
 }
+
+/// `ilq sweep` end to end without a cluster: a one-cell grid planned into a sweep folder, its
+/// Slurm array script run by bash as Slurm would (SLURM_* set, a stand-in `scontrol` that
+/// records its arguments), SIGTERM sent to the script mid-run as at a time limit: the cell
+/// checkpoints, the script requeues it and exits 0; run again (the requeue) it finishes, and
+/// `ilq sweep status` says so.
+#[test]
+fn a_sweep_cell_stopped_by_slurm_is_requeued_and_resumes() {
+    let guard = fresh_dir("sweep");
+    let dir = guard.path();
+    let data = dir.join("data");
+    let out = ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "3000", "--seed", "1", "--out", data.join("hopper-random-v2.hdf5").to_str().unwrap(), "--quiet"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    std::fs::write(dir.join("bc.toml"), "hidden = [32, 32]\nbatch_size = 64\n[run]\neval_every = 1000\neval_episodes = 1\n").unwrap();
+    let grid = dir.join("grid.toml");
+    std::fs::write(&grid, format!("tasks = [\"hopper-random\"]\nalgorithms = [\"bc\"]\nseeds = [4]\nsteps = 3000\nthreads = 1\ndata = \"{}\"\n[configs]\nbc = [\"{}\"]\n", data.display(), dir.join("bc.toml").display())).unwrap();
+    let sweep = dir.join("sweep");
+    let out = ilq(&["sweep", "--grid", grid.to_str().unwrap(), "--out", sweep.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("1 cells (1 tasks x 1 algorithms x 1 seeds)"));
+    let status = || String::from_utf8_lossy(&ilq(&["sweep", "status", sweep.to_str().unwrap()]).stdout).into_owned();
+    assert!(status().contains("0 hopper-random bc seed 4: pending"), "{}", status());
+
+    let bin = dir.join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    let calls = dir.join("scontrol.calls");
+    std::fs::write(bin.join("scontrol"), format!("#!/bin/sh\necho \"$@\" >> {}\n", calls.display())).unwrap();
+    std::process::Command::new("chmod").arg("+x").arg(bin.join("scontrol")).status().unwrap();
+    let script = |term_after: Option<std::time::Duration>| {
+        let mut child = Command::new("bash")
+            .arg(sweep.join("slurm-bc.sh"))
+            .env("SLURM_ARRAY_TASK_ID", "0")
+            .env("SLURM_ARRAY_JOB_ID", "77")
+            .env("PATH", format!("{}:{}", bin.display(), std::env::var("PATH").unwrap()))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        if let Some(after) = term_after {
+            // Once training has started.
+            let metrics = sweep.join("runs/hopper-random/bc-seed4/metrics.csv");
+            while !metrics.exists() {
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
+            std::thread::sleep(after);
+            // SAFETY: a signal to the shell this test spawned.
+            assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGTERM) }, 0);
+        }
+        child.wait_with_output().unwrap()
+    };
+    let first = script(Some(std::time::Duration::from_millis(300)));
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    assert_eq!(std::fs::read_to_string(&calls).unwrap(), "requeue 77_0\n", "the script requeues the stopped cell");
+    assert!(status().contains("0 hopper-random bc seed 4: step "), "{}", status());
+    let second = script(None);
+    assert!(second.status.success(), "{}", String::from_utf8_lossy(&second.stderr));
+    assert!(status().contains("0 hopper-random bc seed 4: finished 3000 steps"), "{}", status());
+    assert_eq!(std::fs::read_to_string(&calls).unwrap(), "requeue 77_0\n", "a finished cell is not requeued");
+}
