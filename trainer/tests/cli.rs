@@ -372,7 +372,7 @@ fn a_sweep_cell_stopped_by_slurm_is_requeued_and_resumes() {
     std::fs::write(bin.join("scontrol"), format!("#!/bin/sh\necho \"$@\" >> {}\n", calls.display())).unwrap();
     std::process::Command::new("chmod").arg("+x").arg(bin.join("scontrol")).status().unwrap();
     let script = |term_after: Option<std::time::Duration>| {
-        let mut child = Command::new("bash")
+        let child = Command::new("bash")
             .arg(sweep.join("slurm-bc.sh"))
             .env("SLURM_ARRAY_TASK_ID", "0")
             .env("SLURM_ARRAY_JOB_ID", "77")
