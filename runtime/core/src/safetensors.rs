@@ -5,7 +5,7 @@
 
 use core::fmt;
 
-use serde::de::{self, Deserialize, Deserializer, IgnoredAny, MapAccess, Visitor};
+use serde::de::{self, Deserialize, DeserializeSeed, Deserializer, IgnoredAny, MapAccess, Visitor};
 
 use crate::error::{name, Error};
 
@@ -100,35 +100,41 @@ impl<'de> Deserialize<'de> for Metadata<'de> {
     }
 }
 
-impl<'de> Deserialize<'de> for Header<'de> {
-    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        struct V;
-        impl<'de> Visitor<'de> for V {
-            type Value = Header<'de>;
-            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
-                f.write_str("a safetensors header")
-            }
-            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Self::Value, A::Error> {
-                let mut h = Header { tensors: heapless::Vec::new(), metadata: heapless::Vec::new(), overflow: None };
-                while let Some(key) = map.next_key::<&'de str>()? {
-                    if key == "__metadata__" {
-                        let m: Metadata<'de> = map.next_value()?;
-                        h.metadata = m.0;
-                        if m.1 {
-                            h.overflow = Some("metadata entries");
-                        }
-                    } else if h.tensors.len() == MAX_TENSORS {
-                        let _: IgnoredAny = map.next_value()?;
-                        h.overflow = Some("tensors");
-                    } else {
-                        let info: RawInfo<'de> = map.next_value()?;
-                        let _ = h.tensors.push((key, info));
-                    }
+/// Deserializes a header into the `Header` it borrows, so that the ~2 KB of fixed-capacity
+/// vectors exist once, in the caller's frame, rather than being returned (copied) through each
+/// layer of the deserializer: on a microcontroller that is the load's stack.
+struct Into<'h, 'de>(&'h mut Header<'de>);
+
+impl<'de> DeserializeSeed<'de> for Into<'_, 'de> {
+    type Value = ();
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<(), D::Error> {
+        d.deserialize_map(self).map_err(|e: D::Error| de::Error::custom(e))
+    }
+}
+
+impl<'de> Visitor<'de> for Into<'_, 'de> {
+    type Value = ();
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str("a safetensors header")
+    }
+    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<(), A::Error> {
+        let h = self.0;
+        while let Some(key) = map.next_key::<&'de str>()? {
+            if key == "__metadata__" {
+                let m: Metadata<'de> = map.next_value()?;
+                h.metadata = m.0;
+                if m.1 {
+                    h.overflow = Some("metadata entries");
                 }
-                Ok(h)
+            } else if h.tensors.len() == MAX_TENSORS {
+                let _: IgnoredAny = map.next_value()?;
+                h.overflow = Some("tensors");
+            } else {
+                let info: RawInfo<'de> = map.next_value()?;
+                let _ = h.tensors.push((key, info));
             }
         }
-        d.deserialize_map(V).map_err(|e: D::Error| de::Error::custom(e))
+        Ok(())
     }
 }
 
@@ -155,14 +161,18 @@ impl<'a> SafeTensors<'a> {
         let header = &buf[8..header_end];
         // The writer pads the header with spaces to an 8-byte boundary.
         let json_len = header.iter().rposition(|&b| b != b' ').map_or(0, |i| i + 1);
-        let (h, _): (Header<'a>, usize) = serde_json_core::from_slice(&header[..json_len]).map_err(|_| Error::BadHeader)?;
+        let mut h = Header { tensors: heapless::Vec::new(), metadata: heapless::Vec::new(), overflow: None };
+        let mut de = serde_json_core::de::Deserializer::new(&header[..json_len], None);
+        Into(&mut h).deserialize(&mut de).map_err(|_| Error::BadHeader)?;
+        de.end().map_err(|_| Error::BadHeader)?;
         if let Some(what) = h.overflow {
             let capacity = if what == "tensors" { MAX_TENSORS } else { MAX_METADATA };
             return Err(Error::TooMany { what, capacity });
         }
         let data = &buf[header_end..];
         let mut tensors: heapless::Vec<(&'a str, TensorInfo), MAX_TENSORS> = heapless::Vec::new();
-        for (tname, raw) in h.tensors {
+        for (tname, raw) in &h.tensors {
+            let tname = *tname;
             let dtype = Dtype::parse(raw.dtype).ok_or_else(|| Error::UnknownDtype { tensor: name(tname) })?;
             if raw.shape.len() > MAX_RANK {
                 return Err(Error::RankTooHigh { tensor: name(tname) });
