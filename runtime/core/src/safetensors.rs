@@ -103,16 +103,16 @@ impl<'de> Deserialize<'de> for Metadata<'de> {
 /// Deserializes a header into the `Header` it borrows, so that the ~2 KB of fixed-capacity
 /// vectors exist once, in the caller's frame, rather than being returned (copied) through each
 /// layer of the deserializer: on a microcontroller that is the load's stack.
-struct Into<'h, 'de>(&'h mut Header<'de>);
+struct HeaderSeed<'h, 'de>(&'h mut Header<'de>);
 
-impl<'de> DeserializeSeed<'de> for Into<'_, 'de> {
+impl<'de> DeserializeSeed<'de> for HeaderSeed<'_, 'de> {
     type Value = ();
     fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<(), D::Error> {
         d.deserialize_map(self).map_err(|e: D::Error| de::Error::custom(e))
     }
 }
 
-impl<'de> Visitor<'de> for Into<'_, 'de> {
+impl<'de> Visitor<'de> for HeaderSeed<'_, 'de> {
     type Value = ();
     fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
         f.write_str("a safetensors header")
@@ -163,7 +163,7 @@ impl<'a> SafeTensors<'a> {
         let json_len = header.iter().rposition(|&b| b != b' ').map_or(0, |i| i + 1);
         let mut h = Header { tensors: heapless::Vec::new(), metadata: heapless::Vec::new(), overflow: None };
         let mut de = serde_json_core::de::Deserializer::new(&header[..json_len], None);
-        Into(&mut h).deserialize(&mut de).map_err(|_| Error::BadHeader)?;
+        HeaderSeed(&mut h).deserialize(&mut de).map_err(|_| Error::BadHeader)?;
         de.end().map_err(|_| Error::BadHeader)?;
         if let Some(what) = h.overflow {
             let capacity = if what == "tensors" { MAX_TENSORS } else { MAX_METADATA };
