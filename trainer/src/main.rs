@@ -665,7 +665,12 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("ilq: error: {e:#}");
+            // A stop on SIGTERM is what was asked for, not a failure.
+            if e.downcast_ref::<ilq_trainer::train::Stopped>().is_some() {
+                eprintln!("ilq: {e:#}");
+            } else {
+                eprintln!("ilq: error: {e:#}");
+            }
             if e.downcast_ref::<ilq_trainer::run_lock::Busy>().is_some() {
                 ExitCode::from(ilq_trainer::run_lock::Busy::EXIT_CODE)
             } else if e.downcast_ref::<ilq_trainer::train::Stopped>().is_some() {

@@ -242,7 +242,9 @@ fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior,
             checkpoint::save_with_state(&partial, &diffusion.state_tensors(), &progress)?;
             if stop {
                 bar.abandon();
-                return Err(Stopped { dir: dir.to_path_buf(), stage: format!("in the diffusion stage at step {step} of {}", cfg.train_steps) }.into());
+                // `dir` is the run's pretrained/ folder; the message names the run.
+                let run = dir.parent().unwrap_or(dir).to_path_buf();
+                return Err(Stopped { dir: run, stage: format!("in the diffusion stage at step {step} of {}", cfg.train_steps) }.into());
             }
             if checkpoints.stop_after.is_some_and(|s| step >= s) {
                 bar.finish_and_clear();

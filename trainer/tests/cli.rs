@@ -308,6 +308,30 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
         }
     }
     assert!(!killed.join("pretrained/dynamics-partial.safetensors").exists() && !killed.join("pretrained/diffusion-partial.safetensors").exists());
+
+    // SIGTERM in a pre-training stage: a checkpoint of where the stage was, exit 143, and the
+    // rerun ends as the uninterrupted run.
+    let termed = dir.join("termed");
+    let child = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&termed)).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    std::thread::sleep(whole.mul_f64(0.3));
+    // SAFETY: a signal to the child this test spawned.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGTERM) }, 0);
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(143), "{stderr}");
+    assert!(stderr.contains("stopped by SIGTERM in the"), "a pre-training stage: {stderr}");
+    eprintln!("{}", stderr.lines().find(|l| l.contains("SIGTERM")).unwrap_or_default());
+    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&termed)).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for f in ["pretrained/dynamics.safetensors", "pretrained/diffusion.safetensors"] {
+        let hash = |run: &std::path::Path| ilq_trainer::stage_cache::sha256_file(&run.join(f)).unwrap();
+        assert_eq!(hash(&termed), hash(&straight), "{f} after SIGTERM");
+    }
+    let load = |run: &std::path::Path| ilq_trainer::checkpoint::Tensors::load(&run.join("state.safetensors")).unwrap();
+    let (a, b) = (load(&termed), load(&straight));
+    for (name, t) in &a.tensors {
+        assert!(t.equal(&b.tensors[name]), "state.safetensors: {name} differs after SIGTERM");
+    }
 }
 
 /// Behavior training (`ilq behavior train`, online SAC) killed with SIGKILL at moments spread
