@@ -68,7 +68,8 @@ fn tch_onnx_and_the_runtime_agree_to_1e5() {
 
 /// Every kernel against the scalar one on an exported [256, 256] actor, one observation at a
 /// time and batched (37 rows: whole row blocks and a rest). A kernel this CPU lacks is reported
-/// on stderr and fails the test under CI (`CI` set), so it cannot pass as scalar vs scalar.
+/// on stderr; under CI (`CI` set) a missing AVX2 fails the test, so it cannot pass as scalar vs
+/// scalar.
 #[test]
 fn every_kernel_agrees_with_scalar_one_at_a_time_and_batched() {
     use ilq_core::Kernel;
@@ -87,7 +88,8 @@ fn every_kernel_agrees_with_scalar_one_at_a_time_and_batched() {
     for kernel in Kernel::ALL {
         let Some(p) = rt.core().clone().with_kernel(kernel) else {
             eprintln!("SKIPPED: this CPU has no {kernel:?}; its kernel was not compared");
-            assert!(std::env::var_os("CI").is_none(), "CI runs on a CPU with {kernel:?}");
+            // Every x86-64 machine CI runs on has AVX2; AVX-512 only some (AMD EPYC ones lack it).
+            assert!(kernel != Kernel::Avx2 || std::env::var_os("CI").is_none(), "CI runs on a CPU with AVX2");
             continue;
         };
         let (mut one, mut batched) = (vec![0.0f32; N * 6], vec![0.0f32; N * 6]);
