@@ -203,6 +203,16 @@ enum DatasetCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Whether each run was trained on FILE's bytes: the sha256 the run recorded, or for older
+    /// runs that normalise states the statistics their policy exports, bit for bit. One JSON
+    /// line per run ({run, check: "sha256" | "state_stats" | null, same}); exit code 1 when a
+    /// run's check fails.
+    CheckRuns {
+        file: PathBuf,
+        /// Run folders (`ilq train --out`).
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+    },
     /// How much of a policy's closed-loop trace (`ilq-eval --trace`) lies outside the data's
     /// states: per observation dimension, the fraction of steps outside the data's central range.
     Coverage {
@@ -444,6 +454,22 @@ fn read_dataset(file: &std::path::Path, env: Option<String>) -> anyhow::Result<(
 
 fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
     match cmd {
+        DatasetCommand::CheckRuns { file, runs } => {
+            let sha = ilq_trainer::stage_cache::sha256_file(&file).with_context(|| format!("{}", file.display()))?;
+            let stats = ilq_trainer::dataset::D4rlData::read(&file, None)?.qlearning().state_stats();
+            let mut failed = Vec::new();
+            for run in &runs {
+                let verdict = ilq_trainer::run_dir::RunDir::new(run).trained_on(&sha, &stats)?;
+                ilq_sim::say!("{}", serde_json::json!({ "run": run, "check": verdict.map(|v| v.0), "same": verdict.map(|v| v.1) }));
+                if verdict.is_some_and(|v| !v.1) {
+                    failed.push(run.display().to_string());
+                }
+            }
+            if !failed.is_empty() {
+                anyhow::bail!("{}: not the data of {}", file.display(), failed.join(", "));
+            }
+            Ok(())
+        }
         DatasetCommand::Coverage { file, trace, env, quantile, json } => {
             anyhow::ensure!(quantile > 0.0 && quantile < 0.5, "--quantile {quantile}: expected a value in (0, 0.5)");
             let (data, kind) = read_dataset(&file, env)?;

@@ -131,6 +131,50 @@ pub fn metrics_lines_up_to(text: &str, step: usize) -> String {
         .collect()
 }
 
+/// How a run's dataset was compared with a file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DataCheck {
+    /// The file's sha256 against the one the run recorded (run.json, or the key of ILQ's
+    /// pre-trained dynamics, which has held it from the start).
+    Sha256,
+    /// The file's state statistics against the ones the run's policy exports, bit for bit: f64
+    /// sums over every state in row order, the same on any CPU, so a file with one trajectory
+    /// that diverged gives other bits. For runs that recorded no hash and normalise states.
+    StateStats,
+}
+
+impl RunDir {
+    /// Whether the run was trained on the dataset whose sha256 and state statistics
+    /// (`Transitions::state_stats`) these are: the check made and its answer, `None` when the
+    /// run recorded no hash and its policy does not normalise states (IQL and ILQ export mean
+    /// 0 and std 1).
+    pub fn trained_on(&self, sha256: &str, stats: &(Vec<f32>, Vec<f32>)) -> anyhow::Result<Option<(DataCheck, bool)>> {
+        let recorded = crate::train::RunOrigin::read(&self.path)?.and_then(|o| o.dataset_sha256).or_else(|| {
+            let key = std::fs::read(self.file("pretrained/dynamics.key.json")).ok()?;
+            Some(serde_json::from_slice::<crate::stage_cache::StageKey>(&key).ok()?.dataset_sha256)
+        });
+        if let Some(h) = recorded {
+            return Ok(Some((DataCheck::Sha256, h == sha256)));
+        }
+        let policy = self.file("policy.safetensors");
+        if !policy.is_file() {
+            return Ok(None);
+        }
+        let t = crate::checkpoint::Tensors::load(&policy)?;
+        let values = |name: &str| -> anyhow::Result<Vec<f32>> {
+            let v = t.tensors.get(name).with_context(|| format!("{}: no `{name}`", policy.display()))?;
+            Ok(Vec::<f32>::try_from(v)?)
+        };
+        let (mean, std) = (values("obs_mean")?, values("obs_std")?);
+        if std.iter().all(|&s| s == 1.0) {
+            return Ok(None);
+        }
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        Ok(Some((DataCheck::StateStats, bits(&mean) == bits(&stats.0) && bits(&std) == bits(&stats.1))))
+    }
+}
+
 /// Whether `dir` looks like a run folder (a summary or a checkpoint).
 pub fn is_run(dir: &Path) -> bool {
     dir.join(SUMMARY).is_file() || dir.join(STATE).is_file()

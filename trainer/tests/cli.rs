@@ -426,3 +426,41 @@ fn a_sweep_cell_stopped_by_slurm_is_requeued_and_resumes() {
     assert!(status().contains("0 hopper-random bc seed 4: finished 3000 steps"), "{}", status());
     assert_eq!(std::fs::read_to_string(&calls).unwrap(), "requeue 77_0\n", "a finished cell is not requeued");
 }
+
+/// `ilq dataset check-runs`: a run is the data's when the sha256 it recorded matches, and an
+/// older run without one (its run.json written before the hash was recorded) by the state
+/// statistics its BC policy exports; another file gets `same: false` and exit code 1.
+#[test]
+fn check_runs_tells_a_runs_data_from_another_file() {
+    let guard = fresh_dir("check-runs");
+    let dir = guard.path();
+    let (ours, other) = (dir.join("ours.hdf5"), dir.join("other.hdf5"));
+    for (file, seed) in [(&ours, "1"), (&other, "2")] {
+        let out = ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "3000", "--seed", seed, "--out", file.to_str().unwrap(), "--quiet"]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let config = dir.join("bc.toml");
+    std::fs::write(&config, "hidden = [32, 32]\nbatch_size = 64\n[run]\neval_every = 200\neval_episodes = 1\n").unwrap();
+    let run = dir.join("bc");
+    let out = ilq(&["--threads", "1", "train", "--algo", "bc", "--dataset", ours.to_str().unwrap(), "--env", "hopper", "--steps", "200", "--config", config.to_str().unwrap(), "--out", run.to_str().unwrap(), "--quiet"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let check = |file: &std::path::Path| {
+        let out = ilq(&["dataset", "check-runs", file.to_str().unwrap(), run.to_str().unwrap()]);
+        let line: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
+        (out.status.code(), line["check"].clone(), line["same"].clone(), String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let (code, kind, same, _) = check(&ours);
+    assert_eq!((code, kind, same), (Some(0), "sha256".into(), true.into()));
+    let (code, kind, same, stderr) = check(&other);
+    assert_eq!((code, kind, same), (Some(1), "sha256".into(), false.into()), "{stderr}");
+    assert!(stderr.contains("not the data of"), "{stderr}");
+    // An older run: run.json without the hash.
+    let origin = run.join("run.json");
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&origin).unwrap()).unwrap();
+    v.as_object_mut().unwrap().remove("dataset_sha256");
+    std::fs::write(&origin, v.to_string()).unwrap();
+    let (code, kind, same, _) = check(&ours);
+    assert_eq!((code, kind, same), (Some(0), "state_stats".into(), true.into()));
+    let (code, kind, same, _) = check(&other);
+    assert_eq!((code, kind, same), (Some(1), "state_stats".into(), false.into()));
+}
