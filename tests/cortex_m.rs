@@ -29,12 +29,10 @@ fn the_cortex_m4_firmware_computes_the_hosts_actions() {
     let field = |key: &str| text.lines().find_map(|l| l.strip_prefix(key)?.strip_prefix(' ')).unwrap_or_else(|| panic!("no `{key}` line:\n{text}"));
 
     // The firmware's built-in policy is tools/cortex-m-run's default.
-    let file = std::fs::read(root.join("models/hopper-medium.safetensors")).unwrap();
-    assert_eq!(field("policy_bytes").parse::<usize>().unwrap(), file.len(), "the firmware holds another policy: rerun tools/cortex-m-run");
-    let words: Vec<u64> = file.chunks(8).map(|c| c.iter().rev().fold(0u64, |w, &b| w << 8 | b as u64)).collect();
-    // SAFETY: the u64 buffer holds the file's bytes, little-endian, 8-byte aligned.
-    let bytes = unsafe { std::slice::from_raw_parts(words.as_ptr().cast::<u8>(), file.len()) };
-    let policy = ilq_core::Policy::<256>::load(bytes).unwrap().with_kernel(ilq_core::Kernel::Scalar).unwrap();
+    let path = root.join("models/hopper-medium.safetensors");
+    assert_eq!(field("policy_bytes").parse::<u64>().unwrap(), std::fs::metadata(&path).unwrap().len(), "the firmware holds another policy: rerun tools/cortex-m-run");
+    let runtime = ilq_sim::backends::RuntimePolicy::load(&path, ilq_sim::EnvKind::Hopper).unwrap();
+    let policy = runtime.core().clone().with_kernel(ilq_core::Kernel::Scalar).unwrap();
     let (o, a) = (policy.obs_dim(), policy.act_dim());
     let mut compared = 0;
     for line in text.lines().filter_map(|l| l.strip_prefix("action ")) {

@@ -325,8 +325,7 @@ impl Dynamics {
                 c.save(&tensors, &EpochState { key: c.key.clone(), epochs, stale, best: best.clone(), rng: rng.state(), optimizer_steps: opt.steps_taken(), seconds_per_epoch })?;
                 if ilq_sim::signals::stop_requested() && stale < self.cfg.patience && epochs < self.cfg.max_epochs {
                     bar.abandon();
-                    let run = c.dir.parent().unwrap_or(&c.dir).to_path_buf();
-                    return Err(crate::train::Stopped { dir: run, stage: format!("in the dynamics stage after epoch {epochs} of at most {}", self.cfg.max_epochs) }.into());
+                    return Err(crate::train::Stopped { stage: format!("in the dynamics stage after epoch {epochs} of at most {}", self.cfg.max_epochs) }.into());
                 }
             }
         }

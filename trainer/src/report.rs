@@ -296,7 +296,7 @@ mod tests {
 
     fn fake_run(root: &Path, task: &str, algo: &str, seed: u64, score: f64) {
         let dir = root.join(task).join(format!("{algo}-seed{seed}"));
-        summary(&dir, serde_json::from_value(serde_json::json!(algo)).unwrap(), 1000, seed, score);
+        summary(&dir, algo.parse().unwrap(), 1000, seed, score);
         std::fs::write(dir.join("metrics.csv"), format!("step,actor_loss,eval_score\n500,0.1,{}\n1000,0.1,{score}\n", score / 2.0)).unwrap();
     }
 

@@ -221,7 +221,7 @@ pub fn read_cells(out: &Path) -> anyhow::Result<Vec<Cell>> {
             Ok(Cell {
                 index: f[0].parse().with_context(bad)?,
                 task: f[1].into(),
-                algo: serde_json::from_value(serde_json::json!(f[2])).with_context(bad)?,
+                algo: f[2].parse().map_err(anyhow::Error::msg).with_context(bad)?,
                 seed: f[3].parse().with_context(bad)?,
                 run: f[4].into(),
                 command: f[5].into(),

@@ -242,9 +242,7 @@ fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior,
             checkpoint::save_with_state(&partial, &diffusion.state_tensors(), &progress)?;
             if stop {
                 bar.abandon();
-                // `dir` is the run's pretrained/ folder; the message names the run.
-                let run = dir.parent().unwrap_or(dir).to_path_buf();
-                return Err(Stopped { dir: run, stage: format!("in the diffusion stage at step {step} of {}", cfg.train_steps) }.into());
+                return Err(Stopped { stage: format!("in the diffusion stage at step {step} of {}", cfg.train_steps) }.into());
             }
             if checkpoints.stop_after.is_some_and(|s| step >= s) {
                 bar.finish_and_clear();
@@ -447,7 +445,7 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         if ilq_sim::signals::stop_requested() && step < run.steps {
             save(step, &rng, &scores, learner.as_ref())?;
             bar.abandon();
-            return Err(Stopped { dir: req.out.clone(), stage: format!("at step {step} of {}", run.steps) }.into());
+            return Err(Stopped { stage: format!("at step {step} of {}", run.steps) }.into());
         }
     }
     bar.finish();
@@ -469,12 +467,11 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
     Ok(final_score)
 }
 
-/// A run that stopped on SIGTERM after writing a checkpoint at `step` (of ILQ's training, or
-/// of the pre-training stage named): the same command resumes it.
+/// A run that stopped on SIGTERM after writing a checkpoint of where it was (`stage`: its step,
+/// or the pre-training stage's); the same command resumes it. `train` names the run folder.
 #[derive(Debug, thiserror::Error)]
-#[error("{}: stopped by SIGTERM {stage} (checkpoint written); the same command resumes", .dir.display())]
+#[error("stopped by SIGTERM {stage} (checkpoint written); the same command resumes")]
 pub struct Stopped {
-    pub dir: PathBuf,
     pub stage: String,
 }
 

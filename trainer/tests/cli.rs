@@ -14,6 +14,18 @@ fn fresh_dir(name: &str) -> tempfile::TempDir {
     tempfile::Builder::new().prefix(&format!("ilq-cli-{name}-")).tempdir().unwrap()
 }
 
+/// Every tensor of `file` in run folder `a` equals the one in `b` (metadata may differ: it holds
+/// wall times).
+fn same_tensors(a: &std::path::Path, b: &std::path::Path, file: &str, after: &str) {
+    let load = |run: &std::path::Path| ilq_trainer::checkpoint::Tensors::load(&run.join(file)).unwrap_or_else(|e| panic!("{}: {e}", run.join(file).display()));
+    let (x, y) = (load(a), load(b));
+    let names = |t: &ilq_trainer::checkpoint::Tensors| t.tensors.keys().cloned().collect::<std::collections::BTreeSet<_>>();
+    assert_eq!(names(&x), names(&y), "{file}");
+    for (name, t) in &x.tensors {
+        assert!(t.equal(&y.tensors[name]), "{file}: {name} differs {after}; metadata {:?} against {:?}", x.metadata, y.metadata);
+    }
+}
+
 fn assert_refused(args: &[&str], expected: &str) {
     let out = ilq(args);
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -297,15 +309,8 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
         let hash = |run: &std::path::Path| ilq_trainer::stage_cache::sha256_file(&run.join(f)).unwrap_or_else(|e| panic!("{}: {e}", run.join(f).display()));
         assert_eq!(hash(&killed), hash(&straight), "{f}");
     }
-    // The learner state's and the policy's metadata hold wall times; their tensors must be equal.
     for f in ["state.safetensors", "policy.safetensors"] {
-        let load = |run: &std::path::Path| ilq_trainer::checkpoint::Tensors::load(&run.join(f)).unwrap();
-        let (a, b) = (load(&killed), load(&straight));
-        let names = |t: &ilq_trainer::checkpoint::Tensors| t.tensors.keys().cloned().collect::<std::collections::BTreeSet<_>>();
-        assert_eq!(names(&a), names(&b), "{f}");
-        for (name, t) in &a.tensors {
-            assert!(t.equal(&b.tensors[name]), "{f}: {name} differs; metadata {:?} against {:?}", a.metadata, b.metadata);
-        }
+        same_tensors(&killed, &straight, f, "after the kills");
     }
     assert!(!killed.join("pretrained/dynamics-partial.safetensors").exists() && !killed.join("pretrained/diffusion-partial.safetensors").exists());
 
@@ -327,11 +332,7 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
         let hash = |run: &std::path::Path| ilq_trainer::stage_cache::sha256_file(&run.join(f)).unwrap();
         assert_eq!(hash(&termed), hash(&straight), "{f} after SIGTERM");
     }
-    let load = |run: &std::path::Path| ilq_trainer::checkpoint::Tensors::load(&run.join("state.safetensors")).unwrap();
-    let (a, b) = (load(&termed), load(&straight));
-    for (name, t) in &a.tensors {
-        assert!(t.equal(&b.tensors[name]), "state.safetensors: {name} differs after SIGTERM");
-    }
+    same_tensors(&termed, &straight, "state.safetensors", "after SIGTERM");
 }
 
 /// Behavior training (`ilq behavior train`, online SAC) killed with SIGKILL at moments spread
@@ -358,13 +359,7 @@ fn behavior_training_killed_then_rerun_ends_as_an_uninterrupted_run() {
     let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     for f in ["actor-0000200.safetensors", "actor-0000400.safetensors", "actor-0000600.safetensors", "state.safetensors"] {
-        let load = |run: &std::path::Path| ilq_trainer::checkpoint::Tensors::load(&run.join(f)).unwrap_or_else(|e| panic!("{}: {e}", run.join(f).display()));
-        let (a, b) = (load(&killed), load(&straight));
-        let names = |t: &ilq_trainer::checkpoint::Tensors| t.tensors.keys().cloned().collect::<std::collections::BTreeSet<_>>();
-        assert_eq!(names(&a), names(&b), "{f}");
-        for (name, t) in &a.tensors {
-            assert!(t.equal(&b.tensors[name]), "{f}: {name} differs after the kills");
-        }
+        same_tensors(&killed, &straight, f, "after the kills");
     }
 }
 

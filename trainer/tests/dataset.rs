@@ -127,21 +127,24 @@ fn a_terminal_rows_successor_is_never_the_next_episodes_reset() {
     assert_eq!(t.dynamics_targets(), "non-terminal rows");
 }
 
+/// A Python that imports h5py; without one the caller's test is skipped, loudly, and fails
+/// under CI (tools/setup provides .deps/venv-h5py).
 fn python_with_h5py() -> Option<PathBuf> {
     let deps = Path::new(env!("CARGO_MANIFEST_DIR")).join("../.deps");
-    [deps.join("venv-h5py/bin/python"), deps.join("venv-gym/bin/python"), PathBuf::from("python3")].into_iter().find(|py| {
+    let py = [deps.join("venv-h5py/bin/python"), deps.join("venv-gym/bin/python"), PathBuf::from("python3")].into_iter().find(|py| {
         Command::new(py).args(["-c", "import h5py"]).output().map(|o| o.status.success()).unwrap_or(false)
-    })
+    });
+    if py.is_none() {
+        eprintln!("SKIPPED: no Python with h5py (tools/setup creates .deps/venv-h5py with it)");
+        assert!(std::env::var_os("CI").is_none(), "CI runs tools/setup, which provides .deps/venv-h5py");
+    }
+    py
 }
 
 #[test]
 fn h5py_reads_our_files_like_d4rl_files() {
     let _turn = serial();
-    let Some(py) = python_with_h5py() else {
-        eprintln!("SKIPPED: no Python with h5py (tools/setup creates .deps/venv-h5py with it)");
-        assert!(std::env::var_os("CI").is_none(), "CI runs tools/setup, which provides .deps/venv-h5py");
-        return;
-    };
+    let Some(py) = python_with_h5py() else { return };
     let path = tmp("h5py.hdf5");
     sample().write(&path).unwrap();
     let script = r#"
@@ -308,11 +311,7 @@ fn observations_of_width_zero_are_refused() {
 #[test]
 fn a_file_in_d4rls_own_layout_reads_as_qlearning_dataset_gives_it() {
     let _turn = serial();
-    let Some(py) = python_with_h5py() else {
-        eprintln!("SKIPPED: no Python with h5py (tools/setup creates .deps/venv-h5py with it)");
-        assert!(std::env::var_os("CI").is_none(), "CI runs tools/setup, which provides .deps/venv-h5py");
-        return;
-    };
+    let Some(py) = python_with_h5py() else { return };
     let path = tmp("d4rl-layout.hdf5");
     let script = r#"
 import sys, json, h5py, numpy as np
