@@ -28,10 +28,11 @@ fn the_cortex_m4_firmware_computes_the_hosts_actions() {
     assert!(out.status.success() && text.trim_end().ends_with("done"), "qemu: {}\n{text}", String::from_utf8_lossy(&out.stderr));
     let field = |key: &str| text.lines().find_map(|l| l.strip_prefix(key)?.strip_prefix(' ')).unwrap_or_else(|| panic!("no `{key}` line:\n{text}"));
 
-    // The firmware's built-in policy is tools/cortex-m-run's default.
-    let path = root.join("models/hopper-medium.safetensors");
+    // The policy tools/cortex-m-run built into the firmware (any weight format).
+    let path = root.join("target/cortex-m/policy.safetensors");
     assert_eq!(field("policy_bytes").parse::<u64>().unwrap(), std::fs::metadata(&path).unwrap().len(), "the firmware holds another policy: rerun tools/cortex-m-run");
-    let runtime = ilq_sim::backends::RuntimePolicy::load(&path, ilq_sim::EnvKind::Hopper).unwrap();
+    let env: ilq_sim::EnvKind = ilq_sim::backends::exported_metadata(&path).unwrap()["env"].parse().unwrap();
+    let runtime = ilq_sim::backends::RuntimePolicy::load(&path, env).unwrap();
     let policy = runtime.core().clone().with_kernel(ilq_core::Kernel::Scalar).unwrap();
     let (o, a) = (policy.obs_dim(), policy.act_dim());
     let mut compared = 0;
@@ -51,5 +52,5 @@ fn the_cortex_m4_firmware_computes_the_hosts_actions() {
     assert_eq!(compared, 8);
     let stack: usize = field("stack_forward").parse().unwrap();
     assert!(stack <= 4096, "the forward pass used {stack} bytes of stack");
-    eprintln!("8 actions equal to 1e-5; forward stack {stack} B, load stack {} B", field("stack_load"));
+    eprintln!("{}: 8 actions equal to 1e-5; forward stack {stack} B, load stack {} B", runtime.core().weight_format().name(), field("stack_load"));
 }

@@ -151,3 +151,59 @@ fn every_committed_policy_runs_the_same_in_both_formats() {
     }
     assert!(checked.len() >= 10, "the six behavior actors and four ILQ policies: {checked:?}");
 }
+
+/// `ilq export --weights bf16|int8`: the runtime and ONNX Runtime compute the same actions from
+/// the quantized file (1e-5, so both widen the same stored values), those actions are the f32
+/// policy's within what the rounding allows, the file is 2x / 3.8x smaller, and reading it
+/// back gives the kernels it stands for.
+#[test]
+fn quantized_exports_run_the_same_in_both_runtimes_and_near_f32() {
+    use ilq_core::WeightFormat;
+    let guard = tempfile::Builder::new().prefix("ilq-quantized-test-").tempdir().unwrap();
+    let dir = guard.path();
+    // Every env's shapes: ONNX Runtime's optimizer rewrites some layer shapes and not others
+    // (hopper's 256 -> 3 output layer was the one it turned into MatMulNBits).
+    for env in EnvKind::ALL {
+        let (o, a) = (env.obs_dim(), env.act_dim());
+        let mut p = ExportedPolicy::from_actor(&random_actor(env, &[256, 256, 256], 5));
+        p.obs_mean = (0..o).map(|j| j as f32 * 0.1).collect();
+        p.obs_std = (0..o).map(|j| 0.5 + j as f32 * 0.05).collect();
+        p.action_low = (0..a).map(|j| -1.0 - j as f32 * 0.1).collect();
+        let (f32_st, _) = p.write(&dir.join(format!("{env}-f32"))).unwrap();
+        const N: usize = 300;
+        let obs: Vec<f32> = (0..N * o).map(|i| (i as f32 * 0.37).sin() * 3.0).collect();
+        let actions = |st: &std::path::Path| {
+            let rt = RuntimePolicy::load(st, env).unwrap();
+            let (mut out, mut scratch) = (vec![0.0f32; N * a], vec![0.0f32; rt.core().scratch_len(N)]);
+            rt.core().forward_batch(&obs, &mut out, &mut scratch).unwrap();
+            out
+        };
+        let reference = actions(&f32_st);
+        for (weights, max_drift, min_shrink) in [(WeightFormat::Bf16, 0.05, 1.95), (WeightFormat::Int8, 0.1, 3.7)] {
+            let q = p.clone().with_weights(weights);
+            let (st, onnx) = q.write(&dir.join(format!("{env}-{}", weights.name()))).unwrap();
+            let got = actions(&st);
+            let mut ort = vec![0.0f32; N * a];
+            OnnxPolicy::load(&onnx, env).unwrap().run_batch(&obs, &mut ort).unwrap();
+            let worst = |x: &[f32], y: &[f32]| x.iter().zip(y).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            let (vs_onnx, vs_f32) = (worst(&got, &ort), worst(&got, &reference));
+            let shrink = std::fs::metadata(&f32_st).unwrap().len() as f64 / std::fs::metadata(&st).unwrap().len() as f64;
+            eprintln!("{env} {weights:?}: max |runtime - onnx| {vs_onnx:e}, max |quantized - f32| {vs_f32:e}, {shrink:.2}x smaller");
+            assert!(vs_onnx <= 1e-5, "{weights:?}: runtime and ONNX Runtime differ by {vs_onnx}");
+            // Not equal to f32 (the weights were rounded), but close to it.
+            assert!(vs_f32 > 0.0 && vs_f32 <= max_drift, "{weights:?}: {vs_f32} from the f32 policy");
+            assert!(shrink >= min_shrink, "{weights:?}: only {shrink:.2}x smaller");
+            let back = ExportedPolicy::read(&st).unwrap();
+            assert_eq!(back.weights, weights);
+            assert_eq!((&back.obs_mean, &back.obs_std, &back.action_low), (&p.obs_mean, &p.obs_std, &p.action_low));
+            for ((k, _, _, out), (k0, _, _, _)) in back.layers.iter().zip(&p.layers) {
+                // Each read-back value is the rounding of the original: within half a step.
+                let step = |i: usize| match weights {
+                    WeightFormat::Int8 => (0..k0.len() / out).map(|r| k0[r * out + i % out].abs()).fold(0.0f32, f32::max) / 127.0,
+                    _ => k0[i].abs() / 128.0,
+                };
+                assert!(k.iter().zip(k0).enumerate().all(|(i, (x, y))| (x - y).abs() <= step(i) * 0.5 + 1e-7), "{weights:?}: a kernel read back off its rounding");
+            }
+        }
+    }
+}

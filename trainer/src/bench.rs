@@ -13,7 +13,6 @@ use serde::Serialize;
 use tch::Tensor;
 
 use crate::alloc_count;
-use crate::checkpoint::Tensors;
 
 /// One line of the report.
 #[derive(Clone, Debug, Serialize)]
@@ -37,12 +36,13 @@ struct TchPolicy {
 }
 
 impl TchPolicy {
+    /// The policy in f32 tensors (a quantized file's kernels as the values they stand for:
+    /// libtorch is timed in f32 whatever the file stores).
     fn load(path: &Path) -> anyhow::Result<TchPolicy> {
-        let t = Tensors::load(path)?;
-        let n: usize = t.meta_parse("layers")?;
-        let get = |name: &str| t.tensors.get(name).map(|x| x.shallow_clone()).with_context(|| format!("{}: `{name}` is missing", path.display()));
-        let layers = (0..n).map(|i| Ok((get(&format!("layers.{i}.kernel"))?, get(&format!("layers.{i}.bias"))?))).collect::<anyhow::Result<_>>()?;
-        Ok(TchPolicy { layers, mean: get("obs_mean")?, std: get("obs_std")?, low: get("action_low")?, high: get("action_high")? })
+        let p = crate::export::ExportedPolicy::read(path)?;
+        let t = |v: &[f32]| Tensor::from_slice(v);
+        let layers = p.layers.iter().map(|(k, b, inp, out)| (t(k).reshape([*inp as i64, *out as i64]), t(b))).collect();
+        Ok(TchPolicy { layers, mean: t(&p.obs_mean), std: t(&p.obs_std), low: t(&p.action_low), high: t(&p.action_high) })
     }
 
     fn forward(&self, obs: &Tensor) -> Tensor {

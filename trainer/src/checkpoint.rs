@@ -26,24 +26,30 @@ pub enum CheckpointError {
 
 /// Writes `tensors` (moved to the CPU as f32) and `metadata` to `path` atomically.
 pub fn save(path: &Path, tensors: &[(String, Tensor)], metadata: &HashMap<String, String>) -> Result<(), CheckpointError> {
-    let io = |error| CheckpointError::Io { path: path.to_path_buf(), error };
-    let data: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+    let data: Vec<RawTensor> = tensors
         .iter()
         .map(|(name, t)| {
             let t = t.detach().to_device(Device::Cpu).to_kind(Kind::Float).contiguous();
             let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
             let values = Vec::<f32>::try_from(t.reshape([-1])).expect("an f32 CPU tensor converts to Vec<f32>");
-            let bytes = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-            (name.clone(), shape, bytes)
+            (name.clone(), Dtype::F32, shape, values.iter().flat_map(|v| v.to_le_bytes()).collect())
         })
         .collect();
-    let views: Vec<(String, TensorView)> = data
+    save_raw(path, &data, metadata)
+}
+
+/// A tensor as the file stores it: name, dtype, shape, little-endian bytes.
+pub type RawTensor = (String, Dtype, Vec<usize>, Vec<u8>);
+
+/// Writes tensors of any dtype and `metadata` to `path` atomically.
+pub fn save_raw(path: &Path, tensors: &[RawTensor], metadata: &HashMap<String, String>) -> Result<(), CheckpointError> {
+    let format = |reason: String| CheckpointError::Format { path: path.to_path_buf(), reason };
+    let views = tensors
         .iter()
-        .map(|(n, s, b)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), b).expect("shape matches the data")))
-        .collect();
-    let bytes = safetensors::serialize(views, Some(metadata.clone()))
-        .map_err(|e| CheckpointError::Format { path: path.to_path_buf(), reason: e.to_string() })?;
-    crate::atomic::write(path, &bytes).map_err(io)
+        .map(|(n, d, s, b)| TensorView::new(*d, s.clone(), b).map(|v| (n.clone(), v)).map_err(|e| format(format!("tensor `{n}`: {e}"))))
+        .collect::<Result<Vec<_>, _>>()?;
+    let bytes = safetensors::serialize(views, Some(metadata.clone())).map_err(|e| format(e.to_string()))?;
+    crate::atomic::write(path, &bytes).map_err(|error| CheckpointError::Io { path: path.to_path_buf(), error })
 }
 
 /// The metadata key under which [`save_with_state`] stores the state as JSON.

@@ -2,9 +2,14 @@
 //!
 //! - `PREFIX.safetensors` (format `ilq-policy/1`, read by `ilq-core` with no allocation and
 //!   documented in `runtime/core/src/policy.rs` and the README): f32 `layers.{i}.kernel [in, out]`,
-//!   `layers.{i}.bias`, `obs_mean`, `obs_std`, `action_low`, `action_high`.
+//!   `layers.{i}.bias`, `obs_mean`, `obs_std`, `action_low`, `action_high`. With quantized weights
+//!   (`--weights bf16|int8`) format `ilq-policy/2`: BF16 kernels, or I8 kernels with an F32
+//!   `layers.{i}.kernel_scale [out]` each.
 //! - `PREFIX.onnx`: the same function with the observation normalisation folded into the first
-//!   Gemm; IR 8, opset 17, a dynamic batch dimension.
+//!   Gemm; IR 8, opset 17, a dynamic batch dimension. Quantized kernels stay quantized
+//!   initializers widened in the graph (`Cast` from BFLOAT16 before the Gemm; for int8 `MatMul`
+//!   by the `Cast` codes, then `Mul` by the per-column scale and `Add` the bias), and the
+//!   normalisation is explicit (`Sub`, `Div`), so ONNX Runtime computes what `ilq-core` does.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -14,12 +19,18 @@ use ilq_sim::EnvKind;
 use prost::Message;
 use tch::{Kind, Tensor};
 
+use ilq_core::{Bf16, WeightFormat};
+use safetensors::tensor::Dtype;
+
 use crate::actor::ActorFile;
 
 #[allow(clippy::all)]
 pub mod onnx {
     include!(concat!(env!("OUT_DIR"), "/onnx.rs"));
 }
+
+/// The metadata every export writes itself (the others are the policy's extra metadata).
+const WRITTEN_KEYS: [&str; 11] = ["format", "env", "obs_dim", "act_dim", "layers", "hidden", "activation", "output", "producer", "commit", "weights"];
 
 /// The commit this binary was built from.
 pub const COMMIT: &str = env!("ILQ_GIT_COMMIT");
@@ -36,6 +47,64 @@ pub struct ExportedPolicy {
     pub action_high: Vec<f32>,
     /// Extra metadata (algorithm, training step, dataset, ...).
     pub metadata: Vec<(String, String)>,
+    /// How the files store the kernels (`layers` holds the values they stand for only when
+    /// read from a quantized file: [`ExportedPolicy::read`]).
+    pub weights: WeightFormat,
+}
+
+/// A layer's kernel `[in, out]` as a file with some weight format stores it.
+#[derive(Clone, Debug, PartialEq)]
+pub enum StoredKernel {
+    F32(Vec<f32>),
+    /// Rounded to nearest even.
+    Bf16(Vec<Bf16>),
+    /// Symmetric per output column: `scale[c] = max_r |k[r][c]| / 127` (1 for an all-zero
+    /// column), `code = round(k / scale)`.
+    Int8 { codes: Vec<i8>, scale: Vec<f32> },
+}
+
+impl StoredKernel {
+    pub fn quantize(kernel: &[f32], out: usize, weights: WeightFormat) -> StoredKernel {
+        match weights {
+            WeightFormat::F32 => StoredKernel::F32(kernel.to_vec()),
+            WeightFormat::Bf16 => StoredKernel::Bf16(kernel.iter().map(|&v| Bf16::from_f32(v)).collect()),
+            WeightFormat::Int8 => {
+                let mut scale = vec![0.0f32; out];
+                for (i, v) in kernel.iter().enumerate() {
+                    scale[i % out] = scale[i % out].max(v.abs());
+                }
+                for s in &mut scale {
+                    *s = if *s > 0.0 { *s / 127.0 } else { 1.0 };
+                }
+                let codes = kernel.iter().enumerate().map(|(i, v)| (v / scale[i % out]).round().clamp(-127.0, 127.0) as i8).collect();
+                StoredKernel::Int8 { codes, scale }
+            }
+        }
+    }
+
+    /// The f32 kernel the stored one stands for.
+    pub fn dequantize(&self) -> Vec<f32> {
+        match self {
+            StoredKernel::F32(k) => k.clone(),
+            StoredKernel::Bf16(k) => k.iter().map(|v| v.to_f32()).collect(),
+            StoredKernel::Int8 { codes, scale } => codes.iter().enumerate().map(|(i, &c)| c as f32 * scale[i % scale.len()]).collect(),
+        }
+    }
+
+    /// The kernel's tensor (and the scale's, for int8) in a safetensors file, as
+    /// `layers.{i}.kernel` of shape `[inp, out]`.
+    fn tensors(&self, i: usize, inp: usize, out: usize) -> Vec<crate::checkpoint::RawTensor> {
+        let name = format!("layers.{i}.kernel");
+        let f32s = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        match self {
+            StoredKernel::F32(k) => vec![(name, Dtype::F32, vec![inp, out], f32s(k))],
+            StoredKernel::Bf16(k) => vec![(name, Dtype::BF16, vec![inp, out], k.iter().flat_map(|v| v.0.to_le_bytes()).collect())],
+            StoredKernel::Int8 { codes, scale } => vec![
+                (name.clone(), Dtype::I8, vec![inp, out], codes.iter().map(|&c| c as u8).collect()),
+                (format!("{name}_scale"), Dtype::F32, vec![out], f32s(scale)),
+            ],
+        }
+    }
 }
 
 fn values(t: &Tensor) -> Vec<f32> {
@@ -69,7 +138,61 @@ impl ExportedPolicy {
             .collect();
         let (obs_mean, obs_std) = obs_norm.unwrap_or_else(|| (vec![0.0; obs_dim], vec![1.0; obs_dim]));
         metadata.sort();
-        ExportedPolicy { env, layers, obs_mean, obs_std, action_low: vec![-1.0; act_dim], action_high: vec![1.0; act_dim], metadata }
+        ExportedPolicy { env, layers, obs_mean, obs_std, action_low: vec![-1.0; act_dim], action_high: vec![1.0; act_dim], metadata, weights: WeightFormat::F32 }
+    }
+
+    /// The policy of an exported file of any weight format (checked by the runtime's parser
+    /// first, so a bad file gets its error), each kernel as the f32 values it stands for, with
+    /// the file's weight format and its extra metadata.
+    pub fn read(path: &Path) -> anyhow::Result<ExportedPolicy> {
+        let bytes = std::fs::read(path).with_context(|| format!("{}", path.display()))?;
+        let words: Vec<u64> = bytes.chunks(8).map(|c| c.iter().rev().fold(0u64, |w, &b| (w << 8) | b as u64)).collect();
+        // SAFETY: u64 storage viewed as its little-endian bytes, within the file's length.
+        let aligned = unsafe { std::slice::from_raw_parts(words.as_ptr().cast::<u8>(), bytes.len()) };
+        let core = ilq_core::Policy::<{ ilq_sim::backends::MAX_WIDTH }>::load(aligned).with_context(|| format!("{}", path.display()))?;
+        let env: EnvKind = core.env().parse().with_context(|| format!("{}: metadata `env`", path.display()))?;
+        let st = safetensors::SafeTensors::deserialize(&bytes).with_context(|| format!("{}", path.display()))?;
+        let f32s = |name: &str| -> anyhow::Result<Vec<f32>> {
+            let v = st.tensor(name).with_context(|| format!("{}: tensor `{name}`", path.display()))?;
+            Ok(v.data().chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect())
+        };
+        let n = st.names().iter().filter(|n| n.ends_with(".bias")).count();
+        let mut layers = Vec::with_capacity(n);
+        for i in 0..n {
+            let (kname, bias) = (format!("layers.{i}.kernel"), f32s(&format!("layers.{i}.bias"))?);
+            let k = st.tensor(&kname).with_context(|| format!("{}: tensor `{kname}`", path.display()))?;
+            let (inp, out) = (k.shape()[0], k.shape()[1]);
+            let stored = match core.weight_format() {
+                WeightFormat::F32 => StoredKernel::F32(f32s(&kname)?),
+                WeightFormat::Bf16 => StoredKernel::Bf16(k.data().chunks_exact(2).map(|b| Bf16(u16::from_le_bytes([b[0], b[1]]))).collect()),
+                WeightFormat::Int8 => StoredKernel::Int8 { codes: k.data().iter().map(|&b| b as i8).collect(), scale: f32s(&format!("{kname}_scale"))? },
+            };
+            layers.push((stored.dequantize(), bias, inp, out));
+        }
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).with_context(|| format!("{}", path.display()))?;
+        let mut metadata: Vec<(String, String)> =
+            meta.metadata().iter().flatten().filter(|(k, _)| !WRITTEN_KEYS.contains(&k.as_str())).map(|(k, v)| (k.clone(), v.clone())).collect();
+        metadata.sort();
+        Ok(ExportedPolicy {
+            env,
+            layers,
+            obs_mean: f32s("obs_mean")?,
+            obs_std: f32s("obs_std")?,
+            action_low: f32s("action_low")?,
+            action_high: f32s("action_high")?,
+            metadata,
+            weights: core.weight_format(),
+        })
+    }
+
+    /// The same policy, written with `weights`.
+    pub fn with_weights(self, weights: WeightFormat) -> ExportedPolicy {
+        ExportedPolicy { weights, ..self }
+    }
+
+    /// Each layer's kernel as the files store it.
+    fn stored_kernels(&self) -> Vec<StoredKernel> {
+        self.layers.iter().map(|(k, _, _, out)| StoredKernel::quantize(k, *out, self.weights)).collect()
     }
 
     pub fn obs_dim(&self) -> usize {
@@ -83,7 +206,7 @@ impl ExportedPolicy {
     fn meta(&self) -> HashMap<String, String> {
         let hidden: Vec<String> = self.layers[..self.layers.len() - 1].iter().map(|l| l.3.to_string()).collect();
         let mut m: HashMap<String, String> = [
-            ("format", ilq_core::policy::FORMAT.to_string()),
+            ("format", self.weights.file_format().to_string()),
             ("env", self.env.name().to_string()),
             ("obs_dim", self.obs_dim().to_string()),
             ("act_dim", self.act_dim().to_string()),
@@ -97,24 +220,21 @@ impl ExportedPolicy {
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))
         .collect();
+        if self.weights != WeightFormat::F32 {
+            m.insert("weights".into(), self.weights.name().into());
+        }
         m.extend(self.metadata.iter().cloned());
         m
     }
 
     pub fn write_safetensors(&self, path: &Path) -> Result<(), crate::checkpoint::CheckpointError> {
-        let t = |v: &[f32], shape: &[i64]| Tensor::from_slice(v).reshape(shape);
-        let (o, a) = (self.obs_dim() as i64, self.act_dim() as i64);
-        let mut tensors = vec![
-            ("obs_mean".to_string(), t(&self.obs_mean, &[o])),
-            ("obs_std".to_string(), t(&self.obs_std, &[o])),
-            ("action_low".to_string(), t(&self.action_low, &[a])),
-            ("action_high".to_string(), t(&self.action_high, &[a])),
-        ];
-        for (i, (k, b, inp, out)) in self.layers.iter().enumerate() {
-            tensors.push((format!("layers.{i}.kernel"), t(k, &[*inp as i64, *out as i64])));
-            tensors.push((format!("layers.{i}.bias"), t(b, &[*out as i64])));
+        let t = |name: &str, v: &[f32]| (name.to_string(), Dtype::F32, vec![v.len()], v.iter().flat_map(|x| x.to_le_bytes()).collect());
+        let mut tensors = vec![t("obs_mean", &self.obs_mean), t("obs_std", &self.obs_std), t("action_low", &self.action_low), t("action_high", &self.action_high)];
+        for (i, ((_, b, inp, out), k)) in self.layers.iter().zip(self.stored_kernels()).enumerate() {
+            tensors.extend(k.tensors(i, *inp, *out));
+            tensors.push(t(&format!("layers.{i}.bias"), b));
         }
-        crate::checkpoint::save(path, &tensors, &self.meta())
+        crate::checkpoint::save_raw(path, &tensors, &self.meta())
     }
 
     /// The ONNX graph `obs [N, obs_dim] -> action [N, act_dim]`.
@@ -158,22 +278,78 @@ impl ExportedPolicy {
         let mut initializer = Vec::new();
         let mut nodes = Vec::new();
         let mut x = "obs".to_string();
-        for (i, (kernel, bias, inp, out)) in self.layers.iter().enumerate() {
-            let (mut k, mut b) = (kernel.clone(), bias.clone());
-            if i == 0 {
-                // ((obs - m) / s) K + b = obs (K / s) + (b - (m / s) K)
-                for r in 0..*inp {
-                    let (m, s) = (self.obs_mean[r], self.obs_std[r]);
-                    for c in 0..*out {
-                        b[c] -= m / s * kernel[r * out + c];
-                        k[r * out + c] = kernel[r * out + c] / s;
-                    }
-                }
-            }
+        let quantized = self.weights != WeightFormat::F32;
+        if quantized {
+            // The kernels stay as stored: normalise explicitly rather than fold into them.
+            initializer.push(init("obs_mean", &[self.obs_dim()], self.obs_mean.clone()));
+            initializer.push(init("obs_std", &[self.obs_dim()], self.obs_std.clone()));
+            nodes.push(node("Sub", &["obs", "obs_mean"], "centered", vec![]));
+            nodes.push(node("Div", &["centered", "obs_std"], "normalized", vec![]));
+            x = "normalized".into();
+        }
+        for (i, ((kernel, bias, inp, out), stored)) in self.layers.iter().zip(self.stored_kernels()).enumerate() {
             let (kn, bn, y) = (format!("layers.{i}.kernel"), format!("layers.{i}.bias"), format!("gemm{i}"));
-            initializer.push(init(&kn, &[*inp, *out], k));
-            initializer.push(init(&bn, &[*out], b));
-            nodes.push(node("Gemm", &[&x, &kn, &bn], &y, vec![]));
+            let raw = |data_type: DataType, bytes: Vec<u8>| onnx::TensorProto {
+                name: Some(kn.clone()),
+                dims: vec![*inp as i64, *out as i64],
+                data_type: Some(data_type as i32),
+                raw_data: Some(bytes),
+                ..Default::default()
+            };
+            let widened = format!("{kn}.f32");
+            let to_float = || onnx::AttributeProto {
+                name: Some("to".into()),
+                r#type: Some(onnx::attribute_proto::AttributeType::Int as i32),
+                i: Some(DataType::Float as i64),
+                ..Default::default()
+            };
+            let k = match stored {
+                StoredKernel::F32(_) => {
+                    let (mut k, mut b) = (kernel.clone(), bias.clone());
+                    if i == 0 {
+                        // ((obs - m) / s) K + b = obs (K / s) + (b - (m / s) K)
+                        for r in 0..*inp {
+                            let (m, s) = (self.obs_mean[r], self.obs_std[r]);
+                            for c in 0..*out {
+                                b[c] -= m / s * kernel[r * out + c];
+                                k[r * out + c] = kernel[r * out + c] / s;
+                            }
+                        }
+                    }
+                    initializer.push(init(&kn, &[*inp, *out], k));
+                    initializer.push(init(&bn, &[*out], b));
+                    Some(kn.clone())
+                }
+                StoredKernel::Bf16(k) => {
+                    initializer.push(raw(DataType::Bfloat16, k.iter().flat_map(|v| v.0.to_le_bytes()).collect()));
+                    nodes.push(node("Cast", &[&kn], &widened, vec![to_float()]));
+                    Some(widened)
+                }
+                StoredKernel::Int8 { codes, scale } => {
+                    // `(x Cast(codes)) * scale + bias`, as ilq-core computes it. Not
+                    // DequantizeLinear, nor Cast and Mul on the kernel (which ONNX Runtime's CPU
+                    // optimizer rewrites into DequantizeLinear): it turns DequantizeLinear + Gemm
+                    // into MatMulNBits, which rounds the activations to int8 too (actions up to
+                    // 0.036 off on hopper-medium's ILQ policy), and dequantizes the other layers
+                    // on every call (28x slower at batch 1). A Cast of a constant folds at load.
+                    initializer.push(raw(DataType::Int8, codes.iter().map(|&c| c as u8).collect()));
+                    let (sn, product, scaled) = (format!("{kn}_scale"), format!("matmul{i}"), format!("scaled{i}"));
+                    initializer.push(init(&sn, &[*out], scale));
+                    nodes.push(node("Cast", &[&kn], &widened, vec![to_float()]));
+                    nodes.push(node("MatMul", &[&x, &widened], &product, vec![]));
+                    nodes.push(node("Mul", &[&product, &sn], &scaled, vec![]));
+                    x = scaled;
+                    None
+                }
+            };
+            if quantized {
+                initializer.push(init(&bn, &[*out], bias.clone()));
+            }
+            match k {
+                Some(k) => nodes.push(node("Gemm", &[&x, &k, &bn], &y, vec![])),
+                // The int8 layer has its scaled product already; the bias comes last.
+                None => nodes.push(node("Add", &[&x, &bn], &y, vec![])),
+            }
             x = if i + 1 < self.layers.len() {
                 let r = format!("relu{i}");
                 nodes.push(node("Relu", &[&y], &r, vec![]));

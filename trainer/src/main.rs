@@ -12,6 +12,7 @@ use ilq_trainer::behavior::{self, BehaviorConfig};
 use ilq_trainer::collect::{self, CollectRequest, Level};
 use ilq_trainer::coverage;
 use ilq_trainer::dataset::D4rlData;
+use ilq_core::WeightFormat;
 use ilq_trainer::export::ExportedPolicy;
 use ilq_trainer::learner::{Algo, AlgoConfig};
 use ilq_trainer::train::TrainRequest;
@@ -78,13 +79,22 @@ enum Command {
         #[arg(long, default_value_t = 30_000)]
         steps: usize,
     },
-    /// Export an actor checkpoint as PREFIX.safetensors (ilq-core) and PREFIX.onnx.
+    /// Export an actor checkpoint, or re-export an exported policy, as PREFIX.safetensors
+    /// (ilq-core) and PREFIX.onnx, with f32, bf16 or int8 weights.
     Export {
         /// An actor checkpoint (e.g. models/behavior/hopper/actor-0100000.safetensors).
+        #[arg(long, required_unless_present = "policy", conflicts_with = "policy")]
+        checkpoint: Option<PathBuf>,
+        /// An exported policy (e.g. models/ilq/hopper-medium.safetensors), to write with other
+        /// weights.
         #[arg(long)]
-        checkpoint: PathBuf,
+        policy: Option<PathBuf>,
         #[arg(long)]
         out: PathBuf,
+        /// How the files store the kernels: f32 (format ilq-policy/1), bf16 or int8 (one scale
+        /// per output column; format ilq-policy/2, which readers before it refuse).
+        #[arg(long, default_value = "f32", value_parser = weight_format)]
+        weights: WeightFormat,
     },
     /// An experiment grid as Slurm job arrays: `--grid GRID.toml --out DIR` writes one `ilq train`
     /// command per cell (DIR/cells.tsv), DIR/prepare.sh and DIR/slurm-<algo>.sh; `status DIR`
@@ -404,11 +414,21 @@ fn report_cmd(runs: &std::path::Path, paper: &std::path::Path, out: &std::path::
     Ok(())
 }
 
-fn export_cmd(checkpoint: &std::path::Path, out: &std::path::Path) -> anyhow::Result<()> {
-    let actor = ilq_trainer::actor::load(checkpoint, tch::Device::Cpu)?;
-    let policy = ExportedPolicy::from_actor(&actor);
+fn weight_format(s: &str) -> Result<WeightFormat, String> {
+    s.parse().map_err(|_| format!("expected one of {}", WeightFormat::ALL.map(|w| w.name()).join(", ")))
+}
+
+fn export_cmd(checkpoint: Option<&std::path::Path>, policy: Option<&std::path::Path>, out: &std::path::Path, weights: WeightFormat) -> anyhow::Result<()> {
+    let (source, policy) = match (checkpoint, policy) {
+        (Some(c), _) => (c, ExportedPolicy::from_actor(&ilq_trainer::actor::load(c, tch::Device::Cpu)?)),
+        (None, Some(p)) => (p, ExportedPolicy::read(p)?),
+        (None, None) => anyhow::bail!("--checkpoint or --policy: what to export"),
+    };
+    let policy = policy.with_weights(weights);
     let (st, onnx) = policy.write(out)?;
-    ilq_sim::say!("{} ({} -> {:?} -> {}): {} and {}", checkpoint.display(), policy.obs_dim(), actor.hidden, policy.act_dim(), st.display(), onnx.display());
+    let hidden: Vec<usize> = policy.layers[..policy.layers.len() - 1].iter().map(|l| l.3).collect();
+    let size = std::fs::metadata(&st).with_context(|| format!("{}", st.display()))?.len();
+    ilq_sim::say!("{} ({} -> {hidden:?} -> {}, {} weights, {size} bytes): {} and {}", source.display(), policy.obs_dim(), policy.act_dim(), weights.name(), st.display(), onnx.display());
     Ok(())
 }
 
@@ -680,7 +700,7 @@ fn main() -> ExitCode {
         Command::FallCheck { run, json } => fall_check_cmd(&run, json),
         Command::PrecisionCheck { run, batches, json } => precision_check_cmd(&run, batches, json),
         Command::LimitationCheck { run, states, draws, json } => limitation_check_cmd(&run, states, draws, json),
-        Command::Export { checkpoint, out } => export_cmd(&checkpoint, &out),
+        Command::Export { checkpoint, policy, out, weights } => export_cmd(checkpoint.as_deref(), policy.as_deref(), &out, weights),
         Command::Report { runs, paper, out, plots, diagnosis, steps } => report_cmd(&runs, &paper, &out, &plots, &diagnosis, steps),
         Command::Train(args) => train_cmd(args),
         Command::Sweep { command: Some(SweepCommand::Status { dir, json }), .. } => sweep_status_cmd(&dir, json),

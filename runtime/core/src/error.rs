@@ -37,12 +37,14 @@ pub enum Error {
     MissingTensor { tensor: Name },
     /// A tensor the format does not have (a policy file holds nothing but the actor).
     UnexpectedTensor { tensor: Name },
-    WrongDtype { tensor: Name },
+    WrongDtype { tensor: Name, expected: crate::safetensors::Dtype },
     WrongShape { tensor: Name, expected: [usize; 2], got: [usize; 2] },
     NotFinite { tensor: Name, index: usize },
     /// A standard deviation of 0 or below (`obs_std`): the normalisation would divide by it.
     NotPositive { tensor: Name, index: usize },
     MissingMetadata { key: Name },
+    /// A `format` this reader does not know (a newer `ilq export`).
+    UnsupportedFormat { found: Name },
     BadMetadata { key: Name },
     /// A layer wider than the policy's const capacity `W`.
     TooWide { width: usize, capacity: usize },
@@ -71,11 +73,12 @@ impl fmt::Display for Error {
             Error::Misaligned { tensor } => write!(f, "tensor `{tensor}`: data is not 4-byte aligned in memory"),
             Error::MissingTensor { tensor } => write!(f, "tensor `{tensor}` is missing"),
             Error::UnexpectedTensor { tensor } => write!(f, "tensor `{tensor}` is not part of an {} policy (expected obs_mean, obs_std, layers.<i>.kernel, layers.<i>.bias, action_low, action_high)", crate::policy::FORMAT),
-            Error::WrongDtype { tensor } => write!(f, "tensor `{tensor}` is not F32"),
+            Error::WrongDtype { tensor, expected } => write!(f, "tensor `{tensor}` is not {}", expected.name()),
             Error::WrongShape { tensor, expected, got } => write!(f, "tensor `{tensor}` has shape {got:?}, expected {expected:?}"),
             Error::NotFinite { tensor, index } => write!(f, "tensor `{tensor}` element {index} is not finite"),
             Error::NotPositive { tensor, index } => write!(f, "tensor `{tensor}`: element {index} is not positive (a standard deviation must be above 0)"),
             Error::MissingMetadata { key } => write!(f, "metadata `{key}` is missing"),
+            Error::UnsupportedFormat { found } => write!(f, "metadata `format` is `{found}`; this reader takes {} (f32) and {} (bf16, int8): written by a newer ilq export?", crate::policy::FORMAT, crate::policy::FORMAT_QUANTIZED),
             Error::BadMetadata { key } => write!(f, "metadata `{key}` has an unexpected value"),
             Error::TooWide { width, capacity } => write!(f, "a layer is {width} wide, this build holds at most {capacity}"),
             Error::ObsLength { expected, got } => write!(f, "observation has {got} values, the policy expects {expected}"),

@@ -4,6 +4,37 @@
 //! over the inputs, so each weight is loaded once per tile and `y` is written once. At batch 1
 //! (`R` = 1) the layer streams its weights from cache exactly once; at larger batches (`R` > 1)
 //! every loaded weight vector feeds `R` FMAs.
+//!
+//! Weights come as f32, bf16 or int8 with one scale per output column (`ilq export --weights`):
+//! the quantized ones are widened to f32 as they are loaded, so the arithmetic stays f32 and a
+//! layer streams 2x (bf16) or 4x (int8) fewer bytes. An int8 layer accumulates `x q` and applies
+//! `y = scale * acc + bias` once per output.
+
+use crate::safetensors::{Bf16, Element};
+
+/// A layer's kernel `[inp, out]` in one of the exported weight formats.
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum Weights<'a> {
+    F32(&'a [f32]),
+    Bf16(&'a [Bf16]),
+    /// `kernel[i][o] = codes[i][o] * scale[o]`.
+    Int8 { codes: &'a [i8], scale: &'a [f32] },
+}
+
+/// A weight element type the kernels read: whether its layer carries per-output scales.
+pub(crate) trait Format: Element {
+    const SCALED: bool;
+}
+
+impl Format for f32 {
+    const SCALED: bool = false;
+}
+impl Format for Bf16 {
+    const SCALED: bool = false;
+}
+impl Format for i8 {
+    const SCALED: bool = true;
+}
 
 /// Which implementation runs the dense layers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -38,34 +69,55 @@ impl Kernel {
     /// with `out = bias.len()` and `inp = kernel.len() / out`. The caller checks the shapes;
     /// they are asserted here because the SIMD kernels index through raw pointers.
     #[inline]
-    pub(crate) fn dense(self, kernel: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], rows: usize, relu: bool) {
+    pub(crate) fn dense(self, weights: Weights<'_>, bias: &[f32], x: &[f32], y: &mut [f32], rows: usize, relu: bool) {
+        match weights {
+            Weights::F32(k) => self.dense_typed(k, &[], bias, x, y, rows, relu),
+            Weights::Bf16(k) => self.dense_typed(k, &[], bias, x, y, rows, relu),
+            Weights::Int8 { codes, scale } => self.dense_typed(codes, scale, bias, x, y, rows, relu),
+        }
+    }
+
+    /// `dense` for one weight format; `scale` has `out` values when `E::SCALED`, else none.
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    fn dense_typed<E: Format>(self, kernel: &[E], scale: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], rows: usize, relu: bool) {
         let out = bias.len();
         let inp = kernel.len() / out.max(1);
         assert!(out > 0 && kernel.len() == inp * out && x.len() >= rows * inp && y.len() >= rows * out);
+        assert!(scale.len() == if E::SCALED { out } else { 0 });
         match self {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: Avx2 is only chosen (detect, or Policy::with_kernel's check) where the CPU has
             // AVX2 and FMA; the shapes are asserted above.
-            Kernel::Avx2 => unsafe { avx2::dense(kernel, bias, x, y, rows, relu) },
+            Kernel::Avx2 => unsafe { avx2::dense(kernel, scale, bias, x, y, rows, relu) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as for Avx2, with AVX-512F.
-            Kernel::Avx512 => unsafe { avx512::dense(kernel, bias, x, y, rows, relu) },
+            Kernel::Avx512 => unsafe { avx512::dense(kernel, scale, bias, x, y, rows, relu) },
             _ => {
                 for (xr, yr) in x.chunks_exact(inp).zip(y.chunks_exact_mut(out)).take(rows) {
-                    scalar(kernel, bias, xr, yr, relu);
+                    scalar(kernel, scale, bias, xr, yr, relu);
                 }
             }
         }
     }
 }
 
-fn scalar(kernel: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], relu: bool) {
+fn scalar<E: Format>(kernel: &[E], scale: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], relu: bool) {
     let out = bias.len();
     let y = &mut y[..out];
-    y.copy_from_slice(bias);
+    if E::SCALED {
+        y.fill(0.0);
+    } else {
+        y.copy_from_slice(bias);
+    }
     for (row, &xi) in kernel.chunks_exact(out).zip(x) {
         for (yo, &k) in y.iter_mut().zip(row) {
-            *yo += xi * k;
+            *yo += xi * k.to_f32();
+        }
+    }
+    if E::SCALED {
+        for ((yo, s), b) in y.iter_mut().zip(scale).zip(bias) {
+            *yo = *yo * s + b;
         }
     }
     if relu {
@@ -82,31 +134,41 @@ const fn chains(accumulators: usize) -> usize {
     8usize.div_ceil(accumulators)
 }
 
-/// A layer's kernel (`[inp, out]`) and bias as raw pointers, offset to a tile's first column.
+/// A layer's kernel (`[inp, out]`), scales (int8; dangling otherwise) and bias as raw
+/// pointers, offset to a tile's first column.
 #[cfg(target_arch = "x86_64")]
-#[derive(Clone, Copy)]
-struct Weights {
-    kernel: *const f32,
+struct Raw<E> {
+    kernel: *const E,
+    scale: *const f32,
     bias: *const f32,
     inp: usize,
     out: usize,
 }
 
 #[cfg(target_arch = "x86_64")]
-impl Weights {
+impl<E> Clone for Raw<E> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+#[cfg(target_arch = "x86_64")]
+impl<E> Copy for Raw<E> {}
+
+#[cfg(target_arch = "x86_64")]
+impl<E> Raw<E> {
     /// The same layer from column `o` on.
     ///
     /// SAFETY: `o <= out` of the original layer.
-    unsafe fn columns_from(self, o: usize) -> Weights {
-        // SAFETY: as the function's contract.
-        unsafe { Weights { kernel: self.kernel.add(o), bias: self.bias.add(o), ..self } }
+    unsafe fn columns_from(self, o: usize) -> Raw<E> {
+        // SAFETY: as the function's contract (`scale` is only offset when it has `out` values).
+        unsafe { Raw { kernel: self.kernel.add(o), scale: self.scale.wrapping_add(o), bias: self.bias.add(o), ..self } }
     }
 }
 
 /// The tiled kernel over one instruction set's vectors. The module that invokes it defines the
 /// vector type `F`, the tail-mask type `M`, `LANES`, `FULL` (the mask of a whole vector) and the
-/// primitives `zero, splat, load, store, fma, add, relu, mask, load_masked, store_masked`, each an
-/// `unsafe fn` with `#[target_feature(enable = FEATURE)]`.
+/// primitives `zero, splat, load, load_bf16, load_i8, store, fma, add, relu, mask, load_masked,
+/// store_masked`, each an `unsafe fn` with `#[target_feature(enable = FEATURE)]`.
 /// `single N [1..=N]`: the widest tile at batch 1, in vectors; `block R x N [1..=N] rest
 /// [1..R]`: the tile of `R` rows by `N` vectors at batches 2 and up, and the row counts a last,
 /// smaller block can have (sized to the register file: the accumulators, one loaded row of
@@ -114,28 +176,73 @@ impl Weights {
 #[cfg(target_arch = "x86_64")]
 macro_rules! tiled_dense {
     ($feature:literal, single $single:literal [$($sn:literal)*], block $rows:literal x $block:literal [$($bn:literal)*] rest [$($rn:literal)*]) => {
-        use super::{chains, Weights};
+        use super::{chains, Format, Raw};
+        use crate::safetensors::{Bf16, Dtype};
 
-        /// One tile: `R` rows by `V` vectors of outputs from `w`'s first column on, the last
-        /// vector masked by `last`, accumulated in `C` FMA chains.
+        /// The last vector of a tile: its mask and how many lanes it has.
+        #[derive(Clone, Copy)]
+        struct Tail {
+            mask: M,
+            lanes: usize,
+        }
+
+        const WHOLE: Tail = Tail { mask: FULL, lanes: LANES };
+
+        #[inline]
+        fn tail(lanes: usize) -> Tail {
+            // SAFETY: `mask` only computes, with the features the kernels were chosen for.
+            Tail { mask: unsafe { mask(lanes) }, lanes }
+        }
+
+        /// `LANES` weights from `p` widened to f32, or only the first `last.lanes` of them if
+        /// not `whole` (the other lanes then hold any finite value).
         ///
-        /// SAFETY: the CPU has `FEATURE`; `w` has `V` vectors (the last `last`-masked) inside
-        /// each kernel row and bias; `x` holds `R` rows of `w.inp`, `y` `R` rows of `w.out`.
+        /// SAFETY: the CPU has `FEATURE`; `p` holds `LANES` elements if `whole`, else `last.lanes`.
         #[target_feature(enable = $feature)]
         #[inline]
-        unsafe fn tile<const R: usize, const V: usize, const C: usize>(w: Weights, x: *const f32, y: *mut f32, last: M, relu_out: bool) {
+        unsafe fn widen<E: Format>(p: *const E, whole: bool, last: Tail) -> F {
+            // SAFETY: as the function's contract; `E::DTYPE` is `E`'s type (the trait is
+            // sealed), so each cast is to the type the pointer holds, and the tail copy stays
+            // inside the tail.
+            unsafe {
+                if E::DTYPE == Dtype::F32 {
+                    return if whole { load(p.cast()) } else { load_masked(p.cast(), last.mask) };
+                }
+                let mut buf = [*p; LANES];
+                let p = if whole || last.lanes == LANES {
+                    p
+                } else {
+                    for (j, b) in buf.iter_mut().enumerate().take(last.lanes) {
+                        *b = *p.add(j);
+                    }
+                    buf.as_ptr()
+                };
+                if E::DTYPE == Dtype::BF16 { load_bf16(p.cast()) } else { load_i8(p.cast()) }
+            }
+        }
+
+        /// One tile: `R` rows by `V` vectors of outputs from `w`'s first column on, the last
+        /// vector cut to `last`, accumulated in `C` FMA chains.
+        ///
+        /// SAFETY: the CPU has `FEATURE`; `w` has `V` vectors (the last cut to `last`) inside
+        /// each kernel row, bias and (int8) scale; `x` holds `R` rows of `w.inp`, `y` `R` rows
+        /// of `w.out`.
+        #[target_feature(enable = $feature)]
+        #[inline]
+        unsafe fn tile<E: Format, const R: usize, const V: usize, const C: usize>(w: Raw<E>, x: *const f32, y: *mut f32, last: Tail, relu_out: bool) {
             let (inp, out) = (w.inp, w.out);
-            let vector = |p: *const f32, v: usize| {
-                // SAFETY: vector v < V - 1 of a row is whole, v = V - 1 goes through the mask.
-                unsafe { if v + 1 < V { load(p.add(v * LANES)) } else { load_masked(p.add(v * LANES), last) } }
-            };
+            // SAFETY (both): vector v < V - 1 of a row is whole, v = V - 1 is cut to `last`.
+            let vector = |p: *const f32, v: usize| unsafe { if v + 1 < V { load(p.add(v * LANES)) } else { load_masked(p.add(v * LANES), last.mask) } };
+            let weights = |p: *const E, v: usize| unsafe { widen(p.add(v * LANES), v + 1 < V, last) };
             // SAFETY (every pointer offset): as the function's contract.
             unsafe {
                 let mut acc = [[[zero(); V]; R]; C];
-                for v in 0..V {
-                    let b = vector(w.bias, v);
-                    for row in acc[0].iter_mut() {
-                        row[v] = b;
+                if !E::SCALED {
+                    for v in 0..V {
+                        let b = vector(w.bias, v);
+                        for row in acc[0].iter_mut() {
+                            row[v] = b;
+                        }
                     }
                 }
                 let mut i = 0;
@@ -144,14 +251,24 @@ macro_rules! tiled_dense {
                     // when R x V alone are too few (a narrow output layer).
                     for chain in acc.iter_mut().take(inp - i) {
                         let krow = w.kernel.add(i * out);
-                        let mut wv = [zero(); V];
-                        for (v, wv) in wv.iter_mut().enumerate() {
-                            *wv = vector(krow, v);
-                        }
-                        for (r, row) in chain.iter_mut().enumerate() {
-                            let xb = splat(*x.add(r * inp + i));
-                            for (a, &wv) in row.iter_mut().zip(&wv) {
-                                *a = fma(xb, wv, *a);
+                        if R == 1 {
+                            // Each weight vector consumed as it is widened: with 16 accumulators
+                            // a quantized row has no registers left to hold its loaded vectors.
+                            let xb = splat(*x.add(i));
+                            for v in 0..V {
+                                chain[0][v] = fma(xb, weights(krow, v), chain[0][v]);
+                            }
+                        } else {
+                            // Every row of the block reuses each loaded vector.
+                            let mut wv = [zero(); V];
+                            for (v, wv) in wv.iter_mut().enumerate() {
+                                *wv = weights(krow, v);
+                            }
+                            for (r, row) in chain.iter_mut().enumerate() {
+                                let xb = splat(*x.add(r * inp + i));
+                                for (a, &wv) in row.iter_mut().zip(&wv) {
+                                    *a = fma(xb, wv, *a);
+                                }
                             }
                         }
                         i += 1;
@@ -164,28 +281,36 @@ macro_rules! tiled_dense {
                         }
                     }
                 }
+                if E::SCALED {
+                    for v in 0..V {
+                        let (s, b) = (vector(w.scale, v), vector(w.bias, v));
+                        for row in acc[0].iter_mut() {
+                            row[v] = fma(row[v], s, b);
+                        }
+                    }
+                }
                 for (r, row) in acc[0].iter().enumerate() {
                     for (v, &a) in row.iter().enumerate() {
                         let a = if relu_out { relu(a) } else { a };
                         let p = y.add(r * out + v * LANES);
-                        if v + 1 < V { store(p, a) } else { store_masked(p, last, a) }
+                        if v + 1 < V { store(p, a) } else { store_masked(p, last.mask, a) }
                     }
                 }
             }
         }
 
         /// Batch 1: whole tiles of `$single` vectors along the row (the kernel is read once,
-        /// in memory order), then one narrower, masked tile for the rest.
+        /// in memory order), then one narrower, cut tile for the rest.
         ///
         /// SAFETY: as `tile`, for the whole layer and one row.
         #[target_feature(enable = $feature)]
-        unsafe fn single_row(w: Weights, x: *const f32, y: *mut f32, relu_out: bool) {
+        unsafe fn single_row<E: Format>(w: Raw<E>, x: *const f32, y: *mut f32, relu_out: bool) {
             let width = $single * LANES;
             let mut o = 0;
             // SAFETY: every tile starts at column o and ends by `out`.
             unsafe {
                 while o + width <= w.out {
-                    tile::<1, $single, { chains($single) }>(w.columns_from(o), x, y.add(o), FULL, relu_out);
+                    tile::<E, 1, $single, { chains($single) }>(w.columns_from(o), x, y.add(o), WHOLE, relu_out);
                     o += width;
                 }
                 let rest = w.out - o;
@@ -193,44 +318,44 @@ macro_rules! tiled_dense {
                     return;
                 }
                 let vectors = rest.div_ceil(LANES);
-                let last = mask(rest - (vectors - 1) * LANES);
+                let last = tail(rest - (vectors - 1) * LANES);
                 let (w, y) = (w.columns_from(o), y.add(o));
                 match vectors {
-                    $($sn => tile::<1, $sn, { chains($sn) }>(w, x, y, last, relu_out),)*
+                    $($sn => tile::<E, 1, $sn, { chains($sn) }>(w, x, y, last, relu_out),)*
                     _ => unreachable!("the rest is narrower than a whole tile"),
                 }
             }
         }
 
-        /// Rows 2 and up, one column tile of `V` vectors (the last masked by `last`): the
-        /// tile's weights (`inp` x `V` vectors) stay in L1 while every row block passes over
-        /// them.
+        /// Rows 2 and up, one column tile of `V` vectors (the last cut to `last`): the tile's
+        /// weights (`inp` x `V` vectors) stay in L1 while every row block passes over them.
         ///
         /// SAFETY: as `tile`, for `rows` rows.
         #[target_feature(enable = $feature)]
         #[inline]
-        unsafe fn column<const V: usize>(w: Weights, x: *const f32, y: *mut f32, rows: usize, last: M, relu_out: bool) {
+        unsafe fn column<E: Format, const V: usize>(w: Raw<E>, x: *const f32, y: *mut f32, rows: usize, last: Tail, relu_out: bool) {
             let mut r = 0;
             // SAFETY: every block of rows ends by `rows`.
             unsafe {
                 while r + $rows <= rows {
-                    tile::<$rows, V, 1>(w, x.add(r * w.inp), y.add(r * w.out), last, relu_out);
+                    tile::<E, $rows, V, 1>(w, x.add(r * w.inp), y.add(r * w.out), last, relu_out);
                     r += $rows;
                 }
                 let (x, y) = (x.add(r * w.inp), y.add(r * w.out));
                 match rows - r {
                     0 => {}
-                    $($rn => tile::<$rn, V, 1>(w, x, y, last, relu_out),)*
+                    $($rn => tile::<E, $rn, V, 1>(w, x, y, last, relu_out),)*
                     _ => unreachable!("fewer rows than a block are left"),
                 }
             }
         }
 
-        /// SAFETY: the CPU has `FEATURE`; `kernel.len() == inp * bias.len()`, `x` holds `rows`
-        /// rows of `inp`, `y` `rows` rows of `bias.len()` (checked by `Kernel::dense`).
+        /// SAFETY: the CPU has `FEATURE`; `kernel.len() == inp * bias.len()`, `scale` has
+        /// `bias.len()` values for int8 (none otherwise), `x` holds `rows` rows of `inp`, `y`
+        /// `rows` rows of `bias.len()` (checked by `Kernel::dense_typed`).
         #[target_feature(enable = $feature)]
-        pub unsafe fn dense(kernel: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], rows: usize, relu_out: bool) {
-            let w = Weights { kernel: kernel.as_ptr(), bias: bias.as_ptr(), inp: kernel.len() / bias.len(), out: bias.len() };
+        pub unsafe fn dense<E: Format>(kernel: &[E], scale: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], rows: usize, relu_out: bool) {
+            let w = Raw { kernel: kernel.as_ptr(), scale: scale.as_ptr(), bias: bias.as_ptr(), inp: kernel.len() / bias.len(), out: bias.len() };
             let (x, y) = (x.as_ptr(), y.as_mut_ptr());
             // SAFETY: each column tile starts at o < out and ends by `out`; rows as checked.
             unsafe {
@@ -242,10 +367,10 @@ macro_rules! tiled_dense {
                 while o < w.out {
                     let rest = width.min(w.out - o);
                     let vectors = rest.div_ceil(LANES);
-                    let last = if rest == width { FULL } else { mask(rest - (vectors - 1) * LANES) };
+                    let last = if rest == width { WHOLE } else { tail(rest - (vectors - 1) * LANES) };
                     let (w, y) = (w.columns_from(o), y.add(o));
                     match vectors {
-                        $($bn => column::<$bn>(w, x, y, rows, last, relu_out),)*
+                        $($bn => column::<E, $bn>(w, x, y, rows, last, relu_out),)*
                         _ => unreachable!("a column tile is at most the block's width"),
                     }
                     o += width;
@@ -265,46 +390,68 @@ mod avx2 {
     const FULL: M = unsafe { core::mem::transmute([-1i32; 8]) };
 
     #[target_feature(enable = "avx2,fma")]
+    #[inline]
     unsafe fn zero() -> F {
         _mm256_setzero_ps()
     }
     #[target_feature(enable = "avx2,fma")]
+    #[inline]
     unsafe fn splat(v: f32) -> F {
         _mm256_set1_ps(v)
     }
     #[target_feature(enable = "avx2,fma")]
+    #[inline]
     unsafe fn load(p: *const f32) -> F {
         // SAFETY: the caller's pointer holds a whole vector.
         unsafe { _mm256_loadu_ps(p) }
     }
     #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn load_bf16(p: *const Bf16) -> F {
+        // SAFETY: the caller's pointer holds 8 bf16s; each widens to the f32 of its upper half.
+        unsafe { _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(_mm_loadu_si128(p.cast())))) }
+    }
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn load_i8(p: *const i8) -> F {
+        // SAFETY: the caller's pointer holds 8 int8s.
+        unsafe { _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(p.cast()))) }
+    }
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
     unsafe fn store(p: *mut f32, v: F) {
         // SAFETY: as `load`.
         unsafe { _mm256_storeu_ps(p, v) }
     }
     #[target_feature(enable = "avx2,fma")]
+    #[inline]
     unsafe fn fma(a: F, b: F, c: F) -> F {
         _mm256_fmadd_ps(a, b, c)
     }
     #[target_feature(enable = "avx2,fma")]
+    #[inline]
     unsafe fn add(a: F, b: F) -> F {
         _mm256_add_ps(a, b)
     }
     #[target_feature(enable = "avx2,fma")]
+    #[inline]
     unsafe fn relu(v: F) -> F {
         _mm256_max_ps(v, _mm256_setzero_ps())
     }
     /// The first `n` (1..=8) lanes.
     #[target_feature(enable = "avx2,fma")]
+    #[inline]
     unsafe fn mask(n: usize) -> M {
         _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
     }
     #[target_feature(enable = "avx2,fma")]
+    #[inline]
     unsafe fn load_masked(p: *const f32, m: M) -> F {
         // SAFETY: the caller's pointer holds the masked lanes; the others are not touched.
         unsafe { _mm256_maskload_ps(p, m) }
     }
     #[target_feature(enable = "avx2,fma")]
+    #[inline]
     unsafe fn store_masked(p: *mut f32, m: M, v: F) {
         // SAFETY: as `load_masked`.
         unsafe { _mm256_maskstore_ps(p, m, v) }
@@ -324,46 +471,68 @@ mod avx512 {
     const FULL: M = 0xffff;
 
     #[target_feature(enable = "avx512f")]
+    #[inline]
     unsafe fn zero() -> F {
         _mm512_setzero_ps()
     }
     #[target_feature(enable = "avx512f")]
+    #[inline]
     unsafe fn splat(v: f32) -> F {
         _mm512_set1_ps(v)
     }
     #[target_feature(enable = "avx512f")]
+    #[inline]
     unsafe fn load(p: *const f32) -> F {
         // SAFETY: the caller's pointer holds a whole vector.
         unsafe { _mm512_loadu_ps(p) }
     }
     #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn load_bf16(p: *const Bf16) -> F {
+        // SAFETY: the caller's pointer holds 16 bf16s; each widens to the f32 of its upper half.
+        unsafe { _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(_mm256_loadu_si256(p.cast())))) }
+    }
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn load_i8(p: *const i8) -> F {
+        // SAFETY: the caller's pointer holds 16 int8s.
+        unsafe { _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(p.cast()))) }
+    }
+    #[target_feature(enable = "avx512f")]
+    #[inline]
     unsafe fn store(p: *mut f32, v: F) {
         // SAFETY: as `load`.
         unsafe { _mm512_storeu_ps(p, v) }
     }
     #[target_feature(enable = "avx512f")]
+    #[inline]
     unsafe fn fma(a: F, b: F, c: F) -> F {
         _mm512_fmadd_ps(a, b, c)
     }
     #[target_feature(enable = "avx512f")]
+    #[inline]
     unsafe fn add(a: F, b: F) -> F {
         _mm512_add_ps(a, b)
     }
     #[target_feature(enable = "avx512f")]
+    #[inline]
     unsafe fn relu(v: F) -> F {
         _mm512_max_ps(v, _mm512_setzero_ps())
     }
     /// The first `n` (1..=16) lanes.
     #[target_feature(enable = "avx512f")]
+    #[inline]
     unsafe fn mask(n: usize) -> M {
         ((1u32 << n) - 1) as M
     }
     #[target_feature(enable = "avx512f")]
+    #[inline]
     unsafe fn load_masked(p: *const f32, m: M) -> F {
         // SAFETY: the caller's pointer holds the masked lanes; masked-off lanes are not read.
         unsafe { _mm512_maskz_loadu_ps(m, p) }
     }
     #[target_feature(enable = "avx512f")]
+    #[inline]
     unsafe fn store_masked(p: *mut f32, m: M, v: F) {
         // SAFETY: as `load_masked`.
         unsafe { _mm512_mask_storeu_ps(p, m, v) }
@@ -383,11 +552,11 @@ mod tests {
     /// A kernel the CPU lacks is reported on stderr; under CI (`CI` set) a missing AVX2 fails the
     /// test, so the comparison cannot pass as scalar against scalar unnoticed.
     #[test]
-    fn simd_kernels_match_scalar_on_every_tile_shape() {
+    fn simd_kernels_match_scalar_on_every_tile_shape_and_weight_format() {
+        extern crate std;
         let mut compared = 0;
         for kernel in [Kernel::Avx2, Kernel::Avx512] {
             if !kernel.is_supported() {
-                extern crate std;
                 std::eprintln!("SKIPPED: this CPU has no {kernel:?}; its kernel was not compared");
                 // Every x86-64 machine CI runs on has AVX2; AVX-512 only some (AMD EPYC ones lack it).
                 assert!(kernel != Kernel::Avx2 || std::env::var_os("CI").is_none(), "CI runs on a CPU with AVX2");
@@ -395,25 +564,29 @@ mod tests {
             }
             for (inp, out) in [(17, 256), (256, 6), (3, 70), (5, 8), (1, 1), (11, 129), (7, 300), (2, 17)] {
                 let weights: heapless::Vec<f32, 70000> = (0..inp * out).map(|i| ((i * 7919 % 1000) as f32 / 500.0) - 1.0).collect();
+                let bf16: heapless::Vec<Bf16, 70000> = weights.iter().map(|&v| Bf16::from_f32(v)).collect();
+                let codes: heapless::Vec<i8, 70000> = (0..inp * out).map(|i| ((i * 7919 % 255) as i32 - 127) as i8).collect();
+                let scale: heapless::Vec<f32, 300> = (0..out).map(|i| 0.01 + (i % 7) as f32 * 0.003).collect();
                 let bias: heapless::Vec<f32, 300> = (0..out).map(|i| (i as f32 * 0.37).sin()).collect();
+                let formats = [Weights::F32(&weights), Weights::Bf16(&bf16), Weights::Int8 { codes: &codes, scale: &scale }];
                 for rows in [1, 2, 5, 6, 12, 13, 25] {
                     let x: heapless::Vec<f32, 8000> = (0..rows * inp).map(|i| (i as f32 * 0.11).cos()).collect();
-                    for relu in [false, true] {
+                    for (relu, w) in [false, true].into_iter().flat_map(|r| formats.map(|w| (r, w))) {
                         let (mut a, mut b) = ([0.0f32; 8000], [0.0f32; 8000]);
-                        Kernel::Scalar.dense(&weights, &bias, &x, &mut a, rows, relu);
+                        Kernel::Scalar.dense(w, &bias, &x, &mut a, rows, relu);
                         // Past the last row: the kernel must not write there.
                         b[rows * out] = 12345.0;
-                        kernel.dense(&weights, &bias, &x, &mut b, rows, relu);
+                        kernel.dense(w, &bias, &x, &mut b, rows, relu);
+                        let case = || std::format!("{kernel:?} {:?} {rows}x{inp}x{out}", core::mem::discriminant(&w));
                         for j in 0..rows * out {
-                            assert!((a[j] - b[j]).abs() <= 1e-4 * (1.0 + a[j].abs()), "{kernel:?} {rows}x{inp}x{out} output {j}: {} vs {}", a[j], b[j]);
+                            assert!((a[j] - b[j]).abs() <= 1e-4 * (1.0 + a[j].abs()), "{} output {j}: {} vs {}", case(), a[j], b[j]);
                         }
-                        assert_eq!(b[rows * out], 12345.0, "{kernel:?} {rows}x{inp}x{out} wrote past its rows");
+                        assert_eq!(b[rows * out], 12345.0, "{} wrote past its rows", case());
                         compared += 1;
                     }
                 }
             }
         }
-        extern crate std;
         std::eprintln!("{compared} shape and kernel cases compared");
     }
 }

@@ -9,12 +9,59 @@
 //!
 //! Metadata: `format` = `ilq-policy/1`, `env`, `obs_dim`, `act_dim`, `layers`, `activation` =
 //! `relu`, `output` = `tanh`.
+//!
+//! Format `ilq-policy/2` (`ilq export --weights bf16|int8`) is the same with quantized kernels
+//! and the metadata `weights`: `bf16` (`layers.{i}.kernel` BF16) or `int8` (`layers.{i}.kernel`
+//! I8 and `layers.{i}.kernel_scale` F32 `[out_i]`, `kernel[r][c] = code[r][c] * scale[c]`).
+//! f32 policies stay `ilq-policy/1`, so every reader that predates version 2 reads them, and
+//! refuses a quantized file at its `format` instead of misreading its kernels.
+
+use core::str::FromStr;
 
 use crate::error::{name, Error};
-use crate::kernels::Kernel;
+use crate::kernels::{Kernel, Weights};
 use crate::safetensors::SafeTensors;
 
+/// The format of f32 policies.
 pub const FORMAT: &str = "ilq-policy/1";
+/// The format of quantized policies (metadata `weights`).
+pub const FORMAT_QUANTIZED: &str = "ilq-policy/2";
+
+/// How a policy file stores its layers' kernels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WeightFormat {
+    F32,
+    /// bfloat16, rounded to nearest even: half the bytes, 8 significant bits.
+    Bf16,
+    /// int8 codes with one f32 scale per output column (symmetric, `max |w| / 127`): a quarter
+    /// of the bytes.
+    Int8,
+}
+
+impl WeightFormat {
+    pub const ALL: [WeightFormat; 3] = [WeightFormat::F32, WeightFormat::Bf16, WeightFormat::Int8];
+
+    /// The name in `--weights` and in the file's `weights` metadata.
+    pub fn name(self) -> &'static str {
+        match self {
+            WeightFormat::F32 => "f32",
+            WeightFormat::Bf16 => "bf16",
+            WeightFormat::Int8 => "int8",
+        }
+    }
+
+    /// The `format` metadata of a file with these weights.
+    pub fn file_format(self) -> &'static str {
+        if self == WeightFormat::F32 { FORMAT } else { FORMAT_QUANTIZED }
+    }
+}
+
+impl FromStr for WeightFormat {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self, Error> {
+        WeightFormat::ALL.into_iter().find(|w| w.name() == s).ok_or_else(|| Error::BadMetadata { key: name("weights") })
+    }
+}
 /// Dense layers a policy may have.
 pub const MAX_LAYERS: usize = 8;
 
@@ -25,7 +72,7 @@ pub enum Activation {
 
 #[derive(Clone, Copy, Debug)]
 struct Layer<'a> {
-    kernel: &'a [f32],
+    kernel: Weights<'a>,
     bias: &'a [f32],
 }
 
@@ -38,6 +85,7 @@ pub struct Policy<'a, const W: usize> {
     action_low: &'a [f32],
     action_high: &'a [f32],
     kernel: Kernel,
+    weights: WeightFormat,
     env: &'a str,
 }
 
@@ -48,19 +96,20 @@ fn layer_name(i: usize, part: &str) -> heapless::String<48> {
     s
 }
 
-/// Whether `tensor` is one of the format's tensors for a policy of `n_layers` layers.
-fn is_policy_tensor(tensor: &str, n_layers: usize) -> bool {
+/// Whether `tensor` is one of the format's tensors for a policy of `n_layers` layers (with
+/// per-output scales if `scaled`).
+fn is_policy_tensor(tensor: &str, n_layers: usize, scaled: bool) -> bool {
     let layer = || {
         let (i, part) = tensor.strip_prefix("layers.")?.split_once('.')?;
         let i: usize = i.parse().ok().filter(|&i| i < n_layers)?;
         // The written form only: "layers.01.kernel" parses as layer 1 but is not its name.
-        ((part == "kernel" || part == "bias") && layer_name(i, part) == tensor).then_some(())
+        ((part == "kernel" || part == "bias" || (scaled && part == "kernel_scale")) && layer_name(i, part) == tensor).then_some(())
     };
     matches!(tensor, "obs_mean" | "obs_std" | "action_low" | "action_high") || layer().is_some()
 }
 
 fn vector<'a>(st: &SafeTensors<'a>, tensor: &str, len: usize) -> Result<&'a [f32], Error> {
-    let (v, info) = st.f32s(tensor)?;
+    let (v, info) = st.view::<f32>(tensor)?;
     if info.shape.as_slice() != [len] {
         let got = [info.shape.first().copied().unwrap_or(0), info.shape.get(1).copied().unwrap_or(0)];
         return Err(Error::WrongShape { tensor: name(tensor), expected: [len, 0], got });
@@ -86,7 +135,15 @@ impl<'a, const W: usize> Policy<'a, W> {
             Some(v) if v != want => Err(Error::BadMetadata { key: name(key) }),
             Some(_) => Ok(()),
         };
-        expect("format", FORMAT)?;
+        let weights = match st.metadata("format") {
+            None => return Err(Error::MissingMetadata { key: name("format") }),
+            Some(FORMAT) => WeightFormat::F32,
+            Some(FORMAT_QUANTIZED) => {
+                let w = st.metadata("weights").ok_or_else(|| Error::MissingMetadata { key: name("weights") })?;
+                w.parse().ok().filter(|&w| w != WeightFormat::F32).ok_or_else(|| Error::BadMetadata { key: name("weights") })?
+            }
+            Some(other) => return Err(Error::UnsupportedFormat { found: name(other) }),
+        };
         expect("activation", "relu")?;
         expect("output", "tanh")?;
         let env = st.metadata("env").ok_or_else(|| Error::MissingMetadata { key: name("env") })?;
@@ -94,14 +151,19 @@ impl<'a, const W: usize> Policy<'a, W> {
         if n_layers == 0 || n_layers > MAX_LAYERS {
             return Err(Error::BadMetadata { key: name("layers") });
         }
-        if let Some((extra, _)) = st.tensors().find(|(t, _)| !is_policy_tensor(t, n_layers)) {
+        if let Some((extra, _)) = st.tensors().find(|(t, _)| !is_policy_tensor(t, n_layers, weights == WeightFormat::Int8)) {
             return Err(Error::UnexpectedTensor { tensor: name(extra) });
         }
         let mut layers = heapless::Vec::new();
         let mut width = obs_dim;
         for i in 0..n_layers {
             let kname = layer_name(i, "kernel");
-            let (kernel, info) = st.f32s(&kname)?;
+            let (kernel, info) = match weights {
+                WeightFormat::F32 => st.view(&kname).map(|(k, info)| (Weights::F32(k), info))?,
+                WeightFormat::Bf16 => st.view(&kname).map(|(k, info)| (Weights::Bf16(k), info))?,
+                // The scale's shape is checked with the bias's, once the layer's width is known.
+                WeightFormat::Int8 => st.view(&kname).map(|(codes, info)| (Weights::Int8 { codes, scale: &[] }, info))?,
+            };
             let (rows, cols) = match info.shape.as_slice() {
                 [r, c] => (*r, *c),
                 _ => (0, 0),
@@ -114,6 +176,10 @@ impl<'a, const W: usize> Policy<'a, W> {
                 return Err(Error::TooWide { width: cols.max(rows), capacity: W });
             }
             let bias = vector(st, &layer_name(i, "bias"), cols)?;
+            let kernel = match kernel {
+                Weights::Int8 { codes, .. } => Weights::Int8 { codes, scale: vector(st, &layer_name(i, "kernel_scale"), cols)? },
+                k => k,
+            };
             let _ = layers.push(Layer { kernel, bias });
             width = cols;
         }
@@ -132,6 +198,7 @@ impl<'a, const W: usize> Policy<'a, W> {
             action_low,
             action_high,
             kernel: Kernel::detect(),
+            weights,
             env,
         })
     }
@@ -146,6 +213,11 @@ impl<'a, const W: usize> Policy<'a, W> {
 
     pub fn kernel(&self) -> Kernel {
         self.kernel
+    }
+
+    /// How the file stores the kernels (the arithmetic is f32 for every format).
+    pub fn weight_format(&self) -> WeightFormat {
+        self.weights
     }
 
     pub fn obs_dim(&self) -> usize {

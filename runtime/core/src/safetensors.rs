@@ -29,21 +29,28 @@ pub enum Dtype {
     Bool,
 }
 
+/// Each dtype with the name safetensors writes for it.
+const DTYPE_NAMES: [(Dtype, &str); 10] = [
+    (Dtype::F64, "F64"),
+    (Dtype::F32, "F32"),
+    (Dtype::F16, "F16"),
+    (Dtype::BF16, "BF16"),
+    (Dtype::I64, "I64"),
+    (Dtype::I32, "I32"),
+    (Dtype::I16, "I16"),
+    (Dtype::I8, "I8"),
+    (Dtype::U8, "U8"),
+    (Dtype::Bool, "BOOL"),
+];
+
 impl Dtype {
     fn parse(s: &str) -> Option<Dtype> {
-        Some(match s {
-            "F64" => Dtype::F64,
-            "F32" => Dtype::F32,
-            "F16" => Dtype::F16,
-            "BF16" => Dtype::BF16,
-            "I64" => Dtype::I64,
-            "I32" => Dtype::I32,
-            "I16" => Dtype::I16,
-            "I8" => Dtype::I8,
-            "U8" => Dtype::U8,
-            "BOOL" => Dtype::Bool,
-            _ => return None,
-        })
+        DTYPE_NAMES.iter().find(|(_, n)| *n == s).map(|(d, _)| *d)
+    }
+
+    /// The name in a safetensors header (`F32`, `BF16`, `I8`, ...).
+    pub fn name(self) -> &'static str {
+        DTYPE_NAMES.iter().find(|(d, _)| *d == self).map_or("?", |(_, n)| n)
     }
 
     pub fn size(self) -> usize {
@@ -209,17 +216,17 @@ impl<'a> SafeTensors<'a> {
         self.metadata.iter().copied()
     }
 
-    /// The f32 elements of `tensor`, viewed in place (the data must be 4-byte aligned in
+    /// The elements of `tensor` as `E`, viewed in place (the data must be aligned to `E` in
     /// memory) and checked to be finite.
-    pub fn f32s(&self, tensor: &str) -> Result<(&'a [f32], &TensorInfo), Error> {
+    pub fn view<E: Element>(&self, tensor: &str) -> Result<(&'a [E], &TensorInfo), Error> {
         let info = self.info(tensor).ok_or_else(|| Error::MissingTensor { tensor: name(tensor) })?;
-        if info.dtype != Dtype::F32 || cfg!(target_endian = "big") {
-            return Err(Error::WrongDtype { tensor: name(tensor) });
+        if info.dtype != E::DTYPE || cfg!(target_endian = "big") {
+            return Err(Error::WrongDtype { tensor: name(tensor), expected: E::DTYPE });
         }
         let bytes: &'a [u8] = &self.data[info.start..info.end];
-        // SAFETY: every bit pattern is a valid f32; the prefix/suffix check below rejects any
-        // misalignment, so the middle covers all bytes.
-        let (pre, values, post) = unsafe { bytes.align_to::<f32>() };
+        // SAFETY: every bit pattern is a valid `E` (the trait is sealed to plain numbers); the
+        // prefix/suffix check below rejects any misalignment, so the middle covers all bytes.
+        let (pre, values, post) = unsafe { bytes.align_to::<E>() };
         if !pre.is_empty() || !post.is_empty() {
             return Err(Error::Misaligned { tensor: name(tensor) });
         }
@@ -227,6 +234,70 @@ impl<'a> SafeTensors<'a> {
             return Err(Error::NotFinite { tensor: name(tensor), index });
         }
         Ok((values, info))
+    }
+}
+
+/// A bfloat16: the upper 16 bits of an f32 (sign, 8 exponent bits, 7 mantissa bits).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[repr(transparent)]
+pub struct Bf16(pub u16);
+
+impl Bf16 {
+    /// The nearest bf16 (ties to even), as `ilq export --weights bf16` rounds.
+    pub fn from_f32(v: f32) -> Bf16 {
+        let bits = v.to_bits();
+        Bf16(((bits + 0x7fff + ((bits >> 16) & 1)) >> 16) as u16)
+    }
+
+    pub fn to_f32(self) -> f32 {
+        f32::from_bits((self.0 as u32) << 16)
+    }
+}
+
+mod sealed {
+    pub trait Sealed {}
+    impl Sealed for f32 {}
+    impl Sealed for super::Bf16 {}
+    impl Sealed for i8 {}
+}
+
+/// A tensor element [`SafeTensors::view`] reads in place: any bit pattern is a value.
+pub trait Element: Copy + sealed::Sealed {
+    const DTYPE: Dtype;
+    fn is_finite(self) -> bool;
+    fn to_f32(self) -> f32;
+}
+
+impl Element for f32 {
+    const DTYPE: Dtype = Dtype::F32;
+    fn is_finite(self) -> bool {
+        f32::is_finite(self)
+    }
+    #[inline(always)]
+    fn to_f32(self) -> f32 {
+        self
+    }
+}
+
+impl Element for Bf16 {
+    const DTYPE: Dtype = Dtype::BF16;
+    fn is_finite(self) -> bool {
+        self.to_f32().is_finite()
+    }
+    #[inline(always)]
+    fn to_f32(self) -> f32 {
+        Bf16::to_f32(self)
+    }
+}
+
+impl Element for i8 {
+    const DTYPE: Dtype = Dtype::I8;
+    fn is_finite(self) -> bool {
+        true
+    }
+    #[inline(always)]
+    fn to_f32(self) -> f32 {
+        self as f32
     }
 }
 

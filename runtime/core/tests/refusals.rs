@@ -125,7 +125,8 @@ fn metadata_and_capacity() {
         m.insert("format".into(), "other/2".into());
     }))
     .unwrap_err();
-    assert_eq!(e.to_string(), "metadata `format` has an unexpected value");
+    assert_eq!(e, Error::UnsupportedFormat { found: "other/2".try_into().unwrap() });
+    assert!(e.to_string().starts_with("metadata `format` is `other/2`; this reader takes ilq-policy/1 (f32) and ilq-policy/2"), "{e}");
     let e = load(&common::policy_file(5, &[100], 2, |_, _| {})).unwrap_err();
     assert_eq!(e, Error::TooWide { width: 100, capacity: 64 });
 }

@@ -74,7 +74,7 @@ impl RuntimePolicy {
         let view: &'static [u8] = unsafe { std::slice::from_raw_parts(words.as_ptr().cast::<u8>(), len) };
         let policy = ilq_core::Policy::<MAX_WIDTH>::load(view).map_err(|error| BackendError::Core { path: path.into(), error })?;
         check_env(path, policy.obs_dim(), policy.act_dim(), env)?;
-        let name = format!("{} (ilq-core, {:?} kernel)", path.display(), policy.kernel());
+        let name = format!("{} (ilq-core, {:?} kernel, {} weights)", path.display(), policy.kernel(), policy.weight_format().name());
         Ok(RuntimePolicy { obs: vec![0.0; policy.obs_dim()], act: vec![0.0; policy.act_dim()], policy, _words: words, name })
     }
 

@@ -14,7 +14,7 @@ fuzz_target!(|data: &[u8]| {
     };
     if let Ok(st) = ilq_core::SafeTensors::parse(bytes) {
         for (name, _) in st.tensors() {
-            let _ = st.f32s(name);
+            let _ = st.view::<f32>(name);
         }
     }
     if let Ok(p) = ilq_core::Policy::<64>::load(bytes) {

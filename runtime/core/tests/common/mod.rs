@@ -4,10 +4,13 @@ use std::collections::HashMap;
 
 use safetensors::tensor::{Dtype, TensorView};
 
-/// A policy `obs -> hidden... -> act` with deterministic pseudo-random weights; `edit` may
-/// change tensors (name, shape, values) and metadata before serialising.
-pub fn policy_file(obs: usize, hidden: &[usize], act: usize, edit: impl FnOnce(&mut Vec<(String, Vec<usize>, Vec<f32>)>, &mut HashMap<String, String>)) -> Vec<u8> {
-    let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
+/// A tensor as a test edits it: name, shape, f32 values.
+pub type F32Tensor = (String, Vec<usize>, Vec<f32>);
+
+/// The tensors (name, shape, values) and metadata of a policy `obs -> hidden... -> act` with
+/// deterministic pseudo-random weights, in format ilq-policy/1.
+pub fn policy_parts(obs: usize, hidden: &[usize], act: usize) -> (Vec<F32Tensor>, HashMap<String, String>) {
+    let mut tensors: Vec<F32Tensor> = Vec::new();
     let mut sizes = vec![obs];
     sizes.extend_from_slice(hidden);
     sizes.push(act);
@@ -25,7 +28,7 @@ pub fn policy_file(obs: usize, hidden: &[usize], act: usize, edit: impl FnOnce(&
     tensors.push(("obs_std".into(), vec![obs], vec![1.0; obs]));
     tensors.push(("action_low".into(), vec![act], vec![-1.0; act]));
     tensors.push(("action_high".into(), vec![act], vec![1.0; act]));
-    let mut meta: HashMap<String, String> = [
+    let meta: HashMap<String, String> = [
         ("format", "ilq-policy/1".to_string()),
         ("env", "hopper".into()),
         ("obs_dim", obs.to_string()),
@@ -37,11 +40,28 @@ pub fn policy_file(obs: usize, hidden: &[usize], act: usize, edit: impl FnOnce(&
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
     .collect();
-    edit(&mut tensors, &mut meta);
-    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
-        tensors.into_iter().map(|(n, s, v)| (n, s, v.iter().flat_map(|x| x.to_le_bytes()).collect())).collect();
-    let views: Vec<(String, TensorView)> = bytes.iter().map(|(n, s, b)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), b).unwrap())).collect();
+    (tensors, meta)
+}
+
+/// A tensor as a file holds it: name, dtype, shape, little-endian bytes.
+pub type RawTensor = (String, Dtype, Vec<usize>, Vec<u8>);
+
+pub fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+pub fn serialize(tensors: &[RawTensor], meta: HashMap<String, String>) -> Vec<u8> {
+    let views: Vec<(String, TensorView)> = tensors.iter().map(|(n, d, s, b)| (n.clone(), TensorView::new(*d, s.clone(), b).unwrap())).collect();
     safetensors::serialize(views, Some(meta)).unwrap()
+}
+
+/// The policy of [`policy_parts`]; `edit` may change tensors (name, shape, values) and
+/// metadata before serialising.
+pub fn policy_file(obs: usize, hidden: &[usize], act: usize, edit: impl FnOnce(&mut Vec<F32Tensor>, &mut HashMap<String, String>)) -> Vec<u8> {
+    let (mut tensors, mut meta) = policy_parts(obs, hidden, act);
+    edit(&mut tensors, &mut meta);
+    let raw: Vec<RawTensor> = tensors.into_iter().map(|(n, s, v)| (n, Dtype::F32, s, f32_bytes(&v))).collect();
+    serialize(&raw, meta)
 }
 
 /// `bytes` copied to an 8-byte aligned buffer, as `ilq_core::safetensors::Aligned` gives.
