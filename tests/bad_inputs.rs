@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use ilq_trainer::checkpoint::{self, Tensors};
-use ilq_trainer::dataset::{D4rlData, Infos};
+use ilq_trainer::data::dataset::{D4rlData, Infos};
 use tch::Tensor;
 
 /// `target/<profile>/<name>`, where cargo put this test's executable under `deps/`.

@@ -4,9 +4,9 @@
 
 use ilq_sim::backends::{OnnxPolicy, RuntimePolicy};
 use ilq_sim::{EnvKind, Policy};
-use ilq_trainer::actor::ActorFile;
+use ilq_trainer::algos::actor::ActorFile;
 use ilq_trainer::export::ExportedPolicy;
-use ilq_trainer::nets::GaussianActor;
+use ilq_trainer::algos::nets::GaussianActor;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
@@ -112,7 +112,7 @@ fn an_exported_policy_scores_what_the_trainer_measured() {
     for env in EnvKind::ALL {
         let actor = random_actor(env, &[64, 64], 11);
         let (st, onnx) = ExportedPolicy::from_actor(&actor).write(&dir.join(env.name())).unwrap();
-        let mut torch = ilq_trainer::actor::TorchPolicy { actor: &actor.actor, device: Device::Cpu, name: "tch".into() };
+        let mut torch = ilq_trainer::algos::actor::TorchPolicy { actor: &actor.actor, device: Device::Cpu, name: "tch".into() };
         let trainer = ilq_sim::eval::evaluate_seeded(env, &mjcf, 1_000_003, &mut torch, 3).unwrap();
         for mut exported in [Box::new(RuntimePolicy::load(&st, env).unwrap()) as Box<dyn Policy>, Box::new(OnnxPolicy::load(&onnx, env).unwrap())] {
             let r = ilq_sim::eval::evaluate_seeded(env, &mjcf, 1_000_003, exported.as_mut(), 3).unwrap();
@@ -154,7 +154,7 @@ fn every_committed_policy_runs_the_same_in_both_formats() {
 
 /// `ilq export --weights bf16|int8`: the runtime and ONNX Runtime compute the same actions from
 /// the quantized file (1e-5, so both widen the same stored values), those actions are the f32
-/// policy's within what the rounding allows, the file is 2x / 3.8x smaller, and reading it
+/// policy's within what the rounding allows, the file is 2x / 3.4x smaller, and reading it
 /// back gives the kernels it stands for.
 #[test]
 fn quantized_exports_run_the_same_in_both_runtimes_and_near_f32() {
@@ -179,7 +179,7 @@ fn quantized_exports_run_the_same_in_both_runtimes_and_near_f32() {
             out
         };
         let reference = actions(&f32_st);
-        for (weights, max_drift, min_shrink) in [(WeightFormat::Bf16, 0.05, 1.95), (WeightFormat::Int8, 0.1, 3.7)] {
+        for (weights, max_drift, min_shrink) in [(WeightFormat::Bf16, 0.05, 1.95), (WeightFormat::Int8, 0.1, 3.4)] {
             let q = p.clone().with_weights(weights);
             let (st, onnx) = q.write(&dir.join(format!("{env}-{}", weights.name()))).unwrap();
             let got = actions(&st);
@@ -196,11 +196,12 @@ fn quantized_exports_run_the_same_in_both_runtimes_and_near_f32() {
             let back = ExportedPolicy::read(&st).unwrap();
             assert_eq!(back.weights, weights);
             assert_eq!((&back.obs_mean, &back.obs_std, &back.action_low), (&p.obs_mean, &p.obs_std, &p.action_low));
-            for ((k, _, _, out), (k0, _, _, _)) in back.layers.iter().zip(&p.layers) {
+            for (layer, ((k, _, _, out), (k0, _, _, _))) in back.layers.iter().zip(&p.layers).enumerate() {
                 // Each read-back value is the rounding of the original: within half a step.
-                let step = |i: usize| match weights {
+                let step = |i: usize| match weights.of_layer(layer) {
                     WeightFormat::Int8 => (0..k0.len() / out).map(|r| k0[r * out + i % out].abs()).fold(0.0f32, f32::max) / 127.0,
-                    _ => k0[i].abs() / 128.0,
+                    WeightFormat::Bf16 => k0[i].abs() / 128.0,
+                    WeightFormat::F32 => 0.0,
                 };
                 assert!(k.iter().zip(k0).enumerate().all(|(i, (x, y))| (x - y).abs() <= step(i) * 0.5 + 1e-7), "{weights:?}: a kernel read back off its rounding");
             }

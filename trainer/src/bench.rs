@@ -213,15 +213,15 @@ pub struct UpdateRow {
 /// halfcheetah/walker2d sizes (17 observations, 6 actions); and one GEMM of the largest shape ILQ
 /// multiplies, the machine's reference throughput.
 pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: usize) -> Vec<UpdateRow> {
-    use crate::bc::{Bc, BcConfig};
-    use crate::diffusion::{DiffusionBehavior, DiffusionConfig};
-    use crate::dynamics::{Dynamics, DynamicsConfig};
-    use crate::ilq::{Ilq, IlqConfig, IlqRun};
-    use crate::iql::{Iql, IqlConfig};
-    use crate::learner::Learner;
+    use crate::algos::bc::{Bc, BcConfig};
+    use crate::pretrain::diffusion::{DiffusionBehavior, DiffusionConfig};
+    use crate::pretrain::dynamics::{Dynamics, DynamicsConfig};
+    use crate::algos::ilq::{Ilq, IlqConfig, IlqRun};
+    use crate::algos::iql::{Iql, IqlConfig};
+    use crate::algos::learner::Learner;
     use crate::rng::TrainRng;
-    use crate::sac::{Batch, Sac, SacConfig};
-    use crate::td3bc::{Td3Bc, Td3BcConfig};
+    use crate::algos::sac::{Batch, Sac, SacConfig};
+    use crate::algos::td3bc::{Td3Bc, Td3BcConfig};
     let (o, a, n) = (17i64, 6i64, 256i64);
     let mut rng = TrainRng::new(0);
     let b = Batch {
@@ -232,7 +232,7 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
         done: tch::Tensor::zeros([n], (tch::Kind::Float, device)),
     };
     let idx = tch::Tensor::arange(n, (tch::Kind::Int64, device));
-    use crate::ilq::{Behavior, BehaviorSamples, FrozenPrecision};
+    use crate::algos::ilq::{Behavior, BehaviorSamples, FrozenPrecision};
     let cfg = IlqConfig { m_samples, frozen_precision: FrozenPrecision::F32, ..IlqConfig::default() };
     let bf16 = |c: &IlqConfig| IlqConfig { frozen_precision: FrozenPrecision::Bf16, ..c.clone() };
     let stored = |rng: &mut TrainRng| Behavior::Stored(rng.uniform(&[n, m_samples as i64, a], -1.0, 1.0, device));

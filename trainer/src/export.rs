@@ -4,7 +4,7 @@
 //!   documented in `runtime/core/src/policy.rs` and the README): f32 `layers.{i}.kernel [in, out]`,
 //!   `layers.{i}.bias`, `obs_mean`, `obs_std`, `action_low`, `action_high`. With quantized weights
 //!   (`--weights bf16|int8`) format `ilq-policy/2`: BF16 kernels, or I8 kernels with an F32
-//!   `layers.{i}.kernel_scale [out]` each.
+//!   `layers.{i}.kernel_scale [out]` each after an F32 first layer (`WeightFormat::of_layer`).
 //! - `PREFIX.onnx`: the same function with the observation normalisation folded into the first
 //!   Gemm; IR 8, opset 17, a dynamic batch dimension. Quantized kernels stay quantized
 //!   initializers widened in the graph (`Cast` from BFLOAT16 before the Gemm; for int8 `MatMul`
@@ -22,7 +22,7 @@ use tch::{Kind, Tensor};
 use ilq_core::{Bf16, WeightFormat};
 use safetensors::tensor::Dtype;
 
-use crate::actor::ActorFile;
+use crate::algos::actor::ActorFile;
 
 #[allow(clippy::all)]
 pub mod onnx {
@@ -162,7 +162,7 @@ impl ExportedPolicy {
             let (kname, bias) = (format!("layers.{i}.kernel"), f32s(&format!("layers.{i}.bias"))?);
             let k = st.tensor(&kname).with_context(|| format!("{}: tensor `{kname}`", path.display()))?;
             let (inp, out) = (k.shape()[0], k.shape()[1]);
-            let stored = match core.weight_format() {
+            let stored = match core.weight_format().of_layer(i) {
                 WeightFormat::F32 => StoredKernel::F32(f32s(&kname)?),
                 WeightFormat::Bf16 => StoredKernel::Bf16(k.data().chunks_exact(2).map(|b| Bf16(u16::from_le_bytes([b[0], b[1]]))).collect()),
                 WeightFormat::Int8 => StoredKernel::Int8 { codes: k.data().iter().map(|&b| b as i8).collect(), scale: f32s(&format!("{kname}_scale"))? },
@@ -192,7 +192,7 @@ impl ExportedPolicy {
 
     /// Each layer's kernel as the files store it.
     fn stored_kernels(&self) -> Vec<StoredKernel> {
-        self.layers.iter().map(|(k, _, _, out)| StoredKernel::quantize(k, *out, self.weights)).collect()
+        self.layers.iter().enumerate().map(|(i, (k, _, _, out))| StoredKernel::quantize(k, *out, self.weights.of_layer(i))).collect()
     }
 
     pub fn obs_dim(&self) -> usize {
@@ -306,7 +306,7 @@ impl ExportedPolicy {
             let k = match stored {
                 StoredKernel::F32(_) => {
                     let (mut k, mut b) = (kernel.clone(), bias.clone());
-                    if i == 0 {
+                    if i == 0 && !quantized {
                         // ((obs - m) / s) K + b = obs (K / s) + (b - (m / s) K)
                         for r in 0..*inp {
                             let (m, s) = (self.obs_mean[r], self.obs_std[r]);
@@ -317,7 +317,9 @@ impl ExportedPolicy {
                         }
                     }
                     initializer.push(init(&kn, &[*inp, *out], k));
-                    initializer.push(init(&bn, &[*out], b));
+                    if !quantized {
+                        initializer.push(init(&bn, &[*out], b));
+                    }
                     Some(kn.clone())
                 }
                 StoredKernel::Bf16(k) => {

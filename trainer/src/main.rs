@@ -8,15 +8,16 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use ilq_sim::EnvKind;
-use ilq_trainer::behavior::{self, BehaviorConfig};
-use ilq_trainer::collect::{self, CollectRequest, Level};
-use ilq_trainer::coverage;
-use ilq_trainer::dataset::D4rlData;
+use ilq_trainer::data::behavior::{self, BehaviorConfig};
+use ilq_trainer::data::collect::{self, CollectRequest, Level};
+use ilq_trainer::data::coverage;
+use ilq_trainer::data::dataset::D4rlData;
 use ilq_core::WeightFormat;
 use ilq_trainer::export::ExportedPolicy;
-use ilq_trainer::learner::{Algo, AlgoConfig};
-use ilq_trainer::train::TrainRequest;
-use ilq_trainer::{malloc, stage_cache, system};
+use ilq_trainer::algos::algo::{Algo, AlgoConfig};
+use ilq_trainer::run::train::TrainRequest;
+use ilq_trainer::pretrain::stage_cache;
+use ilq_trainer::{malloc, system};
 use tch::{Kind, Tensor};
 
 #[derive(Parser)]
@@ -388,7 +389,7 @@ fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
     let TrainArgs { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet, pretrained_cache, no_pretrained_cache } = args;
     let (dataset, env, cfg, seed, out) = match resume {
         Some(dir) => {
-            let (origin, cfg) = ilq_trainer::train::resume_request(&dir, steps)?;
+            let (origin, cfg) = ilq_trainer::run::train::resume_request(&dir, steps)?;
             (origin.dataset, origin.env, cfg, origin.seed, dir)
         }
         None => {
@@ -401,13 +402,13 @@ fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
         }
     };
     let req = TrainRequest { dataset, env, config: cfg, seed, out, mjcf_dir: ilq_sim::env::default_mjcf_dir(), device: system::default_device(), progress: !quiet, stop_after, pretrained_cache: if no_pretrained_cache { None } else { pretrained_cache.or_else(stage_cache::default_shared_root) } };
-    let score = ilq_trainer::train::train(&req).with_context(|| format!("training in {}", req.out.display()))?;
+    let score = ilq_trainer::run::train::train(&req).with_context(|| format!("training in {}", req.out.display()))?;
     ilq_sim::say!("{}: final D4RL score (mean of the last 10 evaluations) {score:.1}", req.out.display());
     Ok(())
 }
 
 fn report_cmd(runs: &std::path::Path, paper: &std::path::Path, out: &std::path::Path, plots: &std::path::Path, diagnosis: &[String], steps: usize) -> anyhow::Result<()> {
-    use ilq_trainer::report;
+    use ilq_trainer::run::report;
     let md = if diagnosis.is_empty() { report::report(runs, &report::read_paper_scores(paper)?, plots)? } else { report::diagnosis(runs, diagnosis, steps, plots)? };
     report::splice(out, &md)?;
     ilq_sim::say!("{}: table of the runs under {}; curves in {}", out.display(), runs.display(), plots.display());
@@ -420,7 +421,7 @@ fn weight_format(s: &str) -> Result<WeightFormat, String> {
 
 fn export_cmd(checkpoint: Option<&std::path::Path>, policy: Option<&std::path::Path>, out: &std::path::Path, weights: WeightFormat) -> anyhow::Result<()> {
     let (source, policy) = match (checkpoint, policy) {
-        (Some(c), _) => (c, ExportedPolicy::from_actor(&ilq_trainer::actor::load(c, tch::Device::Cpu)?)),
+        (Some(c), _) => (c, ExportedPolicy::from_actor(&ilq_trainer::algos::actor::load(c, tch::Device::Cpu)?)),
         (None, Some(p)) => (p, ExportedPolicy::read(p)?),
         (None, None) => anyhow::bail!("--checkpoint or --policy: what to export"),
     };
@@ -475,11 +476,11 @@ fn read_dataset(file: &std::path::Path, env: Option<String>) -> anyhow::Result<(
 fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
     match cmd {
         DatasetCommand::CheckRuns { file, runs } => {
-            let sha = ilq_trainer::stage_cache::sha256_file(&file).with_context(|| format!("{}", file.display()))?;
-            let stats = ilq_trainer::dataset::D4rlData::read(&file, None)?.qlearning().state_stats();
+            let sha = ilq_trainer::pretrain::stage_cache::sha256_file(&file).with_context(|| format!("{}", file.display()))?;
+            let stats = ilq_trainer::data::dataset::D4rlData::read(&file, None)?.qlearning().state_stats();
             let mut failed = Vec::new();
             for run in &runs {
-                let verdict = ilq_trainer::run_dir::RunDir::new(run).trained_on(&sha, &stats)?;
+                let verdict = ilq_trainer::run::run_dir::RunDir::new(run).trained_on(&sha, &stats)?;
                 ilq_sim::say!("{}", serde_json::json!({ "run": run, "check": verdict.map(|v| v.0), "same": verdict.map(|v| v.1) }));
                 if verdict.is_some_and(|v| !v.1) {
                     failed.push(run.display().to_string());
@@ -511,7 +512,7 @@ fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
         DatasetCommand::Info { file, env, json } => {
             let (data, kind) = read_dataset(&file, env)?;
             let s = data.summary(&file, kind);
-            let sha256 = ilq_trainer::stage_cache::sha256_file(&file).with_context(|| format!("{}", file.display()))?;
+            let sha256 = ilq_trainer::pretrain::stage_cache::sha256_file(&file).with_context(|| format!("{}", file.display()))?;
             ilq_sim::say!("{} ({})", s.file, s.env);
             ilq_sim::say!("  sha256 {sha256} (runs record it in run.json)");
             ilq_sim::say!("  rows {}, q-learning transitions {}, episodes {} ({} terminals, {} timeouts)", s.rows, s.transitions, s.episodes, s.terminals, s.timeouts);
@@ -540,19 +541,19 @@ fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
 }
 
 fn value_check_cmd(run: &std::path::Path, trace: &std::path::Path, json: bool) -> anyhow::Result<()> {
-    let v = ilq_trainer::value_check::check(run, trace)?;
+    let v = ilq_trainer::checks::value_check::check(run, trace)?;
     ilq_sim::say!("{} on {}: {} episodes ({} ended in a fall), gamma {}", run.display(), trace.display(), v.episodes, v.terminated_episodes, v.gamma);
     ilq_sim::say!("  first steps: Q {:.1}, discounted return {:.1} (Q - return {:+.1})", v.q_start, v.return_start, v.q_start - v.return_start);
     ilq_sim::say!("  all steps:   Q {:.1}, discounted return {:.1} (Q - return {:+.1})", v.q_mean, v.return_mean, v.q_mean - v.return_mean);
     if let (Some(q), Some(g)) = (v.q_last, v.return_last) {
         ilq_sim::say!("  last steps before a fall: Q {q:.1}, discounted return {g:.1} (Q - return {:+.1})", q - g);
     }
-    ilq_sim::say!("  Q at {} uniform random actions per step: {:.1} (the policy's {:+.1} above)", ilq_trainer::value_check::RANDOM_ACTIONS, v.q_random_mean, v.q_mean - v.q_random_mean);
+    ilq_sim::say!("  Q at {} uniform random actions per step: {:.1} (the policy's {:+.1} above)", ilq_trainer::checks::value_check::RANDOM_ACTIONS, v.q_random_mean, v.q_mean - v.q_random_mean);
     if let (Some(t), Some(h)) = (v.dynamics_trace_mse, v.dynamics_holdout_mse) {
         ilq_sim::say!("  dynamics elites' MSE of (reward, state change): {t:.5} on the trace's steps, {h:.5} on the dataset's holdout");
     }
     ilq_sim::say!("  the trace's actions against this run's policy: up to {:.2e} apart", v.trace_action_gap);
-    if v.trace_action_gap > ilq_trainer::value_check::SAME_POLICY_TOLERANCE {
+    if v.trace_action_gap > ilq_trainer::checks::value_check::SAME_POLICY_TOLERANCE {
         eprintln!(
             "warning: {}: its actions are not those of {} (up to {:.3} apart): Q is evaluated at the trace's actions, so q_mean - q_random_mean is about the policy that made the trace",
             trace.display(),
@@ -567,12 +568,12 @@ fn value_check_cmd(run: &std::path::Path, trace: &std::path::Path, json: bool) -
 }
 
 fn fall_check_cmd(run: &std::path::Path, json: bool) -> anyhow::Result<()> {
-    let dir = ilq_trainer::ilq_run::IlqRunDir::open(run, "dynamics ensemble")?;
+    let dir = ilq_trainer::algos::ilq_run::IlqRunDir::open(run, "dynamics ensemble")?;
     let (origin, dev) = (&dir.origin, system::default_device());
     let dynamics = dir.dynamics(dev)?;
     let t = dir.transitions()?;
     anyhow::ensure!(t.terminal_successors, "{}: the file has no next_observations, so the true successors of its terminal rows are not known", origin.dataset.display());
-    let Some(c) = ilq_trainer::fall_check::check(&dynamics, &t, origin.env.healthy(), origin.seed, dev) else {
+    let Some(c) = ilq_trainer::checks::fall_check::check(&dynamics, &t, origin.env.healthy(), origin.seed, dev) else {
         ilq_sim::say!("{}: {} never terminates, nothing can fall", run.display(), origin.env);
         return Ok(());
     };
@@ -589,7 +590,7 @@ fn fall_check_cmd(run: &std::path::Path, json: bool) -> anyhow::Result<()> {
 }
 
 fn limitation_check_cmd(run: &std::path::Path, states: usize, draws: usize, json: bool) -> anyhow::Result<()> {
-    let c = ilq_trainer::limitation_check::check(run, states, draws, system::default_device())?;
+    let c = ilq_trainer::checks::limitation_check::check(run, states, draws, system::default_device())?;
     ilq_sim::say!("{}: y_lmt over {} states, M = {}, one draw against {} fresh ones (delta {})", run.display(), c.states, c.m_samples, c.draws, c.delta);
     ilq_sim::say!("  mean y_lmt {:.2}; |difference| mean {:.3}, median {:.3}, p90 {:.3}; std across draws {:.3}", c.y_lmt_mean, c.abs_diff_mean, c.abs_diff_p50, c.abs_diff_p90, c.std_across_draws);
     ilq_sim::say!("  first draw minus the mean of the fresh ones: {:+.3} (|delta| = {})", c.first_minus_fresh_mean, c.delta.abs());
@@ -600,7 +601,7 @@ fn limitation_check_cmd(run: &std::path::Path, states: usize, draws: usize, json
 }
 
 fn precision_check_cmd(run: &std::path::Path, batches: usize, json: bool) -> anyhow::Result<()> {
-    let c = ilq_trainer::precision_check::check(run, batches, system::default_device())?;
+    let c = ilq_trainer::checks::precision_check::check(run, batches, system::default_device())?;
     ilq_sim::say!("{}: ILQ targets on {} rows, bf16 against f32 (delta {})", run.display(), c.rows, c.delta);
     for (name, d) in [("y_in", &c.y_in), ("y_img", &c.y_img), ("y_lmt", &c.y_lmt), ("y_ood", &c.y_ood)] {
         ilq_sim::say!("  {name:<5} mean {:.3} (f32) {:.3} (bf16); |bf16 - f32| mean {:.4}, p90 {:.4}, max {:.4}", d.mean_f32, d.mean_bf16, d.abs_mean, d.abs_p90, d.abs_max);
@@ -614,18 +615,18 @@ fn precision_check_cmd(run: &std::path::Path, batches: usize, json: bool) -> any
 
 fn sweep_cmd(grid: Option<PathBuf>, out: Option<PathBuf>) -> anyhow::Result<()> {
     let (Some(grid), Some(out)) = (grid, out) else { anyhow::bail!("ilq sweep needs --grid GRID.toml and --out DIR (or: ilq sweep status DIR)") };
-    let g = ilq_trainer::sweep::Grid::read(&grid)?;
+    let g = ilq_trainer::run::sweep::Grid::read(&grid)?;
     let ilq = std::env::current_exe().context("the path of this ilq binary")?;
     let out = std::path::absolute(&out).with_context(|| format!("{}", out.display()))?;
     let workdir = std::env::current_dir().context("the current folder")?;
-    let cells = ilq_trainer::sweep::plan(&g, &ilq, &workdir, &out)?;
+    let cells = ilq_trainer::run::sweep::plan(&g, &ilq, &workdir, &out)?;
     let algos: Vec<String> = g.algorithms.iter().map(|a| format!("sbatch {}/slurm-{a}.sh", out.display())).collect();
     ilq_sim::say!("{}: {} cells ({} tasks x {} algorithms x {} seeds); run {}/prepare.sh once, then {}", out.display(), cells.len(), g.tasks.len(), g.algorithms.len(), g.seeds.len(), out.display(), algos.join("; "));
     Ok(())
 }
 
 fn sweep_status_cmd(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
-    for (c, p) in ilq_trainer::sweep::status(dir)? {
+    for (c, p) in ilq_trainer::run::sweep::status(dir)? {
         if json {
             ilq_sim::say!("{}", serde_json::json!({ "index": c.index, "task": c.task, "algorithm": c.algo, "seed": c.seed, "run": c.run, "progress": p }));
         } else {
@@ -638,7 +639,7 @@ fn sweep_status_cmd(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
 
 fn progress_cmd(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
     for run in runs {
-        let p = ilq_trainer::train::progress(run)?;
+        let p = ilq_trainer::run::train::progress(run)?;
         if json {
             ilq_sim::say!("{}", serde_json::json!({ "run": run, "progress": p }));
         } else {
@@ -712,15 +713,15 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             // A stop on SIGTERM is what was asked for, not a failure.
-            if e.downcast_ref::<ilq_trainer::train::Stopped>().is_some() {
+            if e.downcast_ref::<ilq_trainer::stop::Stopped>().is_some() {
                 eprintln!("ilq: {e:#}");
             } else {
                 eprintln!("ilq: error: {e:#}");
             }
-            if e.downcast_ref::<ilq_trainer::run_lock::Busy>().is_some() {
-                ExitCode::from(ilq_trainer::run_lock::Busy::EXIT_CODE)
-            } else if e.downcast_ref::<ilq_trainer::train::Stopped>().is_some() {
-                ExitCode::from(ilq_trainer::train::Stopped::EXIT_CODE)
+            if e.downcast_ref::<ilq_trainer::run::run_lock::Busy>().is_some() {
+                ExitCode::from(ilq_trainer::run::run_lock::Busy::EXIT_CODE)
+            } else if e.downcast_ref::<ilq_trainer::stop::Stopped>().is_some() {
+                ExitCode::from(ilq_trainer::stop::Stopped::EXIT_CODE)
             } else {
                 ExitCode::FAILURE
             }

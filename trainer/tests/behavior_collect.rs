@@ -5,9 +5,9 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use ilq_sim::EnvKind;
-use ilq_trainer::behavior::{self, BehaviorConfig};
-use ilq_trainer::collect::{self, CollectRequest, Level};
-use ilq_trainer::dataset::D4rlData;
+use ilq_trainer::data::behavior::{self, BehaviorConfig};
+use ilq_trainer::data::collect::{self, CollectRequest, Level};
+use ilq_trainer::data::dataset::D4rlData;
 
 /// A path in this test process's folder: new and uniquely named (a reused PID never finds an
 /// old checkpoint).

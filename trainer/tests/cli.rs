@@ -91,7 +91,7 @@ fn collect_random_then_dataset_info() {
     let header: Vec<String> = ["episode".to_string(), "step".into()].into_iter().chain(obs_cols).chain(act_cols).chain(["reward".into(), "terminated".into(), "act_ns".into()]).collect();
     let rest = ",0,0,0,0,0,0,1.0,0,800";
     let row = |step: usize, v: f64| format!("0,{step},{}{rest}", vec![v.to_string(); 17].join(","));
-    let data = ilq_trainer::dataset::D4rlData::read(&file, None).unwrap();
+    let data = ilq_trainer::data::dataset::D4rlData::read(&file, None).unwrap();
     let data_row = format!("0,0,{}{rest}", data.observations[17 * 10..17 * 11].iter().map(|&x| f64::from(x).to_string()).collect::<Vec<_>>().join(","));
     std::fs::write(&trace, format!("{}\n{data_row}\n{}\n", header.join(","), row(1, 1e6))).unwrap();
     let out = ilq(&["dataset", "coverage", file.to_str().unwrap(), "--trace", trace.to_str().unwrap(), "--quantile", "0.0001", "--json"]);
@@ -245,7 +245,7 @@ fn a_collect_killed_at_any_point_then_rerun_writes_the_same_file() {
     let straight = dir.join("straight.hdf5");
     let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&straight)).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let want = ilq_trainer::stage_cache::sha256_file(&straight).unwrap();
+    let want = ilq_trainer::pretrain::stage_cache::sha256_file(&straight).unwrap();
     let killed = dir.join("killed.hdf5");
     for ms in [150, 600, 1500] {
         let mut child = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).spawn().unwrap();
@@ -253,12 +253,12 @@ fn a_collect_killed_at_any_point_then_rerun_writes_the_same_file() {
         let _ = child.kill();
         let _ = child.wait();
         if killed.exists() {
-            assert_eq!(ilq_trainer::stage_cache::sha256_file(&killed).unwrap(), want, "killed after {ms} ms: a file under the final name is the whole file");
+            assert_eq!(ilq_trainer::pretrain::stage_cache::sha256_file(&killed).unwrap(), want, "killed after {ms} ms: a file under the final name is the whole file");
         }
     }
     let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert_eq!(ilq_trainer::stage_cache::sha256_file(&killed).unwrap(), want);
+    assert_eq!(ilq_trainer::pretrain::stage_cache::sha256_file(&killed).unwrap(), want);
 }
 
 /// `ilq train --algo ilq` SIGKILLed at moments spread over its run (the dynamics epochs, the
@@ -306,7 +306,7 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
     let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     for f in ["pretrained/dynamics.safetensors", "pretrained/diffusion.safetensors", "pretrained/behavior_samples.safetensors"] {
-        let hash = |run: &std::path::Path| ilq_trainer::stage_cache::sha256_file(&run.join(f)).unwrap_or_else(|e| panic!("{}: {e}", run.join(f).display()));
+        let hash = |run: &std::path::Path| ilq_trainer::pretrain::stage_cache::sha256_file(&run.join(f)).unwrap_or_else(|e| panic!("{}: {e}", run.join(f).display()));
         assert_eq!(hash(&killed), hash(&straight), "{f}");
     }
     for f in ["state.safetensors", "policy.safetensors"] {
@@ -329,7 +329,7 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
     let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&termed)).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     for f in ["pretrained/dynamics.safetensors", "pretrained/diffusion.safetensors"] {
-        let hash = |run: &std::path::Path| ilq_trainer::stage_cache::sha256_file(&run.join(f)).unwrap();
+        let hash = |run: &std::path::Path| ilq_trainer::pretrain::stage_cache::sha256_file(&run.join(f)).unwrap();
         assert_eq!(hash(&termed), hash(&straight), "{f} after SIGTERM");
     }
     same_tensors(&termed, &straight, "state.safetensors", "after SIGTERM");

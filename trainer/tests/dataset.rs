@@ -7,7 +7,7 @@ use std::process::Command;
 
 use hdf5_metno as hdf5;
 use ilq_sim::EnvKind;
-use ilq_trainer::dataset::{D4rlData, DatasetError, Infos};
+use ilq_trainer::data::dataset::{D4rlData, DatasetError, Infos};
 
 /// Debian's HDF5 is the serial (not thread-safe) build: opening a file that another test thread
 /// has just written can fail on HDF5's file lock, so the tests here take turns.
@@ -288,7 +288,7 @@ fn flags_other_than_0_and_1_and_empty_files_are_refused() {
 /// the state statistics then panicked.
 #[test]
 fn observations_of_width_zero_are_refused() {
-    use ilq_trainer::dataset::{Array, Arrays};
+    use ilq_trainer::data::dataset::{Array, Arrays};
     let n = 4;
     let arrays = Arrays {
         observations: Array { shape: vec![n, 0], values: vec![] },

@@ -6,11 +6,12 @@ use std::path::{Path, PathBuf};
 
 use ilq_sim::{EnvKind, Policy};
 use ilq_trainer::checkpoint::Tensors;
-use ilq_trainer::collect::{self, CollectRequest, Level};
-use ilq_trainer::learner::{Algo, AlgoConfig};
+use ilq_trainer::data::collect::{self, CollectRequest, Level};
+use ilq_trainer::algos::algo::{Algo, AlgoConfig};
 use ilq_sim::backends::RuntimePolicy;
-use ilq_trainer::train::{self, Progress, RunOrigin, TrainRequest};
-use ilq_trainer::value_check;
+use ilq_trainer::run::run_dir::RunOrigin;
+use ilq_trainer::run::train::{self, Progress, TrainRequest};
+use ilq_trainer::checks::value_check;
 
 /// Tiny networks and budgets: what is tested is the pipeline, not the learning.
 const TINY: &str = r#"
@@ -104,7 +105,7 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let exported = Tensors::load(&straight.join("policy.safetensors")).unwrap();
     let values = |name: &str| Vec::<f32>::try_from(&exported.tensors[name]).unwrap();
     let (mean, std) = match algo {
-        Algo::Bc | Algo::Td3bc => ilq_trainer::dataset::D4rlData::read(&dataset(), None).unwrap().qlearning().state_stats(),
+        Algo::Bc | Algo::Td3bc => ilq_trainer::data::dataset::D4rlData::read(&dataset(), None).unwrap().qlearning().state_stats(),
         Algo::Iql | Algo::Ilq => (vec![0.0; 11], vec![1.0; 11]),
     };
     assert_eq!((values("obs_mean"), values("obs_std")), (mean, std), "{algo}");
@@ -185,7 +186,7 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     std::fs::write(&metrics_path, format!("{logged}{last}\n")).unwrap();
     // `--resume RUN_DIR`: everything else comes from the run folder.
     let (origin, config) = train::resume_request(&resumed, None).unwrap();
-    let dataset_sha256 = ilq_trainer::stage_cache::sha256_file(&dataset()).ok();
+    let dataset_sha256 = ilq_trainer::pretrain::stage_cache::sha256_file(&dataset()).ok();
     assert_eq!(origin, RunOrigin { algorithm: algo, dataset: dataset(), env: EnvKind::Hopper, seed: 4, dataset_sha256 });
     train::train(&TrainRequest { dataset: origin.dataset, env: origin.env, config, seed: origin.seed, ..request(algo, &resumed, 1) }).unwrap();
     same_state(&straight, &resumed);
@@ -209,10 +210,10 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
     let e = train::train(&TrainRequest { seed: 5, ..request(Algo::Ilq, &resumed, 200) }).unwrap_err();
     assert!(format!("{e:#}").contains("--seed 4, not --algo ilq"), "{e:#}");
     // While another process trains in the folder, a second one is refused.
-    let held = ilq_trainer::run_lock::lock(&resumed).unwrap();
+    let held = ilq_trainer::run::run_lock::lock(&resumed).unwrap();
     let e = train::train(&request(Algo::Ilq, &resumed, 200)).unwrap_err();
     assert!(format!("{e:#}").contains("another process is training in this folder"), "{e:#}");
-    assert!(e.downcast_ref::<ilq_trainer::run_lock::Busy>().is_some(), "ilq exits with Busy::EXIT_CODE for it: {e:#}");
+    assert!(e.downcast_ref::<ilq_trainer::run::run_lock::Busy>().is_some(), "ilq exits with Busy::EXIT_CODE for it: {e:#}");
     drop(held);
 
     // Reusing the cached dynamics and diffusion stages changes nothing; the samples, whose key
@@ -273,7 +274,7 @@ fn a_second_ilq_run_reuses_the_shared_pretrained_stages() {
     assert_eq!(stages_in(&cache), ["behavior_samples", "diffusion", "dynamics"], "one folder per stage");
     let mut ablation = TrainRequest { pretrained_cache: Some(cache.clone()), ..request(Algo::Ilq, &second, 100) };
     if let AlgoConfig::Ilq(c) = &mut ablation.config {
-        c.ood_target = ilq_trainer::ilq::OodTarget::LimitationOnly;
+        c.ood_target = ilq_trainer::algos::ilq::OodTarget::LimitationOnly;
     }
     assert!(train::train(&ablation).unwrap().is_finite());
     for f in ["dynamics.safetensors", "dynamics.json", "diffusion.safetensors", "behavior_samples.safetensors"] {
@@ -385,25 +386,25 @@ fn fall_and_limitation_checks_read_a_run() {
     tch::set_num_threads(1);
     let run = dir().join("ilq-checks");
     train::train(&request(Algo::Ilq, &run, 100)).unwrap();
-    let opened = ilq_trainer::ilq_run::IlqRunDir::open(&run, "dynamics ensemble").unwrap();
+    let opened = ilq_trainer::algos::ilq_run::IlqRunDir::open(&run, "dynamics ensemble").unwrap();
     let (data, dynamics) = (opened.transitions().unwrap(), opened.dynamics(tch::Device::Cpu).unwrap());
-    let c = ilq_trainer::fall_check::check(&dynamics, &data, EnvKind::Hopper.healthy(), 0, tch::Device::Cpu).unwrap();
+    let c = ilq_trainer::checks::fall_check::check(&dynamics, &data, EnvKind::Hopper.healthy(), 0, tch::Device::Cpu).unwrap();
     assert!(c.terminal_rows > 10, "{c:?}");
     assert_eq!(c.successor_fails, 1.0, "true successors fall: {c:?}");
     assert_eq!(c.elite_mean_fails.len(), 2);
     assert!(c.other_rows > 0);
-    assert!(ilq_trainer::fall_check::check(&dynamics, &data, None, 0, tch::Device::Cpu).is_none(), "nothing falls without a healthy test");
+    assert!(ilq_trainer::checks::fall_check::check(&dynamics, &data, None, 0, tch::Device::Cpu).is_none(), "nothing falls without a healthy test");
 
-    let l = ilq_trainer::limitation_check::check(&run, 200, 2, tch::Device::Cpu).unwrap();
+    let l = ilq_trainer::checks::limitation_check::check(&run, 200, 2, tch::Device::Cpu).unwrap();
     assert_eq!((l.states, l.m_samples, l.draws, l.delta), (200, 4, 2, -0.5));
     assert!(l.abs_diff_mean > 0.0 && l.std_across_draws > 0.0, "fresh draws move y_lmt: {l:?}");
-    let p = ilq_trainer::precision_check::check(&run, 3, tch::Device::Cpu).unwrap();
+    let p = ilq_trainer::checks::precision_check::check(&run, 3, tch::Device::Cpu).unwrap();
     assert_eq!(p.rows, 3 * 64);
     for d in [&p.y_in, &p.y_img, &p.y_lmt, &p.y_ood] {
         assert!(d.abs_mean < 0.05 * d.mean_f32.abs().max(1.0), "{p:?}");
     }
     assert!(p.y_in.abs_mean > 0.0 && p.y_lmt.abs_mean > 0.0, "bf16 was applied: {p:?}");
-    let e = ilq_trainer::limitation_check::check(&dir().join("bc-straight-none"), 200, 2, tch::Device::Cpu).unwrap_err();
+    let e = ilq_trainer::checks::limitation_check::check(&dir().join("bc-straight-none"), 200, 2, tch::Device::Cpu).unwrap_err();
     assert!(format!("{e:#}").contains("no run.json"), "{e:#}");
 }
 

@@ -11,8 +11,9 @@
 //! `relu`, `output` = `tanh`.
 //!
 //! Format `ilq-policy/2` (`ilq export --weights bf16|int8`) is the same with quantized kernels
-//! and the metadata `weights`: `bf16` (`layers.{i}.kernel` BF16) or `int8` (`layers.{i}.kernel`
-//! I8 and `layers.{i}.kernel_scale` F32 `[out_i]`, `kernel[r][c] = code[r][c] * scale[c]`).
+//! and the metadata `weights`: `bf16` (every `layers.{i}.kernel` BF16) or `int8` (the first
+//! layer's kernel F32, every later `layers.{i}.kernel` I8 with `layers.{i}.kernel_scale` F32
+//! `[out_i]`, `kernel[r][c] = code[r][c] * scale[c]`).
 //! f32 policies stay `ilq-policy/1`, so every reader that predates version 2 reads them, and
 //! refuses a quantized file at its `format` instead of misreading its kernels.
 
@@ -33,8 +34,8 @@ pub enum WeightFormat {
     F32,
     /// bfloat16, rounded to nearest even: half the bytes, 8 significant bits.
     Bf16,
-    /// int8 codes with one f32 scale per output column (symmetric, `max |w| / 127`): a quarter
-    /// of the bytes.
+    /// int8 codes with one f32 scale per output column (symmetric, `max |w| / 127`) in every
+    /// layer but the first, which stays f32: about a quarter of the bytes.
     Int8,
 }
 
@@ -48,6 +49,15 @@ impl WeightFormat {
             WeightFormat::Bf16 => "bf16",
             WeightFormat::Int8 => "int8",
         }
+    }
+
+    /// How layer `i` of a file with these weights stores its kernel. An int8 file keeps the
+    /// first layer in f32: it multiplies the raw observations, whose scales differ by orders
+    /// of magnitude across inputs, so one int8 scale per output column rounds the small ones
+    /// away (halfcheetah-expert's behavior actor: score 55.0 in f32, 44.8 with every layer int8,
+    /// 54.6 with all but the first).
+    pub fn of_layer(self, i: usize) -> WeightFormat {
+        if self == WeightFormat::Int8 && i == 0 { WeightFormat::F32 } else { self }
     }
 
     /// The `format` metadata of a file with these weights.
@@ -96,13 +106,14 @@ fn layer_name(i: usize, part: &str) -> heapless::String<48> {
     s
 }
 
-/// Whether `tensor` is one of the format's tensors for a policy of `n_layers` layers (with
-/// per-output scales if `scaled`).
-fn is_policy_tensor(tensor: &str, n_layers: usize, scaled: bool) -> bool {
+/// Whether `tensor` is one of the format's tensors for a policy of `n_layers` layers with
+/// `weights` (int8 layers have per-output scales).
+fn is_policy_tensor(tensor: &str, n_layers: usize, weights: WeightFormat) -> bool {
     let layer = || {
         let (i, part) = tensor.strip_prefix("layers.")?.split_once('.')?;
         let i: usize = i.parse().ok().filter(|&i| i < n_layers)?;
         // The written form only: "layers.01.kernel" parses as layer 1 but is not its name.
+        let scaled = weights.of_layer(i) == WeightFormat::Int8;
         ((part == "kernel" || part == "bias" || (scaled && part == "kernel_scale")) && layer_name(i, part) == tensor).then_some(())
     };
     matches!(tensor, "obs_mean" | "obs_std" | "action_low" | "action_high") || layer().is_some()
@@ -151,14 +162,14 @@ impl<'a, const W: usize> Policy<'a, W> {
         if n_layers == 0 || n_layers > MAX_LAYERS {
             return Err(Error::BadMetadata { key: name("layers") });
         }
-        if let Some((extra, _)) = st.tensors().find(|(t, _)| !is_policy_tensor(t, n_layers, weights == WeightFormat::Int8)) {
+        if let Some((extra, _)) = st.tensors().find(|(t, _)| !is_policy_tensor(t, n_layers, weights)) {
             return Err(Error::UnexpectedTensor { tensor: name(extra) });
         }
         let mut layers = heapless::Vec::new();
         let mut width = obs_dim;
         for i in 0..n_layers {
             let kname = layer_name(i, "kernel");
-            let (kernel, info) = match weights {
+            let (kernel, info) = match weights.of_layer(i) {
                 WeightFormat::F32 => st.view(&kname).map(|(k, info)| (Weights::F32(k), info))?,
                 WeightFormat::Bf16 => st.view(&kname).map(|(k, info)| (Weights::Bf16(k), info))?,
                 // The scale's shape is checked with the bias's, once the layer's width is known.

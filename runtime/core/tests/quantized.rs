@@ -20,7 +20,8 @@ fn quantized_and_dequantized(weights: WeightFormat) -> (Vec<RawTensor>, HashMap<
     let mut raw = Vec::new();
     let mut dequantized = Vec::new();
     for (name, shape, values) in tensors {
-        if !name.ends_with(".kernel") {
+        let layer: usize = name.strip_prefix("layers.").and_then(|r| r.split('.').next()?.parse().ok()).unwrap_or(0);
+        if !name.ends_with(".kernel") || weights.of_layer(layer) == WeightFormat::F32 {
             raw.push((name.clone(), Dtype::F32, shape.clone(), common::f32_bytes(&values)));
             dequantized.push((name, shape, values));
             continue;
@@ -112,11 +113,19 @@ fn quantized_files_with_wrong_parts_are_refused_by_name() {
     assert_eq!(e, Error::NotFinite { tensor: name("layers.1.kernel_scale"), index: 5 });
     // The metadata says int8, a kernel is bf16.
     let e = refusal(WeightFormat::Int8, |t, _| {
-        let k = tensor(t, "layers.0.kernel");
-        (k.1, k.3) = (Dtype::BF16, vec![0; OBS * HIDDEN[0] * 2]);
+        let k = tensor(t, "layers.1.kernel");
+        (k.1, k.3) = (Dtype::BF16, vec![0; HIDDEN[0] * HIDDEN[1] * 2]);
     });
-    assert_eq!(e, Error::WrongDtype { tensor: name("layers.0.kernel"), expected: ilq_core::Dtype::I8 });
-    assert_eq!(e.to_string(), "tensor `layers.0.kernel` is not I8");
+    assert_eq!(e, Error::WrongDtype { tensor: name("layers.1.kernel"), expected: ilq_core::Dtype::I8 });
+    assert_eq!(e.to_string(), "tensor `layers.1.kernel` is not I8");
+    // An int8 file's first layer is f32, and has no scale.
+    let e = refusal(WeightFormat::Int8, |t, _| {
+        let k = tensor(t, "layers.0.kernel");
+        (k.1, k.3) = (Dtype::I8, vec![0; OBS * HIDDEN[0]]);
+    });
+    assert_eq!(e, Error::WrongDtype { tensor: name("layers.0.kernel"), expected: ilq_core::Dtype::F32 });
+    let e = refusal(WeightFormat::Int8, |t, _| t.push(("layers.0.kernel_scale".into(), Dtype::F32, vec![HIDDEN[0]], common::f32_bytes(&[1.0; 40]))));
+    assert_eq!(e, Error::UnexpectedTensor { tensor: name("layers.0.kernel_scale") });
     // Scales belong to int8 files only.
     let e = refusal(WeightFormat::Bf16, |t, _| t.push(("layers.0.kernel_scale".into(), Dtype::F32, vec![HIDDEN[0]], common::f32_bytes(&[1.0; 40]))));
     assert_eq!(e, Error::UnexpectedTensor { tensor: name("layers.0.kernel_scale") });

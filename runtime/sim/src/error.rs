@@ -1,12 +1,12 @@
 use std::path::PathBuf;
 
-use crate::env::EnvKind;
+use crate::env_kind::{EnvKind, UnknownEnv};
 
 /// Everything the simulation side can refuse; each message names what was wrong and what was expected.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
-    #[error("unknown environment `{0}`: expected hopper, halfcheetah or walker2d (or a D4RL task name such as hopper-medium-v2)")]
-    UnknownEnv(String),
+    #[error(transparent)]
+    UnknownEnv(#[from] UnknownEnv),
     #[error("MJCF file {path} does not exist (run tools/setup, or set ILQ_MJCF_DIR to the folder that holds it)")]
     MjcfMissing { path: PathBuf },
     #[error("MJCF file {path} could not be loaded by MuJoCo: {reason}")]

@@ -5,6 +5,7 @@
 pub mod atomic;
 pub mod backends;
 pub mod env;
+pub mod env_kind;
 pub mod error;
 pub mod eval;
 pub mod latency;
@@ -13,7 +14,8 @@ pub mod score;
 pub mod signals;
 pub mod stdout;
 
-pub use env::{Env, EnvKind, Healthy, Step, MAX_EPISODE_STEPS};
+pub use env::{Env, Step, MAX_EPISODE_STEPS};
+pub use env_kind::{EnvKind, Healthy};
 pub use error::SimError;
 pub use eval::{evaluate, EvalReport};
 pub use policy::Policy;

@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use ilq_sim::EnvKind;
-use ilq_trainer::dataset::{Array, Arrays, D4rlData};
+use ilq_trainer::data::dataset::{Array, Arrays, D4rlData};
 use libfuzzer_sys::fuzz_target;
 
 /// Takes bytes from the front of the input; zeros once it is used up.

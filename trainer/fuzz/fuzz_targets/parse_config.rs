@@ -3,7 +3,7 @@
 //! config.toml goes through), never a panic.
 #![no_main]
 
-use ilq_trainer::learner::{Algo, AlgoConfig};
+use ilq_trainer::algos::algo::{Algo, AlgoConfig};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use crate::actor_critic::{q, ActorCritic};
+use crate::algos::actor_critic::{q, ActorCritic};
 use crate::rng::TrainRng;
 
 /// Every SAC hyperparameter, with rlkit's defaults as D4RL used them.

@@ -58,7 +58,7 @@ pub(crate) fn chart(path: &Path, panels: &[(&str, &str, &Lines)]) -> anyhow::Res
 
 /// Writes `score.svg` and `q_values.svg` next to `metrics.csv` in `run_dir`.
 pub fn plot_run(run_dir: &Path, title: &str) -> anyhow::Result<()> {
-    let m = crate::run_dir::RunDir::new(run_dir).metrics()?;
+    let m = crate::run::run_dir::RunDir::new(run_dir).metrics()?;
     chart(&run_dir.join("score.svg"), &[(&format!("{title}: D4RL normalized score"), "score", &[("eval score", m.series("eval_score"))])])?;
     let named = |names: &[&'static str]| -> Vec<(&'static str, Vec<(f64, f64)>)> { names.iter().map(|n| (*n, m.series(n))).filter(|(_, s)| !s.is_empty()).collect() };
     let q = named(&["q_in", "q_ood", "y_in", "y_ood", "y_img", "y_lmt", "gap_min", "gap_max", "v_mean", "adv_mean"]);

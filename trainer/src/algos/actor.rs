@@ -9,8 +9,8 @@ use ilq_sim::{EnvKind, Policy};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
+use crate::algos::nets::GaussianActor;
 use crate::checkpoint::{self, CheckpointError, Tensors};
-use crate::nets::GaussianActor;
 
 /// A loaded actor and the env it was trained for.
 pub struct ActorFile {
@@ -48,7 +48,7 @@ pub fn load(path: &Path, device: Device) -> Result<ActorFile, CheckpointError> {
     if t.meta("format")? != "ilq-actor/1" {
         return Err(bad("format", "expected ilq-actor/1".into()));
     }
-    let env: EnvKind = t.meta("env")?.parse().map_err(|e: ilq_sim::SimError| bad("env", e.to_string()))?;
+    let env: EnvKind = t.meta("env")?.parse().map_err(|e: ilq_sim::env_kind::UnknownEnv| bad("env", e.to_string()))?;
     let hidden: Vec<i64> = t
         .meta("hidden")?
         .split(',')

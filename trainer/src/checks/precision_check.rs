@@ -8,11 +8,11 @@ use anyhow::bail;
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
-use crate::ilq::{img_binds, Behavior, Targets};
-use crate::ilq_run::IlqRunDir;
-use crate::nets::{frozen, Precision};
+use crate::algos::ilq::{img_binds, Behavior, Targets};
+use crate::algos::ilq_run::IlqRunDir;
+use crate::algos::nets::{frozen, Precision};
 use crate::rng::TrainRng;
-use crate::train::Data;
+use crate::run::train::Data;
 
 /// One target's f32 and bf16 values over all rows checked.
 #[derive(Clone, Debug, Serialize)]

@@ -14,20 +14,22 @@ use ilq_sim::EnvKind;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor};
 
-use crate::bc::Bc;
+use crate::algos::algo::AlgoConfig;
+use crate::algos::bc::Bc;
+use crate::algos::ilq::{Behavior, BehaviorSamples, Ilq, IlqConfig, IlqRun};
+use crate::algos::iql::Iql;
+use crate::algos::learner::{Learner, RunConfig};
+use crate::algos::sac::Batch;
+use crate::algos::td3bc::Td3Bc;
 use crate::checkpoint::{self, Tensors};
-use crate::dataset::{D4rlData, Transitions};
-use crate::diffusion::DiffusionBehavior;
-use crate::dynamics::{Dynamics, DynamicsReport, EpochCheckpoint};
+use crate::data::dataset::{D4rlData, Transitions};
 use crate::export::ExportedPolicy;
-use crate::ilq::{Behavior, BehaviorSamples, Ilq, IlqConfig, IlqRun};
-use crate::iql::Iql;
-use crate::learner::{Algo, AlgoConfig, Learner, RunConfig};
+use crate::pretrain::diffusion::DiffusionBehavior;
+use crate::pretrain::dynamics::{Dynamics, DynamicsReport, EpochCheckpoint};
+use crate::pretrain::stage_cache::{self, StageKey, Stages};
 use crate::rng::{RngState, Stream, TrainRng};
-use crate::run_dir::{self, RunDir, RunState, RunSummary};
-use crate::sac::Batch;
-use crate::stage_cache::{self, StageKey, Stages};
-use crate::td3bc::Td3Bc;
+use crate::run::run_dir::{self, RunDir, RunOrigin, RunState, RunSummary};
+use crate::stop::Stopped;
 
 pub struct TrainRequest {
     pub dataset: PathBuf,
@@ -44,40 +46,6 @@ pub struct TrainRequest {
     /// The cache of ILQ pre-training stages shared between run folders (`stage_cache`); `None`:
     /// only the run's own `pretrained/`.
     pub pretrained_cache: Option<PathBuf>,
-}
-
-/// `run.json`: what a run was started on, so `ilq train --resume DIR` needs nothing else and a
-/// resume with another algorithm, dataset, env or seed is refused instead of mixing two runs.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct RunOrigin {
-    pub algorithm: Algo,
-    pub dataset: PathBuf,
-    pub env: EnvKind,
-    pub seed: u64,
-    /// The dataset file's bytes: a resume on a file regenerated or replaced since is refused
-    /// (runs started before it was recorded lack it).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub dataset_sha256: Option<String>,
-}
-
-impl RunOrigin {
-    /// From `run.json`, or for a finished run started before run.json existed, from the same
-    /// fields of its `summary.json`.
-    pub fn read(run_dir: &Path) -> anyhow::Result<Option<RunOrigin>> {
-        for name in ["run.json", "summary.json"] {
-            let path = run_dir.join(name);
-            match std::fs::read_to_string(&path) {
-                Ok(text) => return Ok(Some(serde_json::from_str(&text).with_context(|| format!("{}: expected {{algorithm, dataset, env, seed}}", path.display()))?)),
-                Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
-                Err(e) => return Err(e).with_context(|| format!("{}", path.display())),
-            }
-        }
-        Ok(None)
-    }
-
-    fn same_dataset(&self, other: &Path) -> bool {
-        self.dataset == other || matches!((self.dataset.canonicalize(), other.canonicalize()), (Ok(a), Ok(b)) if a == b)
-    }
 }
 
 /// The request that continues the run in `run_dir` as it was started (`--resume`), with its
@@ -297,11 +265,11 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     let created = !req.out.exists();
     let parents = crate::atomic::create_parents(&req.out, "--out").with_context(|| format!("{}", req.out.display()))?;
     std::fs::create_dir_all(&req.out).with_context(|| format!("{}", req.out.display()))?;
-    let lock = crate::run_lock::lock(&req.out)?;
+    let lock = crate::run::run_lock::lock(&req.out)?;
     let result = train_locked(req, &run);
     // A start that failed before writing anything leaves no folder behind: the user's tree is as
     // it was, and the same command works once the input is fixed.
-    if result.is_err() && created && std::fs::read_dir(&req.out).is_ok_and(|d| d.filter_map(|e| e.ok()).all(|e| e.file_name() == crate::run_lock::LOCK_FILE)) {
+    if result.is_err() && created && std::fs::read_dir(&req.out).is_ok_and(|d| d.filter_map(|e| e.ok()).all(|e| e.file_name() == crate::run::run_lock::LOCK_FILE)) {
         drop(lock);
         let _ = std::fs::remove_dir_all(&req.out);
         // And the folders created above it, each only while empty.
@@ -373,7 +341,7 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
     crate::atomic::write(&config_path, (header + &cfg.to_toml()).as_bytes())?;
 
     if cfg.scale_rewards() {
-        let scale = crate::iql::dataset_reward_scale(&raw).map_err(|e| anyhow::anyhow!("{}: {e}", req.dataset.display()))? as f32;
+        let scale = crate::algos::iql::dataset_reward_scale(&raw).map_err(|e| anyhow::anyhow!("{}: {e}", req.dataset.display()))? as f32;
         transitions.rew.iter_mut().for_each(|r| *r *= scale);
     }
     let norm = cfg.normalize_states().then(|| transitions.state_stats());
@@ -428,7 +396,7 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
             let sps = (step - interval.1) as f64 / interval.0.elapsed().as_secs_f64().max(1e-9);
             let values: Vec<String> = stats.iter().map(|t| format!("{:.5}", t.double_value(&[]))).collect();
             writeln!(metrics, "{step},{},{sps:.1},{ret:.3},{score:.3}", values.join(","))?;
-            crate::plots::plot_run(&req.out, &title)?;
+            crate::run::plots::plot_run(&req.out, &title)?;
             save(step, &rng, &scores, learner.as_ref())?;
             saved_at = Instant::now();
             bar.set_message(format!("score {score:.1}"));
@@ -465,19 +433,6 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         commit: crate::export::COMMIT.into(),
     })?;
     Ok(final_score)
-}
-
-/// A run that stopped on SIGTERM after writing a checkpoint of where it was (`stage`: its step,
-/// or the pre-training stage's); the same command resumes it. `train` names the run folder.
-#[derive(Debug, thiserror::Error)]
-#[error("stopped by SIGTERM {stage} (checkpoint written); the same command resumes")]
-pub struct Stopped {
-    pub stage: String,
-}
-
-impl Stopped {
-    /// 128 + SIGTERM, what a shell reports for a process the signal ended.
-    pub const EXIT_CODE: u8 = 143;
 }
 
 /// Where a run folder is (`ilq progress`), read from its checkpoints' states.
@@ -577,7 +532,7 @@ pub const EVAL_SEED_OFFSET: u64 = 1_000_003;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::diffusion::DiffusionConfig;
+    use crate::pretrain::diffusion::DiffusionConfig;
 
     /// A diffusion stage killed at a checkpoint resumes from it to exactly the model of an
     /// uninterrupted one, and the checkpoint records its step and speed for `ilq progress`

@@ -5,9 +5,9 @@ use std::path::Path;
 
 use tch::{Device, Tensor};
 
+use crate::algos::sac::Batch;
 use crate::checkpoint::{self, CheckpointError, Tensors};
 use crate::rng::TrainRng;
-use crate::sac::Batch;
 
 pub struct Replay {
     obs_dim: usize,

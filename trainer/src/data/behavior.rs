@@ -13,12 +13,12 @@ use ilq_sim::{Env, EnvKind};
 use serde::{Deserialize, Serialize};
 use tch::Device;
 
-use crate::actor::{self, TorchPolicy};
-use crate::collect::{self, to_f32, Sample};
+use crate::algos::actor::{self, TorchPolicy};
+use crate::algos::sac::{Sac, SacConfig};
 use crate::checkpoint::Tensors;
-use crate::replay::Replay;
+use crate::data::replay::Replay;
+use crate::data::rollout::{self, to_f32, Sample};
 use crate::rng::{RngState, TrainRng};
-use crate::sac::{Sac, SacConfig};
 
 /// The online run that produces one env's behavior checkpoints.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -81,7 +81,7 @@ pub struct CheckpointInfo {
 
 /// The seed of a run's evaluations (`ilq-eval --seed` reproduces them).
 pub fn eval_seed(cfg: &BehaviorConfig) -> u64 {
-    cfg.seed.wrapping_add(crate::train::EVAL_SEED_OFFSET)
+    cfg.seed.wrapping_add(crate::run::train::EVAL_SEED_OFFSET)
 }
 
 pub fn actor_path(dir: &Path, step: usize) -> PathBuf {
@@ -127,7 +127,7 @@ pub fn regenerate_training_samples(dir: &Path, upto: usize, mjcf_dir: &Path, mut
         let policy = actor::load(&actor_path(dir, start), Device::Cpu)?;
         let mut env = Env::new(cfg.env, mjcf_dir, seed)?;
         let uniform = cfg.learning_starts.saturating_sub(start);
-        collect::rollout(&mut env, Some(&policy.actor), uniform, end - start, &mut TrainRng::new(seed), &mut sink)?;
+        rollout::rollout(&mut env, Some(&policy.actor), uniform, end - start, &mut TrainRng::new(seed), &mut sink)?;
         start = end;
     }
     Ok(())
@@ -136,7 +136,7 @@ pub fn regenerate_training_samples(dir: &Path, upto: usize, mjcf_dir: &Path, mut
 /// Trains (or, with a checkpoint `state.safetensors` in `dir`, resumes) the behavior run.
 pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, progress: bool) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
-    let _lock = crate::run_lock::lock(dir)?;
+    let _lock = crate::run::run_lock::lock(dir)?;
     let state_path = dir.join("state.safetensors");
     let saved_state: Option<RunState> = crate::checkpoint::read_state(&state_path)?;
     let resuming = saved_state.is_some();
@@ -201,7 +201,7 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
             crate::checkpoint::save_with_state(&state_path, &sac.ac.state_tensors(), &state)?;
             let sps = (step - interval_start.1) as f64 / interval_start.0.elapsed().as_secs_f64().max(1e-9);
             let recent = if recent_returns.is_empty() { f64::NAN } else { mean_std(&recent_returns).0 };
-            let (cl, al, alpha, q) = last_stats.as_ref().map_or((f64::NAN, f64::NAN, f64::NAN, f64::NAN), |s: &crate::sac::SacStats| {
+            let (cl, al, alpha, q) = last_stats.as_ref().map_or((f64::NAN, f64::NAN, f64::NAN, f64::NAN), |s: &crate::algos::sac::SacStats| {
                 (s.critic_loss.double_value(&[]), s.actor_loss.double_value(&[]), s.alpha.double_value(&[0]), s.q_mean.double_value(&[]))
             });
             writeln!(log, "{step},{wall:.1},{rm:.3},{rs:.3},{sm:.3},{train_episodes},{recent:.3},{cl:.5},{al:.5},{alpha:.5},{q:.3},{sps:.1}")?;
@@ -218,7 +218,7 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
         if step >= cfg.total_steps {
             break;
         }
-        let (act, _) = collect::act((step >= cfg.learning_starts).then_some(&sac.ac.actor), &obs, act_dim, &mut rng);
+        let (act, _) = rollout::act((step >= cfg.learning_starts).then_some(&sac.ac.actor), &obs, act_dim, &mut rng);
         let s = env.step(&act.iter().map(|&a| a as f64).collect::<Vec<_>>())?;
         let next = to_f32(env.obs());
         replay.push(&obs, &act, s.reward as f32, &next, s.terminated);

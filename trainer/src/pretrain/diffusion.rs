@@ -6,10 +6,10 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
+use crate::algos::learner::{load_optimizers, load_stores, save_parts};
+use crate::algos::nets::{Activation, Mlp};
+use crate::algos::optim::Adam;
 use crate::checkpoint::{CheckpointError, Tensors};
-use crate::learner::{load_optimizers, load_stores, save_parts};
-use crate::nets::{Activation, Mlp};
-use crate::optim::Adam;
 use crate::rng::TrainRng;
 
 /// Every hyperparameter of the behavior diffusion model, with Diffusion-QL's / the ILQ paper's values.

@@ -7,11 +7,11 @@
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
-use crate::dataset::Transitions;
-use crate::dynamics::Dynamics;
-use crate::ilq::imagined_terminal;
+use crate::algos::ilq::imagined_terminal;
+use crate::data::dataset::Transitions;
+use crate::pretrain::dynamics::Dynamics;
 use crate::rng::TrainRng;
-use crate::train::Data;
+use crate::run::train::Data;
 use ilq_sim::Healthy;
 
 /// At most this many non-terminal rows, evenly spaced, are checked for false falls.
@@ -87,7 +87,7 @@ pub fn check(dynamics: &Dynamics, t: &Transitions, healthy: Option<Healthy>, see
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dynamics::DynamicsConfig;
+    use crate::pretrain::dynamics::DynamicsConfig;
 
     /// Hopper-shaped data: the height obs_0 moves by 0.3 a_0 - 0.05; a row whose next height is
     /// below 0.7 is terminal. With `resets`, a terminal row's next_obs is the start pose (what

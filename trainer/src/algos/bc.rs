@@ -5,12 +5,12 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
+use crate::algos::learner::{first_failure, learning_rates, widths, load_optimizers, load_stores, save_parts, Learner, RunConfig};
+use crate::algos::nets::Mlp;
+use crate::algos::optim::Adam;
+use crate::algos::sac::Batch;
 use crate::checkpoint::{CheckpointError, Tensors};
-use crate::learner::{first_failure, learning_rates, widths, load_optimizers, load_stores, save_parts, Learner, RunConfig};
-use crate::nets::Mlp;
-use crate::optim::Adam;
 use crate::rng::TrainRng;
-use crate::sac::Batch;
 
 /// Every BC hyperparameter.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

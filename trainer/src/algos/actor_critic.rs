@@ -5,10 +5,10 @@
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
+use crate::algos::learner::{load_optimizers, load_stores, save_parts};
+use crate::algos::nets::{without_weight_grads, GaussianActor, Mlp, Target};
+use crate::algos::optim::Adam;
 use crate::checkpoint::{CheckpointError, Tensors};
-use crate::learner::{load_optimizers, load_stores, save_parts};
-use crate::nets::{without_weight_grads, GaussianActor, Mlp, Target};
-use crate::optim::Adam;
 use crate::rng::TrainRng;
 
 pub struct ActorCritic {

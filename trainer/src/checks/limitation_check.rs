@@ -11,9 +11,9 @@ use anyhow::bail;
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
-use crate::actor_critic::q;
-use crate::ilq::limitation_value;
-use crate::ilq_run::IlqRunDir;
+use crate::algos::actor_critic::q;
+use crate::algos::ilq::limitation_value;
+use crate::algos::ilq_run::IlqRunDir;
 use crate::rng::TrainRng;
 
 #[derive(Clone, Debug, Serialize)]

@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use ilq_sim::eval::mean_std;
 
-use crate::learner::Algo;
-use crate::run_dir::{self, RunDir};
+use crate::algos::algo::Algo;
+use crate::run::run_dir::{self, RunDir};
 
 /// What the report shows of a run: from its `summary.json`, or for a run in progress from its
 /// checkpoint's state.
@@ -52,12 +52,12 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
         let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or_default();
         let seed = match name.rsplit_once("-seed").and_then(|(_, s)| s.parse().ok()) {
             Some(s) => s,
-            None => crate::train::RunOrigin::read(dir)?.with_context(|| format!("{}: expected a folder named <algo>-seed<S>, or a run.json", dir.display()))?.seed,
+            None => crate::run::run_dir::RunOrigin::read(dir)?.with_context(|| format!("{}: expected a folder named <algo>-seed<S>, or a run.json", dir.display()))?.seed,
         };
         let config_path = dir.join("config.toml");
         let config: toml::Value = toml::from_str(&std::fs::read_to_string(&config_path).with_context(|| format!("{}", config_path.display()))?).with_context(|| format!("{}", config_path.display()))?;
         let planned = config.get("run").and_then(|r| r.get("steps")).and_then(|s| s.as_integer()).with_context(|| format!("{}: no run.steps", config_path.display()))? as usize;
-        let summary = Summary { algorithm: p.algorithm, steps: p.step, seed, final_score: crate::train::final_score(&p.eval_scores), wall_seconds: p.wall_seconds, commit: "(in progress)".into() };
+        let summary = Summary { algorithm: p.algorithm, steps: p.step, seed, final_score: crate::run::train::final_score(&p.eval_scores), wall_seconds: p.wall_seconds, commit: "(in progress)".into() };
         (summary, Some(planned))
     };
     let metrics = run.metrics()?;
@@ -138,7 +138,7 @@ pub fn report(root: &Path, paper: &PaperScores, plots_dir: &Path) -> anyhow::Res
             }
         }
         let refs: Vec<(&str, Vec<(f64, f64)>)> = lines.iter().map(|(n, c)| (n.as_str(), c.clone())).collect();
-        crate::plots::chart(&plots_dir.join(format!("{task}.svg")), &[(&format!("{task} (regenerated): D4RL normalized score"), "score", &refs)])?;
+        crate::run::plots::chart(&plots_dir.join(format!("{task}.svg")), &[(&format!("{task} (regenerated): D4RL normalized score"), "score", &refs)])?;
     }
     md.push_str("\n| task | algorithm | seed | steps | final score | wall h | ms/step (wall, with evaluations) | run | commit |\n|---|---|---|---|---|---|---|---|---|\n");
     md.push_str(&runs_md);
@@ -196,7 +196,7 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
     let dir = |task: &str, row: &str| root.join(task).join(row);
     let base = tasks.iter().find_map(|t| config_of(&dir(t, &rows[0])).ok()).with_context(|| format!("{}: no run of the first row, {}", root.display(), rows[0]))?;
     let defaults = {
-        let v: toml::Value = toml::from_str(&crate::learner::AlgoConfig::default_for(Algo::Ilq).to_toml()).context("ILQ's default config")?;
+        let v: toml::Value = toml::from_str(&crate::algos::algo::AlgoConfig::default_for(Algo::Ilq).to_toml()).context("ILQ's default config")?;
         let mut out = BTreeMap::new();
         flatten("", &v, &mut out);
         out
@@ -224,13 +224,13 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
             let scores: Vec<f64> = curve.iter().map(|(_, v)| *v).collect();
             let done = curve.last().map_or(0, |(s, _)| *s as usize);
             let mark = if done < steps { format!(" † ({done} steps)") } else { String::new() };
-            cells.push(if scores.is_empty() { "–".to_string() } else { format!("{:.1}{mark}", crate::train::final_score(&scores)) });
+            cells.push(if scores.is_empty() { "–".to_string() } else { format!("{:.1}{mark}", crate::run::train::final_score(&scores)) });
             if !scores.is_empty() {
                 evals.push_str(&format!("| {row} | {task} | {} |\n", scores.iter().map(|v| format!("{v:.1}")).collect::<Vec<_>>().join(", ")));
             }
             if run.unfinished.is_none() {
                 let opt = |x: Option<f64>, digits: usize| x.map_or("–".to_string(), |x| format!("{x:.digits$}"));
-                loops.push_str(&match crate::value_check::closed_loop(&d, CLOSED_LOOP_EPISODES, &ilq_sim::env::default_mjcf_dir()) {
+                loops.push_str(&match crate::checks::value_check::closed_loop(&d, CLOSED_LOOP_EPISODES, &ilq_sim::env::default_mjcf_dir()) {
                     Ok(v) => format!(
                         "| {row} | {task} | {} | {:.1} ({:.1}) | {} ({}) | {:+.1} | {} / {} |\n",
                         run.summary.steps, v.q_start, v.return_start, opt(v.q_last, 1), opt(v.return_last, 1), v.q_mean - v.q_random_mean, opt(v.dynamics_trace_mse, 4), opt(v.dynamics_holdout_mse, 4)
@@ -245,11 +245,11 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
     md.push_str(&format!("\nFinal score: the mean of the last 10 evaluations (10 episodes each, every 5000 steps) up to step {steps}; † the run has not reached it yet.\n\n| row | task | evaluation scores |\n|---|---|---|\n{evals}"));
     md.push_str(&format!(
         "\nThe critics on the policy's own closed loop (`ilq value-check`; finished runs, their final networks, {CLOSED_LOOP_EPISODES} episodes from the evaluations' initial states): Q of the policy's action against the discounted return that followed, at the first step and at the last step before a fall; how far the policy's Q lies above Q at {} uniform random actions; the dynamics elites' MSE of (reward, state change) on the policy's steps against the dataset's holdout.\n\n| row | task | step | first step: Q (return) | last step before a fall: Q (return) | policy's Q - random actions' Q | dynamics MSE: closed loop / holdout |\n|---|---|---|---|---|---|---|\n{loops}",
-        crate::value_check::RANDOM_ACTIONS
+        crate::checks::value_check::RANDOM_ACTIONS
     ));
     for (task, lines) in &curves {
         let refs: Vec<(&str, Vec<(f64, f64)>)> = lines.iter().map(|(n, c)| (n.as_str(), c.clone())).collect();
-        crate::plots::chart(&plots_dir.join(format!("{task}.svg")), &[(&format!("{task} (regenerated): ILQ diagnosis, D4RL normalized score"), "score", &refs)])?;
+        crate::run::plots::chart(&plots_dir.join(format!("{task}.svg")), &[(&format!("{task} (regenerated): ILQ diagnosis, D4RL normalized score"), "score", &refs)])?;
     }
     Ok(md)
 }

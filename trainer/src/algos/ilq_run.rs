@@ -7,14 +7,14 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use tch::Device;
 
+use crate::algos::algo::AlgoConfig;
+use crate::algos::ilq::{Ilq, IlqConfig};
 use crate::checkpoint::{self, Tensors};
-use crate::dataset::{D4rlData, Transitions};
-use crate::diffusion::DiffusionBehavior;
-use crate::dynamics::{Dynamics, DynamicsReport};
-use crate::ilq::{Ilq, IlqConfig};
-use crate::learner::AlgoConfig;
-use crate::run_dir::RunState;
-use crate::train::RunOrigin;
+use crate::data::dataset::{D4rlData, Transitions};
+use crate::pretrain::diffusion::DiffusionBehavior;
+use crate::pretrain::dynamics::{Dynamics, DynamicsReport};
+use crate::run::run_dir::RunOrigin;
+use crate::run::run_dir::RunState;
 
 pub struct IlqRunDir {
     pub dir: PathBuf,
@@ -26,7 +26,7 @@ impl IlqRunDir {
     /// The run in `dir`; `what` names what the caller needs of an ILQ run, for the refusal of
     /// another algorithm's.
     pub fn open(dir: &Path, what: &str) -> anyhow::Result<IlqRunDir> {
-        let (origin, cfg) = crate::train::resume_request(dir, None)?;
+        let (origin, cfg) = crate::run::train::resume_request(dir, None)?;
         let AlgoConfig::Ilq(cfg) = cfg else { bail!("{}: an {} run has no {what} (expected an ilq run)", dir.display(), origin.algorithm) };
         Ok(IlqRunDir { dir: dir.to_path_buf(), origin, cfg })
     }
@@ -60,7 +60,7 @@ impl IlqRunDir {
     /// The actor, critics and targets of its latest checkpoint.
     pub fn learner(&self, device: Device) -> anyhow::Result<Ilq> {
         let (o, a) = self.dims();
-        let path = self.dir.join(crate::run_dir::STATE);
+        let path = self.dir.join(crate::run::run_dir::STATE);
         let st: RunState = checkpoint::read_state(&path)?.with_context(|| format!("{}: no checkpoint yet", self.dir.display()))?;
         let mut ilq = Ilq::new(self.cfg.clone(), o, a, device);
         ilq.ac.load_state(&Tensors::load(&path)?, &st.optimizer_steps)?;

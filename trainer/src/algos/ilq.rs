@@ -14,14 +14,14 @@
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use crate::actor_critic::{q, ActorCritic};
-use crate::diffusion::{DiffusionBehavior, DiffusionConfig};
+use crate::algos::actor_critic::{q, ActorCritic};
+use crate::algos::learner::{first_failure, learning_rates, widths, Learner, RunConfig};
+use crate::algos::nets::{frozen, Precision};
+use crate::algos::sac::Batch;
 use crate::checkpoint::{CheckpointError, Tensors};
-use crate::dynamics::{Dynamics, DynamicsConfig};
-use crate::learner::{first_failure, learning_rates, widths, Learner, RunConfig};
-use crate::nets::{frozen, Precision};
+use crate::pretrain::diffusion::{DiffusionBehavior, DiffusionConfig};
+use crate::pretrain::dynamics::{Dynamics, DynamicsConfig};
 use crate::rng::TrainRng;
-use crate::sac::Batch;
 use ilq_sim::Healthy;
 
 /// Which parts of the OOD target are used (the paper's ablations, Sec. 5.4).
@@ -492,8 +492,8 @@ mod tests {
     }
 
     fn from_toml(text: &str) -> Result<IlqConfig, String> {
-        match crate::learner::AlgoConfig::from_toml(crate::learner::Algo::Ilq, text)? {
-            crate::learner::AlgoConfig::Ilq(c) => Ok(c),
+        match crate::algos::algo::AlgoConfig::from_toml(crate::algos::algo::Algo::Ilq, text)? {
+            crate::algos::algo::AlgoConfig::Ilq(c) => Ok(c),
             _ => unreachable!("parsed as ILQ"),
         }
     }
@@ -531,8 +531,8 @@ mod tests {
             let path = entry.unwrap().path();
             let row: toml::Table = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             let layers = [dir.join("hopper-medium.toml"), path.clone()];
-            let cfg = match crate::learner::AlgoConfig::read_layers(crate::learner::Algo::Ilq, &layers).unwrap_or_else(|e| panic!("{e:#}")) {
-                crate::learner::AlgoConfig::Ilq(c) => c,
+            let cfg = match crate::algos::algo::AlgoConfig::read_layers(crate::algos::algo::Algo::Ilq, &layers).unwrap_or_else(|e| panic!("{e:#}")) {
+                crate::algos::algo::AlgoConfig::Ilq(c) => c,
                 other => panic!("{other:?}"),
             };
             let delta = row.get("delta").and_then(|v| v.as_float()).unwrap_or(-2.0);

@@ -8,10 +8,10 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
+use crate::algos::nets::{Activation, Mlp};
+use crate::algos::optim::Adam;
 use crate::checkpoint::{self, CheckpointError, Tensors};
-use crate::dataset::Transitions;
-use crate::nets::{Activation, Mlp};
-use crate::optim::Adam;
+use crate::data::dataset::Transitions;
 use crate::rng::TrainRng;
 
 /// Every hyperparameter of the dynamics ensemble, with MOPO's values.
@@ -325,7 +325,7 @@ impl Dynamics {
                 c.save(&tensors, &EpochState { key: c.key.clone(), epochs, stale, best: best.clone(), rng: rng.state(), optimizer_steps: opt.steps_taken(), seconds_per_epoch })?;
                 if ilq_sim::signals::stop_requested() && stale < self.cfg.patience && epochs < self.cfg.max_epochs {
                     bar.abandon();
-                    return Err(crate::train::Stopped { stage: format!("in the dynamics stage after epoch {epochs} of at most {}", self.cfg.max_epochs) }.into());
+                    return Err(crate::stop::Stopped { stage: format!("in the dynamics stage after epoch {epochs} of at most {}", self.cfg.max_epochs) }.into());
                 }
             }
         }

@@ -9,13 +9,13 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::actor_critic::q;
+use crate::algos::actor_critic::q;
+use crate::algos::learner::{first_failure, learning_rates, widths, load_optimizers, load_stores, save_parts, Learner, RunConfig};
+use crate::algos::nets::{Mlp, Target};
+use crate::algos::optim::Adam;
+use crate::algos::sac::Batch;
 use crate::checkpoint::{CheckpointError, Tensors};
-use crate::learner::{first_failure, learning_rates, widths, load_optimizers, load_stores, save_parts, Learner, RunConfig};
-use crate::nets::{Mlp, Target};
-use crate::optim::Adam;
 use crate::rng::TrainRng;
-use crate::sac::Batch;
 
 /// Every IQL hyperparameter, with its paper's MuJoCo values.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -96,7 +96,7 @@ pub fn reward_scale(episode_returns: &[f64]) -> Result<f64, String> {
 }
 
 /// [`reward_scale`] of a dataset's episodes.
-pub fn dataset_reward_scale(raw: &crate::dataset::D4rlData) -> Result<f64, String> {
+pub fn dataset_reward_scale(raw: &crate::data::dataset::D4rlData) -> Result<f64, String> {
     let returns: Vec<f64> = raw.episodes().into_iter().map(|(r, _)| raw.rewards[r].iter().map(|&x| x as f64).sum()).collect();
     reward_scale(&returns)
 }

@@ -6,13 +6,13 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::actor_critic::q;
+use crate::algos::actor_critic::q;
+use crate::algos::learner::{first_failure, learning_rates, widths, load_optimizers, load_stores, save_parts, Learner, RunConfig};
+use crate::algos::nets::{without_weight_grads, Mlp, Target};
+use crate::algos::optim::Adam;
+use crate::algos::sac::Batch;
 use crate::checkpoint::{CheckpointError, Tensors};
-use crate::learner::{first_failure, learning_rates, widths, load_optimizers, load_stores, save_parts, Learner, RunConfig};
-use crate::nets::{without_weight_grads, Mlp, Target};
-use crate::optim::Adam;
 use crate::rng::TrainRng;
-use crate::sac::Batch;
 
 /// Every TD3+BC hyperparameter, with its paper's values.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

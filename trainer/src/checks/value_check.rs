@@ -10,11 +10,11 @@ use serde::Serialize;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
+use crate::algos::algo::AlgoConfig;
 use crate::checkpoint::Tensors;
-use crate::coverage::Trace;
-use crate::learner::AlgoConfig;
+use crate::data::coverage::Trace;
 use crate::rng::TrainRng;
-use crate::train::RunOrigin;
+use crate::run::run_dir::RunOrigin;
 
 /// What [`check`] measured, in the env's reward units.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -93,7 +93,7 @@ fn trace_action_gap(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow
 pub fn closed_loop(run_dir: &Path, episodes: usize, mjcf_dir: &Path) -> anyhow::Result<ValueCheck> {
     let origin = origin(run_dir)?;
     let mut policy = ilq_sim::backends::RuntimePolicy::load(&run_dir.join("policy.safetensors"), origin.env)?;
-    let mut env = ilq_sim::eval::seeded_env(origin.env, mjcf_dir, origin.seed.wrapping_add(crate::train::EVAL_SEED_OFFSET))?;
+    let mut env = ilq_sim::eval::seeded_env(origin.env, mjcf_dir, origin.seed.wrapping_add(crate::run::train::EVAL_SEED_OFFSET))?;
     let mut trace = Trace::new(origin.env.obs_dim());
     ilq_sim::eval::evaluate_traced(&mut env, &mut policy, episodes, &mut |r| trace.push(r))?;
     check_trace(run_dir, &origin, &trace)
@@ -114,8 +114,8 @@ fn check_trace(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Res
     let (o, a) = (origin.env.obs_dim(), origin.env.act_dim());
     // The twin critics as the learners build them; loading checks every shape.
     let vs = VarStore::new(Device::Cpu);
-    let net = crate::actor_critic::twin_critic(&vs, o as i64, a as i64, hidden, layer_norm);
-    Tensors::load(&run_dir.join(crate::run_dir::STATE))?.load_into(&vs, "critic.")?;
+    let net = crate::algos::actor_critic::twin_critic(&vs, o as i64, a as i64, hidden, layer_norm);
+    Tensors::load(&run_dir.join(crate::run::run_dir::STATE))?.load_into(&vs, "critic.")?;
     // The critics see states as the policy does: normalised by the statistics it was exported with.
     let policy = Tensors::load(&run_dir.join("policy.safetensors"))?;
     let (mean, std) = (policy.get("obs_mean", &[o as i64])?, policy.get("obs_std", &[o as i64])?);
@@ -124,11 +124,11 @@ fn check_trace(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Res
     let act = Tensor::from_slice(&trace.act).view([n, a as i64]).to_kind(Kind::Float);
     // IQL's critics learn rewards scaled by 1000 / (max - min episode return) of the data.
     let scale = if cfg.scale_rewards() {
-        crate::iql::dataset_reward_scale(&crate::dataset::D4rlData::read(&origin.dataset, Some(origin.env))?).map_err(|e| anyhow::anyhow!("{}: {e}", origin.dataset.display()))?
+        crate::algos::iql::dataset_reward_scale(&crate::data::dataset::D4rlData::read(&origin.dataset, Some(origin.env))?).map_err(|e| anyhow::anyhow!("{}: {e}", origin.dataset.display()))?
     } else {
         1.0
     };
-    let min_q = |obs: &Tensor, act: &Tensor| tch::no_grad(|| crate::actor_critic::q(&net, obs, act).amin(&[0i64][..], false).to_kind(Kind::Double) / scale);
+    let min_q = |obs: &Tensor, act: &Tensor| tch::no_grad(|| crate::algos::actor_critic::q(&net, obs, act).amin(&[0i64][..], false).to_kind(Kind::Double) / scale);
     let q = Vec::<f64>::try_from(min_q(&obs, &act))?;
     let random = TrainRng::new(0).uniform(&[RANDOM_ACTIONS, n, a as i64], -1.0, 1.0, Device::Cpu);
     let q_random_mean = min_q(&obs.unsqueeze(0).expand([RANDOM_ACTIONS, n, o as i64], false), &random).mean(Kind::Double).double_value(&[]);
@@ -139,7 +139,7 @@ fn check_trace(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Res
     let at = |steps: &[usize], v: &[f64]| mean(&steps.iter().map(|&t| v[t]).collect::<Vec<_>>());
     let (dynamics_trace_mse, dynamics_holdout_mse) = match &cfg {
         AlgoConfig::Ilq(c) => {
-            let run = crate::ilq_run::IlqRunDir { dir: run_dir.to_path_buf(), origin: origin.clone(), cfg: c.clone() };
+            let run = crate::algos::ilq_run::IlqRunDir { dir: run_dir.to_path_buf(), origin: origin.clone(), cfg: c.clone() };
             let (trace_mse, holdout) = dynamics_errors(&run, trace)?;
             (Some(trace_mse), Some(holdout))
         }
@@ -164,7 +164,7 @@ fn check_trace(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Res
 
 /// The ILQ run's dynamics elites on the trace steps that have a next step in the same episode,
 /// against the mean holdout MSE of the elites that training recorded.
-fn dynamics_errors(run: &crate::ilq_run::IlqRunDir, trace: &Trace) -> anyhow::Result<(f64, f64)> {
+fn dynamics_errors(run: &crate::algos::ilq_run::IlqRunDir, trace: &Trace) -> anyhow::Result<(f64, f64)> {
     let dynamics = run.dynamics(Device::Cpu)?;
     let (o, a) = run.dims();
     let obs = Tensor::from_slice(&trace.obs).view([-1, o]).to_kind(Kind::Float);

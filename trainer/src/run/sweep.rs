@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use serde::Deserialize;
 
-use crate::learner::Algo;
+use crate::algos::algo::Algo;
 
 /// A grid file (`grids/*.toml`).
 #[derive(Clone, Debug, Deserialize)]
@@ -231,8 +231,8 @@ pub fn read_cells(out: &Path) -> anyhow::Result<Vec<Cell>> {
 }
 
 /// Every cell with where its run is (`pending` before its folder exists).
-pub fn status(out: &Path) -> anyhow::Result<Vec<(Cell, Option<crate::train::Progress>)>> {
-    read_cells(out)?.into_iter().map(|c| Ok((c.clone(), if c.run.is_dir() { Some(crate::train::progress(&c.run)?) } else { None }))).collect()
+pub fn status(out: &Path) -> anyhow::Result<Vec<(Cell, Option<crate::run::train::Progress>)>> {
+    read_cells(out)?.into_iter().map(|c| Ok((c.clone(), if c.run.is_dir() { Some(crate::run::train::progress(&c.run)?) } else { None }))).collect()
 }
 
 #[cfg(test)]

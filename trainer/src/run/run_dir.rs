@@ -8,8 +8,44 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
-use crate::learner::Algo;
+use ilq_sim::EnvKind;
+
+use crate::algos::algo::Algo;
 use crate::rng::RngState;
+
+/// `run.json`: what a run was started on, so `ilq train --resume DIR` needs nothing else and a
+/// resume with another algorithm, dataset, env or seed is refused instead of mixing two runs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunOrigin {
+    pub algorithm: Algo,
+    pub dataset: PathBuf,
+    pub env: EnvKind,
+    pub seed: u64,
+    /// The dataset file's bytes: a resume on a file regenerated or replaced since is refused
+    /// (runs started before it was recorded lack it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dataset_sha256: Option<String>,
+}
+
+impl RunOrigin {
+    /// From `run.json`, or for a finished run started before run.json existed, from the same
+    /// fields of its `summary.json`.
+    pub fn read(run_dir: &Path) -> anyhow::Result<Option<RunOrigin>> {
+        for name in ["run.json", "summary.json"] {
+            let path = run_dir.join(name);
+            match std::fs::read_to_string(&path) {
+                Ok(text) => return Ok(Some(serde_json::from_str(&text).with_context(|| format!("{}: expected {{algorithm, dataset, env, seed}}", path.display()))?)),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+                Err(e) => return Err(e).with_context(|| format!("{}", path.display())),
+            }
+        }
+        Ok(None)
+    }
+
+    pub(crate) fn same_dataset(&self, other: &Path) -> bool {
+        self.dataset == other || matches!((self.dataset.canonicalize(), other.canonicalize()), (Ok(a), Ok(b)) if a == b)
+    }
+}
 
 pub const STATE: &str = "state.safetensors";
 pub const METRICS: &str = "metrics.csv";
@@ -150,9 +186,9 @@ impl RunDir {
     /// run recorded no hash and its policy does not normalise states (IQL and ILQ export mean
     /// 0 and std 1).
     pub fn trained_on(&self, sha256: &str, stats: &(Vec<f32>, Vec<f32>)) -> anyhow::Result<Option<(DataCheck, bool)>> {
-        let recorded = crate::train::RunOrigin::read(&self.path)?.and_then(|o| o.dataset_sha256).or_else(|| {
+        let recorded = RunOrigin::read(&self.path)?.and_then(|o| o.dataset_sha256).or_else(|| {
             let key = std::fs::read(self.file("pretrained/dynamics.key.json")).ok()?;
-            Some(serde_json::from_slice::<crate::stage_cache::StageKey>(&key).ok()?.dataset_sha256)
+            Some(serde_json::from_slice::<crate::pretrain::stage_cache::StageKey>(&key).ok()?.dataset_sha256)
         });
         if let Some(h) = recorded {
             return Ok(Some((DataCheck::Sha256, h == sha256)));

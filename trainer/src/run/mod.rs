@@ -1,0 +1,8 @@
+//! A training run: the loop, its folder (`RunDir`) and lock, plots, the results report, and sweeps as Slurm job arrays.
+
+pub mod plots;
+pub mod report;
+pub mod run_dir;
+pub mod run_lock;
+pub mod sweep;
+pub mod train;
