@@ -33,6 +33,12 @@ pub fn twin_critic(vs: &VarStore, obs_dim: i64, act_dim: i64, hidden: &[i64], la
 
 /// Q-values `[2, ...]` of twin critics `net` for observations and actions whose leading
 /// dimensions match (`[B]` or `[B, M]`).
+/// The twin critics' TD loss: each critic's (rows `[2, B]` of `q`) mean squared error to the
+/// target `y` `[B]`, summed over the two.
+pub fn twin_mse(q: &Tensor, y: &Tensor) -> Tensor {
+    (q - y.unsqueeze(0)).square().mean_dim(1, false, tch::Kind::Float).sum(tch::Kind::Float)
+}
+
 pub fn q(net: &Mlp, obs: &Tensor, act: &Tensor) -> Tensor {
     let x = Tensor::cat(&[obs, act], -1);
     let size = x.size();

@@ -14,8 +14,8 @@
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use crate::algos::actor_critic::{q, ActorCritic};
-use crate::algos::learner::{first_failure, learning_rates, widths, Learner, RunConfig};
+use crate::algos::actor_critic::{q, twin_mse, ActorCritic};
+use crate::algos::learner::{cosine_factor, first_failure, learning_rates, widths, Learner, RunConfig};
 use crate::algos::nets::{frozen, Precision};
 use crate::algos::sac::Batch;
 use crate::checkpoint::{CheckpointError, Tensors};
@@ -218,8 +218,7 @@ pub fn ood_target(y_img: &Tensor, y_lmt: &Tensor, delta: f64, which: OodTarget) 
 
 /// Eq. 11 for each of the twin critics, summed: eta E[(Q(s,a) - y_in)^2] + (1 - eta) E[(Q(s,a_oos) - y_ood)^2].
 pub fn critic_loss(q_in: &Tensor, y_in: &Tensor, q_ood: &Tensor, y_ood: &Tensor, eta: f64) -> Tensor {
-    let mse = |q: &Tensor, y: &Tensor| (q - y.unsqueeze(0)).square().mean_dim(1, false, Kind::Float).sum(Kind::Float);
-    mse(q_in, y_in) * eta + mse(q_ood, y_ood) * (1.0 - eta)
+    twin_mse(q_in, y_in) * eta + twin_mse(q_ood, y_ood) * (1.0 - eta)
 }
 
 /// What Eqs. 12-15 give for a minibatch: the in-sample target per row, and per OOD row its
@@ -293,7 +292,7 @@ impl Ilq {
     /// Sets the learning rates for step `step` of `cfg.run.steps` (cosine decay when enabled).
     fn schedule(&mut self, step: usize) {
         if self.cfg.cosine_schedule {
-            let f = 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / self.cfg.run.steps.max(1) as f64).cos());
+            let f = cosine_factor(step, self.cfg.run.steps);
             self.ac.actor_opt.lr = self.cfg.actor_lr * f;
             self.ac.critic_opt.lr = self.cfg.critic_lr * f;
         }

@@ -9,8 +9,8 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::algos::actor_critic::q;
-use crate::algos::learner::{first_failure, learning_rates, widths, load_optimizers, load_stores, save_parts, Learner, RunConfig};
+use crate::algos::actor_critic::{q, twin_mse};
+use crate::algos::learner::{cosine_factor, first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths, Learner, RunConfig};
 use crate::algos::nets::{Mlp, Target};
 use crate::algos::optim::Adam;
 use crate::algos::sac::Batch;
@@ -168,7 +168,7 @@ impl Iql {
     /// One update in the order of IQL's code: value, actor, critics, target.
     pub fn step(&mut self, step: usize, b: &Batch) -> [Tensor; 6] {
         if self.cfg.actor_cosine_schedule {
-            let f = 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / self.cfg.run.steps.max(1) as f64).cos());
+            let f = cosine_factor(step, self.cfg.run.steps);
             self.actor_opt.lr = self.cfg.actor_lr * f;
         }
         let q_t = tch::no_grad(|| q(&self.target.net, &b.obs, &b.act).amin(&[0i64][..], false));
@@ -185,7 +185,7 @@ impl Iql {
         // Eq. 6, with the updated value.
         let y: Tensor = tch::no_grad(|| &b.rew + (1.0 - &b.done) * self.value.forward(&b.next_obs).view([-1]) * self.cfg.gamma);
         let q_sa = q(&self.critic, &b.obs, &b.act);
-        let critic_loss = (&q_sa - y.unsqueeze(0)).square().mean_dim(1, false, Kind::Float).sum(Kind::Float);
+        let critic_loss = twin_mse(&q_sa, &y);
         self.critic_opt.backward_step(&critic_loss);
         self.target.update(self.cfg.tau);
         [value_loss.detach(), critic_loss.detach(), actor_loss.detach(), q_sa.detach().mean(Kind::Float), v.detach().mean(Kind::Float), adv.mean(Kind::Float)]

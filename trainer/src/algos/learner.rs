@@ -62,6 +62,11 @@ pub fn learning_rates(rates: &[(&str, f64)]) -> (bool, String) {
 }
 
 /// The message of the first failed `(ok, message)` check.
+/// The factor of a cosine decay from 1 at step 0 to 0 at step `steps`.
+pub fn cosine_factor(step: usize, steps: usize) -> f64 {
+    0.5 * (1.0 + (std::f64::consts::PI * step as f64 / steps.max(1) as f64).cos())
+}
+
 pub fn first_failure<const N: usize>(checks: [(bool, String); N]) -> Result<(), String> {
     match checks.into_iter().find(|(ok, _)| !ok) {
         Some((_, msg)) => Err(msg),

@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use crate::algos::actor_critic::{q, ActorCritic};
+use crate::algos::actor_critic::{q, twin_mse, ActorCritic};
 use crate::rng::TrainRng;
 
 /// Every SAC hyperparameter, with rlkit's defaults as D4RL used them.
@@ -83,7 +83,7 @@ impl Sac {
             &b.rew + (1.0 - &b.done) * v2 * self.cfg.gamma
         });
         let q_sa = q(&ac.critic, &b.obs, &b.act);
-        let critic_loss = (&q_sa - y.unsqueeze(0)).square().mean_dim(1, false, Kind::Float).sum(Kind::Float);
+        let critic_loss = twin_mse(&q_sa, &y);
         ac.critic_opt.backward_step(&critic_loss);
         let (actor_loss, logp) = ac.actor_step(&b.obs, &alpha, rng);
         ac.alpha_step(&logp, self.cfg.target_entropy.unwrap_or(-(ac.act_dim as f64)));

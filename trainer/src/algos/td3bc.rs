@@ -6,8 +6,8 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::algos::actor_critic::q;
-use crate::algos::learner::{first_failure, learning_rates, widths, load_optimizers, load_stores, save_parts, Learner, RunConfig};
+use crate::algos::actor_critic::{q, twin_mse};
+use crate::algos::learner::{first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths, Learner, RunConfig};
 use crate::algos::nets::{without_weight_grads, Mlp, Target};
 use crate::algos::optim::Adam;
 use crate::algos::sac::Batch;
@@ -149,7 +149,7 @@ impl Td3Bc {
             critic_target(&b.rew, &b.done, &q2, self.cfg.gamma)
         });
         let q_sa = q(&self.critic, &b.obs, &b.act);
-        let critic_loss = (&q_sa - y.unsqueeze(0)).square().mean_dim(1, false, Kind::Float).sum(Kind::Float);
+        let critic_loss = twin_mse(&q_sa, &y);
         self.critic_opt.backward_step(&critic_loss);
         if step.is_multiple_of(self.cfg.policy_freq) {
             let (actor, critic, opt, alpha) = (&self.actor, &self.critic, &mut self.actor_opt, self.cfg.alpha);
