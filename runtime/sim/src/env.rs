@@ -64,7 +64,7 @@ static MUJOCO_LOG: Once = Once::new();
 
 /// Routes MuJoCo's warnings and errors to stderr instead of `MUJOCO_LOG.TXT` in the working
 /// directory (half_cheetah.xml triggers a deprecation warning on every load).
-fn install_mujoco_logging() {
+pub(crate) fn install_mujoco_logging() {
     fn handler(msg: &mujoco_rs::prelude::MjLogMessage) {
         if msg.level() as u32 >= mujoco_rs::mujoco_c::mjtLogLevel::mjLOG_WARNING as u32 {
             eprintln!("mujoco: {}", msg.subject());
@@ -77,7 +77,7 @@ fn install_mujoco_logging() {
     });
 }
 
-fn check_mujoco_version() -> Result<(), SimError> {
+pub(crate) fn check_mujoco_version() -> Result<(), SimError> {
     // SAFETY: a pure query of the loaded library.
     let linked = unsafe { mujoco_rs::mujoco_c::mj_version() } as u32;
     let expected = mujoco_rs::mujoco_c::mjVERSION_HEADER;
@@ -201,10 +201,10 @@ impl Env {
     pub fn reset_to(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<&[f64], SimError> {
         let (nq, nv, _) = self.kind.model_sizes();
         if qpos.len() != nq || qvel.len() != nv {
-            return Err(SimError::StateLength { env: self.kind, nq, nv, got_q: qpos.len(), got_v: qvel.len() });
+            return Err(SimError::StateLength { env: self.kind.name(), nq, nv, got_q: qpos.len(), got_v: qvel.len() });
         }
         if let Some(index) = qpos.iter().chain(qvel).position(|v| !v.is_finite()) {
-            return Err(SimError::StateNotFinite { env: self.kind, index });
+            return Err(SimError::StateNotFinite { env: self.kind.name(), index });
         }
         self.data.reset();
         self.data.qpos_mut().copy_from_slice(qpos);
@@ -235,13 +235,13 @@ impl Env {
     /// Applies `action` (clipped to [-1, 1], as D4RL's wrapper does) for one control period.
     pub fn step(&mut self, action: &[f64]) -> Result<Step, SimError> {
         if action.len() != self.ctrl.len() {
-            return Err(SimError::ActionLength { env: self.kind, expected: self.ctrl.len(), got: action.len() });
+            return Err(SimError::ActionLength { env: self.kind.name(), expected: self.ctrl.len(), got: action.len() });
         }
         if let Some(index) = action.iter().position(|a| !a.is_finite()) {
-            return Err(SimError::ActionNotFinite { env: self.kind, index, value: action[index] });
+            return Err(SimError::ActionNotFinite { env: self.kind.name(), index, value: action[index] });
         }
         if self.episode_over {
-            return Err(SimError::EpisodeOver { env: self.kind });
+            return Err(SimError::EpisodeOver { env: self.kind.name() });
         }
         for (c, &a) in self.ctrl.iter_mut().zip(action) {
             *c = a.clamp(-1.0, 1.0);

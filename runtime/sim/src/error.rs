@@ -18,15 +18,15 @@ pub enum SimError {
     #[error("MuJoCo: {0}")]
     Mujoco(String),
     #[error("action for {env}: expected {expected} values, got {got}")]
-    ActionLength { env: EnvKind, expected: usize, got: usize },
+    ActionLength { env: &'static str, expected: usize, got: usize },
     #[error("action for {env}: element {index} is {value}, expected a finite number")]
-    ActionNotFinite { env: EnvKind, index: usize, value: f64 },
+    ActionNotFinite { env: &'static str, index: usize, value: f64 },
     #[error("state for {env}: expected qpos of length {nq} and qvel of length {nv}, got {got_q} and {got_v}")]
-    StateLength { env: EnvKind, nq: usize, nv: usize, got_q: usize, got_v: usize },
+    StateLength { env: &'static str, nq: usize, nv: usize, got_q: usize, got_v: usize },
     #[error("state for {env}: element {index} of qpos ++ qvel is not finite")]
-    StateNotFinite { env: EnvKind, index: usize },
+    StateNotFinite { env: &'static str, index: usize },
     #[error("{env}: step after the episode ended; call reset first")]
-    EpisodeOver { env: EnvKind },
+    EpisodeOver { env: &'static str },
     #[error("unknown D4RL task `{0}` for scoring: expected hopper-*-v2, halfcheetah-*-v2, walker2d-*-v2, maze2d-{{umaze,medium,large}}[-dense]-v1 or pen-{{human,cloned}}-v0/v1")]
     UnknownTask(String),
 }

@@ -9,6 +9,8 @@ pub mod env_kind;
 pub mod error;
 pub mod eval;
 pub mod latency;
+pub mod maze;
+pub mod maze_expert;
 pub mod policy;
 pub mod score;
 pub mod signals;
