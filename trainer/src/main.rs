@@ -37,17 +37,20 @@ enum Command {
         #[command(subcommand)]
         command: BehaviorCommand,
     },
-    /// Regenerate a D4RL locomotion dataset from the behavior checkpoints (D4RL's protocol).
+    /// Regenerate a D4RL dataset by D4RL's protocol: locomotion from the behavior checkpoints,
+    /// Maze2D (`--env maze2d-umaze`, ...) from D4RL's waypoint expert.
     Collect {
         #[arg(long)]
         env: String,
-        /// random, medium, medium-replay, medium-expert or expert.
+        /// random, medium, medium-replay, medium-expert or expert; for Maze2D noisy (action noise
+        /// sigma 0.5) or noiseless.
         #[arg(long)]
         level: String,
         /// The HDF5 file to write (D4RL layout).
         #[arg(long)]
         out: PathBuf,
-        /// Transitions (default as D4RL: 1M, medium-expert 2M, medium-replay all of the run up to medium).
+        /// Transitions (default as D4RL: 1M, medium-expert 2M, medium-replay all of the run up to
+        /// medium; Maze2D umaze 1M, medium 2M, large 4M).
         #[arg(long)]
         transitions: Option<usize>,
         #[arg(long, default_value_t = 0)]
@@ -313,21 +316,21 @@ fn behavior_cmd(cmd: BehaviorCommand) -> anyhow::Result<()> {
 
 fn collect_cmd(env: String, level: String, out: PathBuf, transitions: Option<usize>, seed: u64, behavior: Option<PathBuf>, quiet: bool) -> anyhow::Result<()> {
     let kind: EnvKind = env.parse()?;
-    let level: Level = level.parse()?;
     if transitions == Some(0) {
         anyhow::bail!("--transitions must be at least 1");
     }
-    let req = CollectRequest {
-        env: kind,
-        level,
-        behavior_dir: behavior.unwrap_or_else(|| PathBuf::from("models/behavior").join(kind.name())),
-        transitions,
-        seed,
-        mjcf_dir: ilq_sim::env::default_mjcf_dir(),
-        progress: !quiet,
-    };
     let t0 = Instant::now();
-    let data = collect::collect(&req)?;
+    let data = match kind {
+        EnvKind::Maze2d(task) => {
+            let noisy = match level.as_str() {
+                "noisy" => true,
+                "noiseless" => false,
+                _ => anyhow::bail!("unknown level `{level}` for {kind}: expected noisy or noiseless"),
+            };
+            ilq_trainer::data::maze::collect(task, transitions.unwrap_or(ilq_trainer::data::maze::default_rows(task)), noisy, seed)?
+        }
+        _ => collect_locomotion(kind, level.parse()?, transitions, seed, behavior, quiet)?,
+    };
     let secs = t0.elapsed().as_secs_f64();
     ilq_sim::atomic::create_parents(&out, "--out").with_context(|| format!("{}", out.display()))?;
     data.write(&out)?;
@@ -337,6 +340,19 @@ fn collect_cmd(env: String, level: String, out: PathBuf, transitions: Option<usi
         out.display(), s.rows, s.episodes, s.return_mean, s.return_std, s.score_mean, s.rows as f64 / secs
     );
     Ok(())
+}
+
+fn collect_locomotion(kind: EnvKind, level: Level, transitions: Option<usize>, seed: u64, behavior: Option<PathBuf>, quiet: bool) -> anyhow::Result<ilq_trainer::data::dataset::D4rlData> {
+    let req = CollectRequest {
+        env: kind,
+        level,
+        behavior_dir: behavior.unwrap_or_else(|| PathBuf::from("models/behavior").join(kind.name())),
+        transitions,
+        seed,
+        mjcf_dir: ilq_sim::env::default_mjcf_dir(),
+        progress: !quiet,
+    };
+    collect::collect(&req)
 }
 
 #[derive(clap::Args)]

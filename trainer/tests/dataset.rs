@@ -49,6 +49,7 @@ fn sample() -> D4rlData {
             qpos: Some((0..n * 6).map(|i| i as f64 * 1e-3).collect()),
             qvel: Some((0..n * 6).map(|i| -(i as f64) * 1e-3).collect()),
             action_log_probs: Some(vec![-1.5; n]),
+            goal: None,
         },
         metadata: BTreeMap::from([
             ("metadata/algorithm".to_string(), "test".to_string()),

@@ -16,6 +16,7 @@ use rand_distr::StandardNormal;
 
 use crate::env_kind::EnvKind;
 use crate::error::SimError;
+use crate::maze::MazeEnv;
 
 /// Gym's `TimeLimit` for all three tasks.
 pub const MAX_EPISODE_STEPS: usize = 1000;
@@ -45,9 +46,120 @@ impl Step {
     }
 }
 
-/// A seeded, deterministic locomotion environment: the same seed and actions give the same
-/// trajectory. Stepping allocates nothing.
-pub struct Env {
+/// A seeded, deterministic environment: the same seed and actions give the same trajectory.
+/// Stepping allocates nothing.
+pub struct Env(Inner);
+
+enum Inner {
+    Locomotion(Locomotion),
+    Maze(MazeEnv),
+}
+
+/// Dispatches `$call` to whichever env `$self` holds.
+macro_rules! each {
+    ($self:expr, $e:ident => $call:expr) => {
+        match $self {
+            Inner::Locomotion($e) => $call,
+            Inner::Maze($e) => $call,
+        }
+    };
+}
+
+impl Env {
+    /// Loads `kind`'s MJCF file from `mjcf_dir` (Maze2D generates its own) and resets with `seed`.
+    pub fn new(kind: EnvKind, mjcf_dir: &Path, seed: u64) -> Result<Env, SimError> {
+        Ok(Env(match kind {
+            EnvKind::Maze2d(task) => Inner::Maze(MazeEnv::new(task, seed)?),
+            _ => Inner::Locomotion(Locomotion::new(kind, mjcf_dir, seed)?),
+        }))
+    }
+
+    /// [`Env::new`] with the env named as on the command line and the default MJCF folder.
+    pub fn from_name(name: &str, seed: u64) -> Result<Env, SimError> {
+        Env::new(name.parse()?, &default_mjcf_dir(), seed)
+    }
+
+    pub fn kind(&self) -> EnvKind {
+        match &self.0 {
+            Inner::Locomotion(e) => e.kind,
+            Inner::Maze(e) => EnvKind::Maze2d(e.task()),
+        }
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.obs().len()
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.kind().act_dim()
+    }
+
+    /// Control period: MuJoCo timestep times frame skip.
+    pub fn dt(&self) -> f64 {
+        match &self.0 {
+            Inner::Locomotion(e) => e.dt,
+            Inner::Maze(_) => crate::maze::TIMESTEP,
+        }
+    }
+
+    /// The current observation.
+    pub fn obs(&self) -> &[f64] {
+        each!(&self.0, e => e.obs())
+    }
+
+    /// Steps taken in the current episode.
+    pub fn elapsed_steps(&self) -> usize {
+        each!(&self.0, e => e.elapsed_steps())
+    }
+
+    pub fn qpos(&self) -> &[f64] {
+        each!(&self.0, e => e.qpos())
+    }
+
+    pub fn qvel(&self) -> &[f64] {
+        each!(&self.0, e => e.qvel())
+    }
+
+    /// Restarts the random stream of reset noise.
+    pub fn reseed(&mut self, seed: u64) {
+        each!(&mut self.0, e => e.reseed(seed))
+    }
+
+    /// Starts an episode from the task's reset distribution.
+    pub fn reset(&mut self) -> &[f64] {
+        each!(&mut self.0, e => e.reset())
+    }
+
+    /// Starts an episode from an exact state (gymnasium's `set_state` after `mj_resetData`).
+    pub fn reset_to(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<&[f64], SimError> {
+        each!(&mut self.0, e => e.reset_to(qpos, qvel))
+    }
+
+    /// Applies `action` (clipped to [-1, 1], as D4RL's wrapper does) for one control period.
+    pub fn step(&mut self, action: &[f64]) -> Result<Step, SimError> {
+        each!(&mut self.0, e => e.step(action))
+    }
+
+    /// The default pose locomotion resets add noise to (the model's `qpos0`); `None` for Maze2D,
+    /// which starts in a random cell.
+    pub fn init_qpos(&self) -> Option<&[f64]> {
+        match &self.0 {
+            Inner::Locomotion(e) => Some(&e.init_qpos),
+            Inner::Maze(_) => None,
+        }
+    }
+
+    /// The Maze2D env, to move its reward's target (data collection); `None` for locomotion.
+    pub fn maze_mut(&mut self) -> Option<&mut MazeEnv> {
+        match &mut self.0 {
+            Inner::Maze(e) => Some(e),
+            Inner::Locomotion(_) => None,
+        }
+    }
+}
+
+/// Hopper, HalfCheetah or Walker2d.
+struct Locomotion {
     kind: EnvKind,
     data: MjData<Arc<MjModel>>,
     rng: ChaCha8Rng,
@@ -87,12 +199,12 @@ pub(crate) fn check_mujoco_version() -> Result<(), SimError> {
     Ok(())
 }
 
-impl Env {
+impl Locomotion {
     /// Loads `kind`'s MJCF file from `mjcf_dir` and resets with `seed`.
-    pub fn new(kind: EnvKind, mjcf_dir: &Path, seed: u64) -> Result<Env, SimError> {
+    fn new(kind: EnvKind, mjcf_dir: &Path, seed: u64) -> Result<Locomotion, SimError> {
         install_mujoco_logging();
         check_mujoco_version()?;
-        let path = mjcf_dir.join(kind.mjcf_file());
+        let path = mjcf_dir.join(kind.mjcf_file().expect("a locomotion env has an MJCF file"));
         if !path.is_file() {
             return Err(SimError::MjcfMissing { path });
         }
@@ -107,7 +219,7 @@ impl Env {
         let model = Arc::new(model);
         let init_qpos = model.qpos0().to_vec();
         let init_qvel = vec![0.0; got.1];
-        let mut env = Env {
+        let mut env = Locomotion {
             kind,
             data: MjData::try_new(model).map_err(|e| SimError::Mujoco(e.to_string()))?,
             rng: ChaCha8Rng::seed_from_u64(seed),
@@ -123,58 +235,31 @@ impl Env {
         Ok(env)
     }
 
-    /// [`Env::new`] with the env named as on the command line and the default MJCF folder.
-    pub fn from_name(name: &str, seed: u64) -> Result<Env, SimError> {
-        Env::new(name.parse()?, &default_mjcf_dir(), seed)
-    }
-
-    pub fn kind(&self) -> EnvKind {
-        self.kind
-    }
-
-    pub fn obs_dim(&self) -> usize {
-        self.obs.len()
-    }
-
-    pub fn act_dim(&self) -> usize {
-        self.ctrl.len()
-    }
-
-    /// Control period: MuJoCo timestep times frame skip.
-    pub fn dt(&self) -> f64 {
-        self.dt
-    }
-
     /// The current observation.
-    pub fn obs(&self) -> &[f64] {
+    fn obs(&self) -> &[f64] {
         &self.obs
     }
 
     /// Steps taken in the current episode.
-    pub fn elapsed_steps(&self) -> usize {
+    fn elapsed_steps(&self) -> usize {
         self.t
     }
 
-    /// The default pose (the model's `qpos0`) that resets add noise to.
-    pub fn init_qpos(&self) -> &[f64] {
-        &self.init_qpos
-    }
-
-    pub fn qpos(&self) -> &[f64] {
+    fn qpos(&self) -> &[f64] {
         self.data.qpos()
     }
 
-    pub fn qvel(&self) -> &[f64] {
+    fn qvel(&self) -> &[f64] {
         self.data.qvel()
     }
 
     /// Restarts the random stream of reset noise.
-    pub fn reseed(&mut self, seed: u64) {
+    fn reseed(&mut self, seed: u64) {
         self.rng = ChaCha8Rng::seed_from_u64(seed);
     }
 
     /// Starts an episode from the default pose plus D4RL's reset noise.
-    pub fn reset(&mut self) -> &[f64] {
+    fn reset(&mut self) -> &[f64] {
         // mj_resetData also clears the solver warm start, which the next steps depend on bitwise.
         self.data.reset();
         // Hopper, Walker2d: U(-5e-3, 5e-3) on qpos and qvel; HalfCheetah: U(-0.1, 0.1) on qpos,
@@ -182,6 +267,7 @@ impl Env {
         let (scale, gaussian_qvel) = match self.kind {
             EnvKind::Hopper | EnvKind::Walker2d => (5e-3, false),
             EnvKind::HalfCheetah => (0.1, true),
+            EnvKind::Maze2d(_) => unreachable!("Maze2D runs in MazeEnv"),
         };
         for (q, q0) in self.data.qpos_mut().iter_mut().zip(&self.init_qpos) {
             *q = q0 + self.rng.random_range(-scale..scale);
@@ -198,7 +284,7 @@ impl Env {
     }
 
     /// Starts an episode from an exact state (gymnasium's `set_state` after `mj_resetData`).
-    pub fn reset_to(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<&[f64], SimError> {
+    fn reset_to(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<&[f64], SimError> {
         let (nq, nv, _) = self.kind.model_sizes();
         if qpos.len() != nq || qvel.len() != nv {
             return Err(SimError::StateLength { env: self.kind.name(), nq, nv, got_q: qpos.len(), got_v: qvel.len() });
@@ -233,7 +319,7 @@ impl Env {
     }
 
     /// Applies `action` (clipped to [-1, 1], as D4RL's wrapper does) for one control period.
-    pub fn step(&mut self, action: &[f64]) -> Result<Step, SimError> {
+    fn step(&mut self, action: &[f64]) -> Result<Step, SimError> {
         if action.len() != self.ctrl.len() {
             return Err(SimError::ActionLength { env: self.kind.name(), expected: self.ctrl.len(), got: action.len() });
         }

@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use crate::env::{Env, MAX_EPISODE_STEPS};
+use crate::env::Env;
 use crate::latency::LatencySummary;
 use crate::policy::{Policy, PolicyError};
 use crate::score;
@@ -131,7 +131,7 @@ pub fn evaluate_traced(env: &mut Env, policy: &mut dyn Policy, episodes: usize, 
         policy: name.clone(),
         returns: Vec::with_capacity(episodes),
         lengths: Vec::with_capacity(episodes),
-        act_nanos: Vec::with_capacity(episodes * MAX_EPISODE_STEPS),
+        act_nanos: Vec::with_capacity(episodes * env.kind().max_episode_steps()),
         env_seconds: 0.0,
     };
     let mut action = vec![0.0; env.act_dim()];

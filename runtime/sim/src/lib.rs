@@ -10,6 +10,7 @@ pub mod error;
 pub mod eval;
 pub mod latency;
 pub mod maze;
+pub mod maze_data;
 pub mod maze_expert;
 pub mod policy;
 pub mod score;

@@ -21,6 +21,9 @@ use rand_distr::StandardNormal;
 use crate::env::Step;
 use crate::error::SimError;
 
+/// The MuJoCo timestep, one control period (frame skip 1).
+pub const TIMESTEP: f64 = 0.01;
+
 /// One of D4RL's three maze layouts.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Maze {
@@ -195,9 +198,17 @@ impl MazeTask {
     }
 }
 
+impl MazeTask {
+    /// The task id without its version (`maze2d-umaze`, `maze2d-large-dense`): the env's name.
+    pub fn name(self) -> &'static str {
+        let id = self.d4rl_name();
+        &id[..id.len() - "-v1".len()]
+    }
+}
+
 impl fmt::Display for MazeTask {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.d4rl_name().trim_end_matches("-v1"))
+        f.write_str(self.name())
     }
 }
 
@@ -212,7 +223,7 @@ impl FromStr for MazeTask {
     /// `maze2d-<maze>[-dense][-v1]`.
     fn from_str(s: &str) -> Result<Self, UnknownMaze> {
         let name = s.strip_suffix("-v1").unwrap_or(s);
-        MazeTask::all().find(|t| t.to_string() == name).ok_or_else(|| UnknownMaze(s.to_string()))
+        MazeTask::all().find(|t| t.name() == name).ok_or_else(|| UnknownMaze(s.to_string()))
     }
 }
 
@@ -224,18 +235,30 @@ pub struct MazeEnv {
     target: [f64; 2],
     obs: [f64; 4],
     t: usize,
+    /// Steps after which an episode is truncated (`None`: never, as data collection runs).
+    limit: Option<usize>,
     episode_over: bool,
 }
 
 impl MazeEnv {
-    /// Builds the task's model and resets with `seed`; the target is the maze's goal cell.
+    /// Builds the task's model and resets with `seed`; the target is the maze's goal cell, and
+    /// episodes end at the task's length.
     pub fn new(task: MazeTask, seed: u64) -> Result<MazeEnv, SimError> {
+        MazeEnv::build(task, seed, Some(task.maze.max_episode_steps()))
+    }
+
+    /// [`MazeEnv::new`] without a time limit: the one continuous run data collection makes.
+    pub fn continuous(task: MazeTask, seed: u64) -> Result<MazeEnv, SimError> {
+        MazeEnv::build(task, seed, None)
+    }
+
+    fn build(task: MazeTask, seed: u64, limit: Option<usize>) -> Result<MazeEnv, SimError> {
         crate::env::install_mujoco_logging();
         crate::env::check_mujoco_version()?;
         let model = MjModel::from_xml_string(&task.maze.mjcf()).map_err(|e| SimError::Mujoco(format!("{task}'s generated MJCF: {e}")))?;
         let data = MjData::try_new(Arc::new(model)).map_err(|e| SimError::Mujoco(e.to_string()))?;
         let (r, c) = task.maze.goal();
-        let mut env = MazeEnv { task, data, rng: ChaCha8Rng::seed_from_u64(seed), target: [r as f64, c as f64], obs: [0.0; 4], t: 0, episode_over: true };
+        let mut env = MazeEnv { task, data, rng: ChaCha8Rng::seed_from_u64(seed), target: [r as f64, c as f64], obs: [0.0; 4], t: 0, limit, episode_over: true };
         env.reset();
         Ok(env)
     }
@@ -314,7 +337,7 @@ impl MazeEnv {
         self.obs = [q[0], q[1], v[0], v[1]];
     }
 
-    /// One control step of 0.01 s; never terminates, truncates at the task's episode length.
+    /// One control step of 0.01 s; never terminates, truncates at the episode length.
     pub fn step(&mut self, action: &[f64]) -> Result<Step, SimError> {
         let env = self.task.d4rl_name();
         if action.len() != 2 {
@@ -337,7 +360,7 @@ impl MazeEnv {
         self.data.step();
         self.write_obs();
         self.t += 1;
-        let truncated = self.t >= self.task.maze.max_episode_steps();
+        let truncated = self.limit.is_some_and(|l| self.t >= l);
         self.episode_over = truncated;
         Ok(Step { reward: self.task.reward.of([self.obs[0], self.obs[1]], self.target), terminated: false, truncated })
     }

@@ -22,7 +22,7 @@ const fn refs(min: f64, max: f64) -> RefReturns {
 
 /// Reference returns of `task`: a D4RL task name (`hopper-medium-v2`, `maze2d-umaze-dense-v1`,
 /// `pen-human-v1`); locomotion also accepts the bare env name (`hopper`) and a name without the
-/// version (`hopper-medium`).
+/// version (`hopper-medium`), Maze2D its name without the version (`maze2d-umaze-dense`).
 pub fn ref_returns(task: &str) -> Result<RefReturns, SimError> {
     let unknown = || SimError::UnknownTask(task.to_string());
     let mut words: Vec<&str> = task.split('-').collect();
@@ -39,7 +39,9 @@ pub fn ref_returns(task: &str) -> Result<RefReturns, SimError> {
         let level_ok = words[1..].iter().all(|w| !w.is_empty() && w.bytes().all(|b| b.is_ascii_lowercase()));
         return if level_ok { Ok(r) } else { Err(unknown()) };
     }
-    match task {
+    // Maze2D, like locomotion, also goes by its name without the version.
+    let versioned = if task.starts_with("maze2d-") && !task.ends_with("-v1") { format!("{task}-v1") } else { task.to_string() };
+    match versioned.as_str() {
         "maze2d-umaze-v1" => Ok(refs(23.85, 161.86)),
         "maze2d-umaze-dense-v1" => Ok(refs(68.537689, 193.66285642381482)),
         "maze2d-medium-v1" => Ok(refs(13.13, 277.39)),

@@ -31,7 +31,7 @@ fn same_seed_same_trajectory_other_seed_other_start() {
 fn reset_noise_has_d4rl_scale() {
     for kind in EnvKind::ALL {
         let mut env = Env::new(kind, &default_mjcf_dir(), 3).unwrap();
-        let q0 = env.init_qpos().to_vec();
+        let q0 = env.init_qpos().expect("a locomotion env").to_vec();
         let (mut max_dq, mut max_dv) = (0.0f64, 0.0f64);
         for _ in 0..50 {
             env.reset();

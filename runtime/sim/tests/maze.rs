@@ -125,3 +125,68 @@ fn maze_tasks_name_resets_and_rewards_as_d4rl() {
     }
     assert!(env.step(&[0.0, 0.0]).is_err(), "a step past the limit is refused");
 }
+
+/// Through `Env` (what the evaluator and the collector step), a Maze2D task is its `MazeEnv`:
+/// named, sized, never terminating, truncated at its own length, scored with D4RL's constants.
+#[test]
+fn maze_tasks_run_through_env_and_the_evaluator() {
+    use ilq_sim::{Env, EnvKind};
+    let kind: EnvKind = "maze2d-medium-dense-v1".parse().unwrap();
+    assert_eq!(kind, EnvKind::Maze2d(MazeTask { maze: Maze::Medium, reward: MazeReward::Dense }));
+    assert_eq!((kind.name(), kind.obs_dim(), kind.act_dim(), kind.max_episode_steps(), kind.healthy()), ("maze2d-medium-dense", 4, 2, 600, None));
+    assert_eq!(serde_json::to_string(&kind).unwrap(), "\"maze2d-medium-dense\"");
+    assert_eq!(serde_json::from_str::<EnvKind>("\"maze2d-medium-dense\"").unwrap(), kind);
+    assert_eq!(serde_json::from_str::<EnvKind>("\"hopper\"").unwrap(), EnvKind::Hopper);
+    let mut env = Env::new(kind, &ilq_sim::env::default_mjcf_dir(), 3).unwrap();
+    let mut maze = MazeEnv::new(MazeTask { maze: Maze::Medium, reward: MazeReward::Dense }, 3).unwrap();
+    assert_eq!(env.obs(), maze.obs(), "the same seed, the same reset");
+    for t in 0..600 {
+        let a = [(t as f64 * 0.1).sin(), (t as f64 * 0.07).cos()];
+        let (s, m) = (env.step(&a).unwrap(), maze.step(&a).unwrap());
+        assert_eq!((s.reward, s.terminated, s.truncated), (m.reward, m.terminated, m.truncated));
+        assert_eq!(env.obs(), maze.obs());
+    }
+    let mut zero = ilq_sim::policy::Zero;
+    let r = ilq_sim::eval::evaluate_seeded(kind, &ilq_sim::env::default_mjcf_dir(), 0, &mut zero, 2).unwrap();
+    assert_eq!(r.lengths, vec![600, 600]);
+    let refs = ilq_sim::score::ref_returns("maze2d-medium-dense-v1").unwrap();
+    assert!((r.scores()[0] - refs.normalize(r.returns[0])).abs() < 1e-9, "scored against the reference returns of maze2d-medium-dense-v1");
+}
+
+/// D4RL's dataset protocol (generate_maze2d_datasets.py, relabel_maze2d_rewards.py): a new
+/// target when the expert reaches the old one or the episode length passes, the stale
+/// observation after each change, rewards from each row's own observation against the goal.
+#[test]
+fn maze_data_follow_d4rls_generation_protocol() {
+    use ilq_sim::maze_data::collect;
+    let task = MazeTask { maze: Maze::Umaze, reward: MazeReward::Sparse };
+    let rows = collect(task, 30_000, true, 5).unwrap();
+    assert_eq!(rows, collect(task, 30_000, true, 5).unwrap(), "the same seed, the same rows");
+    let n = rows.len();
+    assert_eq!((rows.observations.len(), rows.actions.len(), rows.goals.len(), rows.qpos.len(), rows.rewards.len()), (4 * n, 2 * n, 2 * n, 2 * n, n));
+    assert!(rows.actions.iter().all(|a| (-1.0..=1.0).contains(a)));
+    let changes: Vec<usize> = (0..n).filter(|&i| rows.timeouts[i]).collect();
+    // The released maze2d-umaze-v1 file: about 12,459 timeouts in 1M rows (1.25%).
+    let rate = changes.len() as f64 / n as f64;
+    assert!((0.009..0.018).contains(&rate), "target changes on {:.2}% of the rows", rate * 100.0);
+    let limit = Maze::Umaze.max_episode_steps();
+    let mut last = 0;
+    for &i in &changes {
+        assert!(i - last <= limit + 1, "a segment of {} rows", i - last);
+        if i + 1 < n {
+            assert_eq!(rows.observations[4 * i..4 * i + 4], rows.observations[4 * (i + 1)..4 * (i + 2)], "row {} repeats row {i}'s observation", i + 1);
+            assert_ne!(rows.goals[2 * i..2 * i + 2], rows.goals[2 * (i + 1)..2 * (i + 2)], "a new target after row {i}");
+            // The simulator moved on: the row's true state is not the repeated observation.
+            assert_ne!(rows.qpos[2 * (i + 1)] as f32, rows.observations[4 * (i + 1)]);
+        }
+        last = i + 1;
+    }
+    for g in rows.goals.chunks(2) {
+        assert!(Maze::Umaze.start_cells().iter().any(|&(r, c)| (g[0] - r as f32).abs() <= 0.1 && (g[1] - c as f32).abs() <= 0.1));
+    }
+    for (o, r) in rows.observations.chunks(4).zip(&rows.rewards) {
+        let d = ((o[0] - 1.0).powi(2) + (o[1] - 1.0).powi(2)).sqrt();
+        assert_eq!(*r, if d <= 0.5 { 1.0 } else { 0.0 }, "relabelled against the goal (1, 1)");
+    }
+    assert!(rows.rewards.contains(&1.0) && rows.rewards.contains(&0.0));
+}

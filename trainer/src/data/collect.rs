@@ -130,7 +130,7 @@ impl Builder {
 
     pub fn finish(mut self, metadata: BTreeMap<String, String>) -> D4rlData {
         self.data.next_observations = Some(self.next_obs);
-        self.data.infos = Infos { qpos: Some(self.qpos), qvel: Some(self.qvel), action_log_probs: Some(self.log_probs) };
+        self.data.infos = Infos { qpos: Some(self.qpos), qvel: Some(self.qvel), action_log_probs: Some(self.log_probs), goal: None };
         self.data.metadata = metadata;
         self.data
     }

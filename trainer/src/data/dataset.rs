@@ -40,6 +40,8 @@ pub struct Infos {
     pub qvel: Option<Vec<f64>>,
     /// `(N,)`: log-probability of each action under the behavior policy.
     pub action_log_probs: Option<Vec<f32>>,
+    /// `(N, 2)`: Maze2D's target of each row (where the expert was steering).
+    pub goal: Option<Vec<f32>>,
 }
 
 /// The arrays of a D4RL file, row-major.
@@ -159,6 +161,7 @@ pub struct Arrays {
     pub qpos: Option<Array<f64>>,
     pub qvel: Option<Array<f64>>,
     pub action_log_probs: Option<Array<f32>>,
+    pub goal: Option<Array<f32>>,
     pub metadata: BTreeMap<String, String>,
 }
 
@@ -323,6 +326,7 @@ impl D4rlData {
             qpos: r.optional_floats("infos/qpos")?,
             qvel: r.optional_floats("infos/qvel")?,
             action_log_probs: r.optional_floats("infos/action_log_probs")?,
+            goal: r.optional_floats("infos/goal")?,
             metadata: r.metadata(),
         };
         D4rlData::from_arrays(path, arrays, env)
@@ -344,6 +348,7 @@ impl D4rlData {
         let optional = |key: &str, x: &Option<Array<_>>, width: Option<usize>| x.as_ref().map(|x| check_floats(path, key, x, Some(n), width)).transpose();
         optional("next_observations", &a.next_observations, Some(obs_dim))?;
         optional("infos/action_log_probs", &a.action_log_probs, None)?;
+        optional("infos/goal", &a.goal, Some(2))?;
         for (key, x, dim) in [("infos/qpos", &a.qpos, env.map(|e| e.nq())), ("infos/qvel", &a.qvel, env.map(|e| e.nv()))] {
             if let Some(x) = x {
                 check_floats(path, key, x, Some(n), want(dim))?;
@@ -358,7 +363,12 @@ impl D4rlData {
             terminals,
             timeouts,
             next_observations: a.next_observations.map(|x| x.values),
-            infos: Infos { qpos: a.qpos.map(|x| x.values), qvel: a.qvel.map(|x| x.values), action_log_probs: a.action_log_probs.map(|x| x.values) },
+            infos: Infos {
+                qpos: a.qpos.map(|x| x.values),
+                qvel: a.qvel.map(|x| x.values),
+                action_log_probs: a.action_log_probs.map(|x| x.values),
+                goal: a.goal.map(|x| x.values),
+            },
             metadata: a.metadata,
         })
     }
@@ -389,6 +399,9 @@ impl D4rlData {
             }
             if let Some(lp) = &self.infos.action_log_probs {
                 infos.new_dataset::<f32>().shape([n]).create("action_log_probs")?.write_raw(lp)?;
+            }
+            if let Some(goal) = &self.infos.goal {
+                infos.new_dataset::<f32>().shape([n, 2]).create("goal")?.write_raw(goal)?;
             }
             f.create_group("metadata")?;
             for (key, value) in &self.metadata {
