@@ -156,6 +156,24 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// A Maze2D maze as an SVG: its walls and goal, a dataset's coverage, and closed-loop
+    /// episodes of exported policies.
+    MazePlot {
+        /// maze2d-umaze, maze2d-medium-dense, ...
+        #[arg(long)]
+        env: String,
+        /// A dataset of the maze whose positions shade the picture.
+        #[arg(long)]
+        dataset: Option<PathBuf>,
+        /// Exported policies (prefixes or .safetensors files), one colour each.
+        #[arg(long)]
+        policy: Vec<PathBuf>,
+        /// Episodes of each policy.
+        #[arg(long, default_value_t = 3)]
+        episodes: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Whether an ILQ run's dynamics ensemble sees falls: on its dataset's terminal rows, how
     /// often the predicted next state fails the env's healthy test as the true one does, and on
     /// other rows how often it fails wrongly.
@@ -428,6 +446,16 @@ fn report_cmd(runs: &std::path::Path, paper: &std::path::Path, out: &std::path::
     let md = if diagnosis.is_empty() { report::report(runs, &report::read_paper_scores(paper)?, plots)? } else { report::diagnosis(runs, diagnosis, steps, plots)? };
     report::splice(out, &md)?;
     ilq_sim::say!("{}: table of the runs under {}; curves in {}", out.display(), runs.display(), plots.display());
+    Ok(())
+}
+
+fn maze_plot_cmd(env: &str, dataset: Option<&std::path::Path>, policies: &[PathBuf], episodes: usize, out: &std::path::Path) -> anyhow::Result<()> {
+    let kind: EnvKind = env.parse()?;
+    let EnvKind::Maze2d(task) = kind else { anyhow::bail!("--env {env}: maze-plot draws a Maze2D task (maze2d-umaze, maze2d-medium, maze2d-large, -dense)") };
+    let data = dataset.map(|d| ilq_trainer::data::dataset::D4rlData::read(d, Some(kind))).transpose()?;
+    ilq_sim::atomic::create_parents(out, "--out").with_context(|| format!("{}", out.display()))?;
+    ilq_trainer::run::maze_plot::plot(task, data.as_ref(), policies, episodes, out)?;
+    ilq_sim::say!("{}: {} with {} policies", out.display(), task.d4rl_name(), policies.len());
     Ok(())
 }
 
@@ -714,6 +742,7 @@ fn main() -> ExitCode {
         Command::Dataset { command } => dataset_cmd(command),
         Command::Progress { runs, json } => progress_cmd(&runs, json),
         Command::ValueCheck { run, trace, json } => value_check_cmd(&run, &trace, json),
+        Command::MazePlot { env, dataset, policy, episodes, out } => maze_plot_cmd(&env, dataset.as_deref(), &policy, episodes, &out),
         Command::FallCheck { run, json } => fall_check_cmd(&run, json),
         Command::PrecisionCheck { run, batches, json } => precision_check_cmd(&run, batches, json),
         Command::LimitationCheck { run, states, draws, json } => limitation_check_cmd(&run, states, draws, json),

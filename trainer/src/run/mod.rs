@@ -1,5 +1,6 @@
 //! A training run: the loop, its folder (`RunDir`) and lock, plots, the results report, and sweeps as Slurm job arrays.
 
+pub mod maze_plot;
 pub mod plots;
 pub mod report;
 pub mod run_dir;
