@@ -459,3 +459,41 @@ fn check_runs_tells_a_runs_data_from_another_file() {
     let (code, kind, same, _) = check(&other);
     assert_eq!((code, kind, same), (Some(1), "state_stats".into(), false.into()));
 }
+
+/// Maze2D end to end: `ilq collect` writes D4RL's maze layout (infos/goal among the keys, no
+/// terminals, a target change every ~80 rows), BC trains on it with the maze's evaluation, and
+/// `ilq maze-plot` draws the maze's walls, the data and the policy's episodes.
+#[test]
+fn a_maze_dataset_is_collected_trained_on_and_drawn() {
+    let guard = fresh_dir("maze");
+    let dir = guard.path();
+    let data = dir.join("maze2d-umaze-v1.hdf5");
+    let out = ilq(&["collect", "--env", "maze2d-umaze", "--level", "noisy", "--transitions", "20000", "--out", data.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let d = ilq_trainer::data::dataset::D4rlData::read(&data, Some("maze2d-umaze".parse().unwrap())).unwrap();
+    assert_eq!((d.len(), d.obs_dim, d.act_dim), (20_000, 4, 2));
+    assert!(d.terminals.iter().all(|&t| !t));
+    let changes = d.timeouts.iter().filter(|&&t| t).count();
+    assert!((150..400).contains(&changes), "{changes} target changes in 20,000 rows");
+    assert_eq!(d.infos.goal.as_ref().map(Vec::len), Some(40_000), "infos/goal: a target per row");
+    assert_eq!(d.metadata.get("metadata/env").map(String::as_str), Some("maze2d-umaze-v1"));
+    assert_refused(&["collect", "--env", "maze2d-umaze", "--level", "medium", "--out", dir.join("x.hdf5").to_str().unwrap()], "expected noisy or noiseless");
+
+    let run = dir.join("bc");
+    let config = dir.join("bc.toml");
+    std::fs::write(&config, "[run]\nsteps = 300\neval_every = 300\neval_episodes = 2\n").unwrap();
+    let out = ilq(&["train", "--algo", "bc", "--dataset", data.to_str().unwrap(), "--env", "maze2d-umaze", "--config", config.to_str().unwrap(), "--out", run.to_str().unwrap(), "--quiet"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["env"], "maze2d-umaze");
+
+    let svg = dir.join("umaze.svg");
+    let policy = run.join("policy");
+    let out = ilq(&["maze-plot", "--env", "maze2d-umaze", "--dataset", data.to_str().unwrap(), "--policy", policy.to_str().unwrap(), "--episodes", "2", "--out", svg.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = std::fs::read_to_string(&svg).unwrap();
+    // umaze's 18 wall cells, the background, coverage squares; one line per episode.
+    assert!(text.matches("<rect").count() > 18 + 1 + 50, "walls and coverage");
+    assert_eq!(text.matches("<polyline").count(), 2 + 1, "two episodes and the legend's line");
+    assert_refused(&["maze-plot", "--env", "hopper", "--out", svg.to_str().unwrap()], "maze-plot draws a Maze2D task");
+}
