@@ -522,9 +522,13 @@ mod tests {
             let task = path.file_stem().unwrap().to_str().unwrap();
             assert!(ilq_sim::score::ref_returns(task).is_ok(), "{task} is a D4RL task");
             assert!(cfg.eta > 0.0);
+            if task.starts_with("maze2d-") {
+                // The paper's Maze2D table: eta 0.95 everywhere, delta -0.5 on umaze, 0 elsewhere.
+                assert_eq!((cfg.eta, cfg.delta), (0.95, if task == "maze2d-umaze" { -0.5 } else { 0.0 }), "{task}");
+            }
             n += 1;
         }
-        assert_eq!(n, 12, "the paper's 12 MuJoCo tasks");
+        assert_eq!(n, 18, "the paper's 12 MuJoCo and 6 Maze2D tasks");
         // tools/ilq-diagnosis layers a row on a task's config (`--config TASK --config ROW`).
         for entry in std::fs::read_dir(dir.join("diagnosis")).unwrap() {
             let path = entry.unwrap().path();
