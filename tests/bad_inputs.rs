@@ -223,6 +223,12 @@ fn cases() -> Vec<Case> {
         })),
         case("collect an unknown level", ILQ, &["collect", "--env", "hopper", "--level", "great", "--transitions", "10", "--out", "{d}/x.hdf5"], 1, &["unknown level `great`", "expected random, medium"], nothing),
         case("collect an unknown env", ILQ, &["collect", "--env", "ant", "--level", "random", "--transitions", "10", "--out", "{d}/x.hdf5"], 1, &["ant"], nothing),
+        // Maze2D.
+        case("unknown maze", EVAL, &["--policy", "random", "--env", "maze2d-tiny"], 1, &["unknown environment `maze2d-tiny`", "maze2d-umaze"], nothing),
+        case("collect a maze at a locomotion level", ILQ, &["collect", "--env", "maze2d-umaze", "--level", "medium", "--transitions", "10", "--out", "{d}/x.hdf5"], 1, &["unknown level `medium` for maze2d-umaze", "expected noisy or noiseless"], nothing),
+        case("hopper policy on a maze", EVAL, &["--policy", "{d}/p.safetensors", "--env", "maze2d-umaze"], 1, &["{d}/p.safetensors", "11 observations to 3 actions, maze2d-umaze has 4 and 2"], policy_tensors(|_| {})),
+        case("maze-plot of a locomotion env", ILQ, &["maze-plot", "--env", "hopper", "--out", "{d}/x.svg"], 1, &["--env hopper", "maze-plot draws a Maze2D task"], nothing),
+        case("maze-plot with a hopper dataset", ILQ, &["maze-plot", "--env", "maze2d-umaze", "--dataset", "{d}/data.hdf5", "--out", "{d}/x.svg"], 1, &["{d}/data.hdf5", "`observations`", "expected (N, 4)"], data(|_| {})),
         // ilq: configs.
         case("config not TOML", ILQ, &train(&["--config", "{d}/config.toml", "--steps", "10"]), 1, &["{d}/config.toml"], config("eta = = 1")),
         case("config unknown key", ILQ, &ilq_train(&["--config", "{d}/config.toml", "--steps", "10"]), 1, &["{d}/config.toml", "etta"], config("etta = 0.9\n")),
