@@ -29,7 +29,9 @@ fn run(args: Args) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     for task in tasks {
         let mut env = MazeEnv::new(task, args.seed)?;
-        let mut jitter = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ 0x6a09_e667);
+        // The jitter draws from its own ChaCha stream of the seed, apart from the resets'.
+        let mut jitter = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+        jitter.set_stream(1);
         let mut returns = Vec::with_capacity(args.episodes);
         for _ in 0..args.episodes {
             env.reset();
