@@ -149,29 +149,26 @@ impl ExportedPolicy {
         let words: Vec<u64> = bytes.chunks(8).map(|c| c.iter().rev().fold(0u64, |w, &b| (w << 8) | b as u64)).collect();
         // SAFETY: u64 storage viewed as its little-endian bytes, within the file's length.
         let aligned = unsafe { std::slice::from_raw_parts(words.as_ptr().cast::<u8>(), bytes.len()) };
-        let core = ilq_core::Policy::<{ ilq_sim::backends::MAX_WIDTH }>::load(aligned).with_context(|| format!("{}", path.display()))?;
+        let at = |e: ilq_core::Error| anyhow::anyhow!("{}: {e}", path.display());
+        // One parse: the runtime's checks first, then the same tensors read out of it.
+        let st = ilq_core::SafeTensors::parse(aligned).map_err(at)?;
+        let core = ilq_core::Policy::<{ ilq_sim::backends::MAX_WIDTH }>::from_safetensors(&st).map_err(at)?;
         let env: EnvKind = core.env().parse().with_context(|| format!("{}: metadata `env`", path.display()))?;
-        let st = safetensors::SafeTensors::deserialize(&bytes).with_context(|| format!("{}", path.display()))?;
-        let f32s = |name: &str| -> anyhow::Result<Vec<f32>> {
-            let v = st.tensor(name).with_context(|| format!("{}: tensor `{name}`", path.display()))?;
-            Ok(v.data().chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect())
-        };
-        let n = st.names().iter().filter(|n| n.ends_with(".bias")).count();
+        let f32s = |name: &str| st.view::<f32>(name).map(|(v, _)| v.to_vec()).map_err(at);
+        let n: usize = st.metadata("layers").and_then(|v| v.parse().ok()).expect("the runtime checked `layers`");
         let mut layers = Vec::with_capacity(n);
         for i in 0..n {
             let (kname, bias) = (format!("layers.{i}.kernel"), f32s(&format!("layers.{i}.bias"))?);
-            let k = st.tensor(&kname).with_context(|| format!("{}: tensor `{kname}`", path.display()))?;
-            let (inp, out) = (k.shape()[0], k.shape()[1]);
+            let shape = &st.info(&kname).expect("the runtime checked every kernel").shape;
+            let (inp, out) = (shape[0], shape[1]);
             let stored = match core.weight_format().of_layer(i) {
                 WeightFormat::F32 => StoredKernel::F32(f32s(&kname)?),
-                WeightFormat::Bf16 => StoredKernel::Bf16(k.data().chunks_exact(2).map(|b| Bf16(u16::from_le_bytes([b[0], b[1]]))).collect()),
-                WeightFormat::Int8 => StoredKernel::Int8 { codes: k.data().iter().map(|&b| b as i8).collect(), scale: f32s(&format!("{kname}_scale"))? },
+                WeightFormat::Bf16 => StoredKernel::Bf16(st.view::<Bf16>(&kname).map_err(at)?.0.to_vec()),
+                WeightFormat::Int8 => StoredKernel::Int8 { codes: st.view::<i8>(&kname).map_err(at)?.0.to_vec(), scale: f32s(&format!("{kname}_scale"))? },
             };
             layers.push((stored.dequantize(), bias, inp, out));
         }
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).with_context(|| format!("{}", path.display()))?;
-        let mut metadata: Vec<(String, String)> =
-            meta.metadata().iter().flatten().filter(|(k, _)| !WRITTEN_KEYS.contains(&k.as_str())).map(|(k, v)| (k.clone(), v.clone())).collect();
+        let mut metadata: Vec<(String, String)> = st.metadata_entries().filter(|(k, _)| !WRITTEN_KEYS.contains(k)).map(|(k, v)| (k.to_string(), v.to_string())).collect();
         metadata.sort();
         Ok(ExportedPolicy {
             env,

@@ -148,14 +148,6 @@ impl Env {
             Inner::Maze(_) => None,
         }
     }
-
-    /// The Maze2D env, to move its reward's target (data collection); `None` for locomotion.
-    pub fn maze_mut(&mut self) -> Option<&mut MazeEnv> {
-        match &mut self.0 {
-            Inner::Maze(e) => Some(e),
-            Inner::Locomotion(_) => None,
-        }
-    }
 }
 
 /// Hopper, HalfCheetah or Walker2d.

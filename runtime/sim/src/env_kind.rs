@@ -187,7 +187,8 @@ impl FromStr for EnvKind {
     /// hopper without a word.
     fn from_str(s: &str) -> Result<Self, UnknownEnv> {
         if s.starts_with("maze2d-") {
-            return s.parse().map(EnvKind::Maze2d).map_err(|_| UnknownEnv(s.to_string()));
+            let name = s.strip_suffix("-v1").unwrap_or(s);
+            return EnvKind::mazes().find(|k| k.name() == name).ok_or_else(|| UnknownEnv(s.to_string()));
         }
         const LEVELS: [&str; 6] = ["random", "medium", "medium-replay", "medium-expert", "expert", "full-replay"];
         let unknown = || UnknownEnv(s.to_string());

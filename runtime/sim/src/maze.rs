@@ -10,7 +10,6 @@
 //! `1` within 0.5 of it, dense `exp(-distance)`.
 
 use std::fmt;
-use std::str::FromStr;
 use std::sync::Arc;
 
 use mujoco_rs::prelude::{MjData, MjModel};
@@ -128,7 +127,7 @@ impl Maze {
         format!(
             r#"<mujoco model="point_maze">
   <compiler inertiafromgeom="true" angle="radian" coordinate="local"/>
-  <option timestep="0.01" gravity="0 0 0" iterations="20" integrator="Euler"/>
+  <option timestep="{TIMESTEP}" gravity="0 0 0" iterations="20" integrator="Euler"/>
   <default>
     <joint damping="1" limited="false"/>
     <geom friction=".5 .1 .1" density="1000" margin="0.002" condim="1" contype="2" conaffinity="1"/>
@@ -209,21 +208,6 @@ impl MazeTask {
 impl fmt::Display for MazeTask {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.name())
-    }
-}
-
-/// A name that is none of the six tasks.
-#[derive(Debug, thiserror::Error)]
-#[error("unknown maze task `{0}`: expected maze2d-umaze, maze2d-medium or maze2d-large, with -dense for the dense reward, and -v1 or no version")]
-pub struct UnknownMaze(pub String);
-
-impl FromStr for MazeTask {
-    type Err = UnknownMaze;
-
-    /// `maze2d-<maze>[-dense][-v1]`.
-    fn from_str(s: &str) -> Result<Self, UnknownMaze> {
-        let name = s.strip_suffix("-v1").unwrap_or(s);
-        MazeTask::all().find(|t| t.name() == name).ok_or_else(|| UnknownMaze(s.to_string()))
     }
 }
 

@@ -100,11 +100,11 @@ fn the_plan_is_d4rls_waypoints_without_jitter() {
 #[test]
 fn maze_tasks_name_resets_and_rewards_as_d4rl() {
     for (name, maze, reward, steps) in [("maze2d-umaze-v1", Maze::Umaze, MazeReward::Sparse, 300), ("maze2d-large-dense-v1", Maze::Large, MazeReward::Dense, 800)] {
-        let task: MazeTask = name.parse().unwrap();
+        let ilq_sim::EnvKind::Maze2d(task) = name.parse().unwrap() else { panic!("{name} is a maze") };
         assert_eq!((task, task.d4rl_name(), maze.max_episode_steps()), (MazeTask { maze, reward }, name, steps));
         assert!(ilq_sim::score::ref_returns(task.d4rl_name()).is_ok(), "{name} has reference returns");
     }
-    assert!("maze2d-tiny".parse::<MazeTask>().is_err());
+    assert!("maze2d-tiny".parse::<ilq_sim::EnvKind>().is_err());
     // Goals: umaze (1,1), medium (6,6), large (7,9); starts: the empty cells then the goal.
     assert_eq!(Maze::ALL.map(|m| m.goal()), [(1, 1), (6, 6), (7, 9)]);
     assert_eq!(Maze::ALL.map(|m| m.start_cells().len()), [7, 26, 46]);

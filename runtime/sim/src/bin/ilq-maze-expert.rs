@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use clap::Parser;
 use ilq_sim::maze::{MazeEnv, MazeTask};
 use ilq_sim::maze_expert::WaypointController;
+use ilq_sim::EnvKind;
 use rand::{Rng, SeedableRng};
 
 #[derive(Parser)]
@@ -23,7 +24,10 @@ struct Args {
 
 fn run(args: Args) -> anyhow::Result<()> {
     let tasks: Vec<MazeTask> = match &args.task {
-        Some(t) => vec![t.parse()?],
+        Some(t) => match t.parse()? {
+            EnvKind::Maze2d(task) => vec![task],
+            other => anyhow::bail!("--task {other}: expected a Maze2D task (maze2d-umaze, maze2d-medium, maze2d-large, -dense)"),
+        },
         None => MazeTask::all().collect(),
     };
     let mut rows = Vec::new();
