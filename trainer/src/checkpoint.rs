@@ -66,6 +66,12 @@ pub fn save_with_state(path: &Path, tensors: &[(String, Tensor)], state: &impl s
 /// The state [`save_with_state`] wrote, read from the file's header without its tensors;
 /// `None` when there is no file.
 pub fn read_state<S: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<S>, CheckpointError> {
+    read_metadata(path)?.map(|metadata| Tensors { path: path.to_path_buf(), tensors: HashMap::new(), metadata }.state()).transpose()
+}
+
+/// The `__metadata__` of a safetensors file, read from its header without its tensors; `None`
+/// when there is no file.
+pub fn read_metadata(path: &Path) -> Result<Option<HashMap<String, String>>, CheckpointError> {
     use std::io::Read;
     let format = |reason: String| CheckpointError::Format { path: path.to_path_buf(), reason };
     let mut f = match std::fs::File::open(path) {
@@ -88,7 +94,7 @@ pub fn read_state<S: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<
         metadata: HashMap<String, String>,
     }
     let header: Header = serde_json::from_slice(&header).map_err(|e| format(format!("header: {e}")))?;
-    Tensors { path: path.to_path_buf(), tensors: HashMap::new(), metadata: header.metadata }.state().map(Some)
+    Ok(Some(header.metadata))
 }
 
 /// A loaded tensor file; `get` checks names and shapes and says which file was wrong.

@@ -26,6 +26,17 @@ fn same_tensors(a: &std::path::Path, b: &std::path::Path, file: &str, after: &st
     }
 }
 
+/// The same tensors and the same metadata, but for the training time each process recorded.
+fn same_stage(a: &std::path::Path, b: &std::path::Path, file: &str, after: &str) {
+    same_tensors(a, b, file, after);
+    let meta = |run: &std::path::Path| {
+        let mut m = ilq_trainer::checkpoint::read_metadata(&run.join(file)).unwrap().unwrap();
+        assert!(m.remove("wall_seconds").is_some_and(|w| w.parse::<f64>().unwrap() > 0.0), "{}: its training time", run.join(file).display());
+        m
+    };
+    assert_eq!(meta(a), meta(b), "{file} {after}");
+}
+
 fn assert_refused(args: &[&str], expected: &str) {
     let out = ilq(args);
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -305,9 +316,10 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
     assert!(stages.contains(&"dynamics") && stages.contains(&"diffusion"), "kills landed in {stages:?}: the pre-training stages must be hit");
     let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    for f in ["pretrained/dynamics.safetensors", "pretrained/diffusion.safetensors", "pretrained/behavior_samples.safetensors"] {
-        let hash = |run: &std::path::Path| ilq_trainer::pretrain::stage_cache::sha256_file(&run.join(f)).unwrap_or_else(|e| panic!("{}: {e}", run.join(f).display()));
-        assert_eq!(hash(&killed), hash(&straight), "{f}");
+    let hash = |run: &std::path::Path, f: &str| ilq_trainer::pretrain::stage_cache::sha256_file(&run.join(f)).unwrap_or_else(|e| panic!("{}: {e}", run.join(f).display()));
+    assert_eq!(hash(&killed, "pretrained/dynamics.safetensors"), hash(&straight, "pretrained/dynamics.safetensors"));
+    for f in ["pretrained/diffusion.safetensors", "pretrained/behavior_samples.safetensors"] {
+        same_stage(&killed, &straight, f, "after the kills");
     }
     for f in ["state.safetensors", "policy.safetensors"] {
         same_tensors(&killed, &straight, f, "after the kills");
@@ -328,10 +340,8 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
     eprintln!("{}", stderr.lines().find(|l| l.contains("SIGTERM")).unwrap_or_default());
     let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&termed)).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    for f in ["pretrained/dynamics.safetensors", "pretrained/diffusion.safetensors"] {
-        let hash = |run: &std::path::Path| ilq_trainer::pretrain::stage_cache::sha256_file(&run.join(f)).unwrap();
-        assert_eq!(hash(&termed), hash(&straight), "{f} after SIGTERM");
-    }
+    assert_eq!(hash(&termed, "pretrained/dynamics.safetensors"), hash(&straight, "pretrained/dynamics.safetensors"), "after SIGTERM");
+    same_stage(&termed, &straight, "pretrained/diffusion.safetensors", "after SIGTERM");
     same_tensors(&termed, &straight, "state.safetensors", "after SIGTERM");
 }
 

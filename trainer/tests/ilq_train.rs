@@ -9,7 +9,7 @@ use ilq_trainer::checkpoint::Tensors;
 use ilq_trainer::data::collect::{self, CollectRequest, Level};
 use ilq_trainer::algos::algo::{Algo, AlgoConfig};
 use ilq_sim::backends::RuntimePolicy;
-use ilq_trainer::run::run_dir::RunOrigin;
+use ilq_trainer::run::run_dir::{RunDir, RunOrigin};
 use ilq_trainer::run::train::{self, Progress, TrainRequest};
 use ilq_trainer::checks::value_check;
 
@@ -91,7 +91,9 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let straight = dir().join(format!("{algo}-straight"));
     let score = train::train(&request(algo, &straight, 200)).unwrap();
     assert!(score.is_finite());
-    assert_eq!(train::progress(&straight).unwrap(), Progress::Finished { steps: 200, final_score: score });
+    let Progress::Finished { steps: 200, final_score, stage_seconds: Some(t) } = train::progress(&straight).unwrap() else { panic!("{algo}: not finished at 200 steps with its times") };
+    assert_eq!(final_score, score);
+    assert_eq!(t.pretraining.is_some(), algo == Algo::Ilq, "{algo}: only ILQ pre-trains");
     // Running a finished run again used to rewrite its summary with this binary's commit.
     let summary = std::fs::read(straight.join("summary.json")).unwrap();
     std::fs::write(straight.join("summary.json"), [&summary[..], b" "].concat()).unwrap();
@@ -281,6 +283,16 @@ fn a_second_ilq_run_reuses_the_shared_pretrained_stages() {
         let inode = |run: &Path| std::fs::metadata(run.join("pretrained").join(f)).unwrap().ino();
         assert_eq!(inode(&first), inode(&second), "{f}: linked from the cache, not trained again");
     }
+    // Every stage's time is recorded, and a reused stage reports the time the first run took
+    // to train it, not the moment the second one took to link it.
+    let times = |run: &Path| RunDir::new(run).summary().unwrap().unwrap().stage_seconds.expect("recorded");
+    let (t1, t2) = (times(&first), times(&second));
+    let p1 = t1.pretraining.clone().expect("ILQ pre-trains");
+    for (stage, s) in [("dynamics", p1.dynamics), ("diffusion", p1.diffusion), ("behavior samples", p1.behavior_samples)] {
+        assert!(s.is_some_and(|s| s > 0.0), "{stage}: {s:?}");
+    }
+    assert_eq!(t2.pretraining, Some(p1));
+    assert!(t1.updates > 0.0 && t1.evaluations > 0.0, "{t1:?}");
     // A run whose stages predate the cache shares them when it resumes.
     let later = dir().join("shared-pretrained-later");
     train::train(&TrainRequest { pretrained_cache: Some(later.clone()), ..request(Algo::Ilq, &first, 200) }).unwrap();

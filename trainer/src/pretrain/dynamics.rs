@@ -80,6 +80,10 @@ pub struct DynamicsReport {
     /// Holdout MSE of each member's mean prediction, at its best epoch.
     pub holdout_mse: Vec<f64>,
     pub elites: Vec<i64>,
+    /// The stage's training time over all the processes that took part in it; `None` when a
+    /// process resumed a checkpoint written before the time was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wall_seconds: Option<f64>,
 }
 
 /// Where [`Dynamics::train`] checkpoints after each epoch (`dynamics-partial.*` in `dir`), and
@@ -101,6 +105,9 @@ struct EpochState {
     /// (checkpoints written before it was added lack it).
     #[serde(default)]
     seconds_per_epoch: Option<f64>,
+    /// Training time of the epochs done (`None`: a checkpoint written before it was recorded).
+    #[serde(default)]
+    wall_seconds: Option<f64>,
 }
 
 /// Where a checkpointed dynamics stage is, for progress reports.
@@ -278,7 +285,7 @@ impl Dynamics {
         };
         let mut best = holdout_mse(self);
         let mut best_state: Vec<Tensor> = checkpoint::named(&self.vs, "").into_iter().map(|(_, t)| t.detach().copy()).collect();
-        let (mut stale, mut epochs) = (0, 0);
+        let (mut stale, mut epochs, mut wall_before) = (0, 0, Some(0.0));
         if let Some((t, st)) = resume.map(EpochCheckpoint::load).transpose()?.flatten() {
             t.load_into(&self.vs, "")?;
             tch::no_grad(|| -> anyhow::Result<()> {
@@ -289,7 +296,7 @@ impl Dynamics {
             })?;
             opt.load_state("adam", &t, st.optimizer_steps)?;
             *rng = TrainRng::from_state(&st.rng).with_context(|| format!("{}: bad rng word_pos", t.path.display()))?;
-            (epochs, stale, best) = (st.epochs, st.stale, st.best);
+            (epochs, stale, best, wall_before) = (st.epochs, st.stale, st.best, st.wall_seconds);
             eprintln!("resuming the dynamics ensemble after epoch {epochs}");
         }
         let bar = crate::progress::bar(self.cfg.max_epochs as u64, progress);
@@ -322,7 +329,8 @@ impl Dynamics {
                 tensors.extend(checkpoint::named(&self.vs, "best.").into_iter().zip(&best_state).map(|((n, _), t)| (n, t.shallow_clone())));
                 tensors.extend(opt.state("adam"));
                 let seconds_per_epoch = Some(t0.elapsed().as_secs_f64() / (epochs - first_epoch) as f64);
-                c.save(&tensors, &EpochState { key: c.key.clone(), epochs, stale, best: best.clone(), rng: rng.state(), optimizer_steps: opt.steps_taken(), seconds_per_epoch })?;
+                let wall_seconds = wall_before.map(|w| w + t0.elapsed().as_secs_f64());
+                c.save(&tensors, &EpochState { key: c.key.clone(), epochs, stale, best: best.clone(), rng: rng.state(), optimizer_steps: opt.steps_taken(), seconds_per_epoch, wall_seconds })?;
                 if ilq_sim::signals::stop_requested() && stale < self.cfg.patience && epochs < self.cfg.max_epochs {
                     bar.abandon();
                     return Err(crate::stop::Stopped { stage: format!("in the dynamics stage after epoch {epochs} of at most {}", self.cfg.max_epochs) }.into());
@@ -340,7 +348,8 @@ impl Dynamics {
         let mut order: Vec<usize> = (0..e as usize).collect();
         order.sort_by(|&i, &j| best[i].total_cmp(&best[j]));
         self.elites = order[..self.cfg.elites].iter().map(|&i| i as i64).collect();
-        Ok(DynamicsReport { epochs, holdout_mse: best, elites: self.elites.clone() })
+        let wall_seconds = wall_before.map(|w| w + t0.elapsed().as_secs_f64());
+        Ok(DynamicsReport { epochs, holdout_mse: best, elites: self.elites.clone(), wall_seconds })
     }
 
     /// One imagined step: each row's reward and next state come from a random elite's Gaussian.

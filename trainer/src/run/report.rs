@@ -289,6 +289,7 @@ mod tests {
             eval_scores: vec![],
             eval_seed: 1_000_003,
             wall_seconds: 10.0,
+            stage_seconds: None,
             commit: "abc".into(),
         };
         RunDir::new(dir).write_summary(&s).unwrap();
@@ -311,7 +312,7 @@ mod tests {
         // A TD3+BC run killed at step 500 of 1000.
         let dir = root.join("hopper-medium/td3bc-seed2");
         std::fs::create_dir_all(&dir).unwrap();
-        let state = run_dir::RunState { algorithm: Algo::Td3bc, step: 500, rng: crate::rng::TrainRng::new(0).state(), optimizer_steps: vec![], wall_seconds: 5.0, eval_scores: vec![30.0, 40.0] };
+        let state = run_dir::RunState { algorithm: Algo::Td3bc, step: 500, rng: crate::rng::TrainRng::new(0).state(), optimizer_steps: vec![], wall_seconds: 5.0, eval_scores: vec![30.0, 40.0], eval_seconds: 1.0 };
         crate::checkpoint::save_with_state(&dir.join("state.safetensors"), &[("w".to_string(), tch::Tensor::from_slice(&[0.0f32]))], &state).unwrap();
         std::fs::write(dir.join("config.toml"), "alpha = 2.5\n[run]\nsteps = 1000\n").unwrap();
         std::fs::write(dir.join("metrics.csv"), "step,critic_loss,eval_score\n250,1,30\n500,1,40\n").unwrap();

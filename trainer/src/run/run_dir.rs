@@ -60,6 +60,10 @@ pub struct RunState {
     pub optimizer_steps: Vec<i64>,
     pub wall_seconds: f64,
     pub eval_scores: Vec<f64>,
+    /// The part of `wall_seconds` spent in evaluations (checkpoints written before it was
+    /// recorded count 0 for their steps).
+    #[serde(default)]
+    pub eval_seconds: f64,
 }
 
 /// `summary.json`, written once a run has finished.
@@ -78,8 +82,33 @@ pub struct RunSummary {
     pub evaluations: usize,
     pub eval_scores: Vec<f64>,
     pub eval_seed: u64,
+    /// The gradient-step loop's time, evaluations included (pre-training not).
     pub wall_seconds: f64,
+    /// Where the run's time went; absent in runs finished before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stage_seconds: Option<StageSeconds>,
     pub commit: String,
+}
+
+/// Where a run's time went, in seconds.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageSeconds {
+    /// ILQ's pre-training; `None` for the algorithms without it.
+    pub pretraining: Option<PretrainSeconds>,
+    /// The gradient-step loop less its evaluations (updates, metrics, checkpoints).
+    pub updates: f64,
+    /// Closed-loop evaluations of the exported policy, and their plots.
+    pub evaluations: f64,
+}
+
+/// The time each ILQ pre-training stage took to train, over every process that took part: a
+/// stage reused from the cache gives the time of the run that trained it. `None`: trained
+/// before its time was recorded.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PretrainSeconds {
+    pub dynamics: Option<f64>,
+    pub diffusion: Option<f64>,
+    pub behavior_samples: Option<f64>,
 }
 
 /// A run folder.

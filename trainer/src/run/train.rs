@@ -28,7 +28,7 @@ use crate::pretrain::diffusion::DiffusionBehavior;
 use crate::pretrain::dynamics::{Dynamics, DynamicsReport, EpochCheckpoint};
 use crate::pretrain::stage_cache::{self, StageKey, Stages};
 use crate::rng::{RngState, Stream, TrainRng};
-use crate::run::run_dir::{self, RunDir, RunOrigin, RunState, RunSummary};
+use crate::run::run_dir::{self, RunDir, RunOrigin, PretrainSeconds, RunState, RunSummary, StageSeconds};
 use crate::stop::Stopped;
 
 pub struct TrainRequest {
@@ -71,6 +71,9 @@ struct DiffusionProgress {
     /// (checkpoints written before it was added lack it).
     #[serde(default)]
     steps_per_s: Option<f64>,
+    /// Training time of the steps done (`None`: a checkpoint written before it was recorded).
+    #[serde(default)]
+    wall_seconds: Option<f64>,
 }
 
 /// When the diffusion stage checkpoints (it is the longest pre-training stage).
@@ -121,7 +124,7 @@ impl Data {
 /// trained into the run's folder and shared; the diffusion model also checkpoints during
 /// training. Every stage seeds its own weights and random stream, so a reused stage changes
 /// nothing downstream.
-fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow::Result<(Dynamics, Behavior)> {
+fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow::Result<(Dynamics, Behavior, PretrainSeconds)> {
     let dir = stages.run.as_path();
     let (o, a) = (req.env.obs_dim() as i64, req.env.act_dim() as i64);
     let key = |config: serde_json::Value| StageKey { dataset_sha256: dataset_sha256.to_string(), seed: req.seed, config };
@@ -148,6 +151,10 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
         epochs.remove();
         stages.share(&stage_cache::DYNAMICS, &dyn_key);
     }
+    let mut seconds = PretrainSeconds {
+        dynamics: std::fs::read_to_string(dir.join("dynamics.json")).ok().and_then(|s| serde_json::from_str::<DynamicsReport>(&s).ok()).and_then(|r| r.wall_seconds),
+        ..PretrainSeconds::default()
+    };
 
     let samples_key = key(serde_json::json!({ "diffusion": &cfg.diffusion, "m_samples": cfg.m_samples }));
     let samples_path = dir.join("behavior_samples.safetensors");
@@ -158,7 +165,9 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
         stages.find(&stage_cache::DIFFUSION, &diff_key);
         let t = Tensors::load(&samples_path)?;
         eprintln!("reusing the behavior samples in {}", dir.display());
-        return Ok((dynamics, Behavior::Stored(t.get("samples", &[data.n as i64, cfg.m_samples as i64, a])?.to_device(req.device))));
+        seconds.diffusion = recorded_seconds(&dir.join("diffusion.safetensors"))?;
+        seconds.behavior_samples = t.metadata.get(WALL_SECONDS).and_then(|w| w.parse().ok());
+        return Ok((dynamics, Behavior::Stored(t.get("samples", &[data.n as i64, cfg.m_samples as i64, a])?.to_device(req.device)), seconds));
     }
     tch::manual_seed(Stream::DiffusionInit.seed(req.seed) as i64);
     let mut diffusion = DiffusionBehavior::new(cfg.diffusion.clone(), o, a, req.device);
@@ -169,16 +178,28 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
         train_diffusion(dir, diff_key.clone(), &mut diffusion, data, (req.seed, req.device, req.progress), DIFFUSION_CHECKPOINTS)?;
         stages.share(&stage_cache::DIFFUSION, &diff_key);
     }
+    seconds.diffusion = recorded_seconds(&dir.join("diffusion.safetensors"))?;
     if !stored {
-        return Ok((dynamics, Behavior::Fresh(Box::new(diffusion))));
+        return Ok((dynamics, Behavior::Fresh(Box::new(diffusion)), seconds));
     }
 
     // The behavior model is frozen from here on: sample its M actions per state once.
+    let t0 = Instant::now();
     let samples = diffusion.sample_per_state(&data.obs, cfg.m_samples, &mut TrainRng::stream(req.seed, Stream::BehaviorSamples));
-    checkpoint::save(&samples_path, &[("samples".to_string(), samples.shallow_clone())], &Default::default())?;
+    let wall = t0.elapsed().as_secs_f64();
+    checkpoint::save(&samples_path, &[("samples".to_string(), samples.shallow_clone())], &[(WALL_SECONDS.to_string(), wall.to_string())].into_iter().collect())?;
     crate::atomic::write_json(&dir.join("behavior_samples.key.json"), &samples_key)?;
     stages.share(&stage_cache::SAMPLES, &samples_key);
-    Ok((dynamics, Behavior::Stored(samples)))
+    seconds.behavior_samples = Some(wall);
+    Ok((dynamics, Behavior::Stored(samples), seconds))
+}
+
+/// The metadata key of a pre-trained stage's training time in its safetensors file.
+const WALL_SECONDS: &str = "wall_seconds";
+
+/// The training time a stage's file recorded (`None`: trained before it was recorded).
+fn recorded_seconds(path: &Path) -> anyhow::Result<Option<f64>> {
+    Ok(checkpoint::read_metadata(path)?.and_then(|m| m.get(WALL_SECONDS).and_then(|w| w.parse().ok())))
 }
 
 /// Eq. 8's training of the behavior model, resumable from `diffusion-partial.*`.
@@ -186,11 +207,11 @@ fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior,
     let cfg = diffusion.cfg.clone();
     let partial = dir.join("diffusion-partial.safetensors");
     let mut rng = TrainRng::stream(seed, Stream::DiffusionTraining);
-    let mut step = 0;
+    let (mut step, mut wall_before) = (0, Some(0.0));
     if let Some(p) = checkpoint::read_state::<DiffusionProgress>(&partial)?.filter(|p| p.key == key) {
         diffusion.load_state(&Tensors::load(&partial)?, &p.optimizer_steps)?;
         rng = TrainRng::from_state(&p.rng).with_context(|| format!("{}: bad rng word_pos", partial.display()))?;
-        step = p.step;
+        (step, wall_before) = (p.step, p.wall_seconds);
         eprintln!("resuming the behavior diffusion model at step {step}");
     }
     eprintln!("pre-training the behavior diffusion model ({} steps) ...", cfg.train_steps);
@@ -206,7 +227,8 @@ fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior,
         let stop = ilq_sim::signals::stop_requested() && step < cfg.train_steps;
         if (step % checkpoints.every == 0 || stop) && step < cfg.train_steps {
             let steps_per_s = Some((step - first_step) as f64 / t0.elapsed().as_secs_f64());
-            let progress = DiffusionProgress { key: key.clone(), step, rng: rng.state(), optimizer_steps: diffusion.optimizer_steps(), steps_per_s };
+            let wall_seconds = wall_before.map(|w| w + t0.elapsed().as_secs_f64());
+            let progress = DiffusionProgress { key: key.clone(), step, rng: rng.state(), optimizer_steps: diffusion.optimizer_steps(), steps_per_s, wall_seconds };
             checkpoint::save_with_state(&partial, &diffusion.state_tensors(), &progress)?;
             if stop {
                 bar.abandon();
@@ -219,7 +241,11 @@ fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior,
         }
     }
     bar.finish_and_clear();
-    checkpoint::save(&dir.join("diffusion.safetensors"), &checkpoint::named(&diffusion.vs, ""), &[("final_loss".to_string(), last_loss.to_string())].into_iter().collect())?;
+    let mut meta: std::collections::HashMap<String, String> = [("final_loss".to_string(), last_loss.to_string())].into_iter().collect();
+    if let Some(w) = wall_before.map(|w| w + t0.elapsed().as_secs_f64()) {
+        meta.insert(WALL_SECONDS.to_string(), w.to_string());
+    }
+    checkpoint::save(&dir.join("diffusion.safetensors"), &checkpoint::named(&diffusion.vs, ""), &meta)?;
     crate::atomic::write_json(&dir.join("diffusion.key.json"), &key)?;
     let _ = std::fs::remove_file(&partial);
     Ok(())
@@ -227,27 +253,27 @@ fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior,
 
 /// The learner `req.config` names, its frozen pre-trained parts built first for ILQ. Each
 /// network initialisation starts from libtorch's generator seeded with `--seed`.
-fn learner(req: &TrainRequest, dataset_sha256: &str, data: &Data, transitions: &Transitions) -> anyhow::Result<Box<dyn Learner>> {
+fn learner(req: &TrainRequest, dataset_sha256: &str, data: &Data, transitions: &Transitions) -> anyhow::Result<(Box<dyn Learner>, Option<PretrainSeconds>)> {
     let (o, a, dev) = (req.env.obs_dim() as i64, req.env.act_dim() as i64, req.device);
     let seeded = || tch::manual_seed(req.seed as i64);
     Ok(match &req.config {
         AlgoConfig::Bc(c) => {
             seeded();
-            Box::new(Bc::new(c.clone(), o, a, dev))
+            (Box::new(Bc::new(c.clone(), o, a, dev)), None)
         }
         AlgoConfig::Td3bc(c) => {
             seeded();
-            Box::new(Td3Bc::new(c.clone(), o, a, dev))
+            (Box::new(Td3Bc::new(c.clone(), o, a, dev)), None)
         }
         AlgoConfig::Iql(c) => {
             seeded();
-            Box::new(Iql::new(c.clone(), o, a, dev))
+            (Box::new(Iql::new(c.clone(), o, a, dev)), None)
         }
         AlgoConfig::Ilq(c) => {
             let stages = Stages { run: req.out.join("pretrained"), shared: req.pretrained_cache.clone() };
-            let (dynamics, behavior) = pretrained(&stages, dataset_sha256, c, req, data, transitions)?;
+            let (dynamics, behavior, seconds) = pretrained(&stages, dataset_sha256, c, req, data, transitions)?;
             seeded();
-            Box::new(IlqRun { ilq: Ilq::new(c.clone(), o, a, dev), dynamics, behavior, healthy: req.env.healthy() })
+            (Box::new(IlqRun { ilq: Ilq::new(c.clone(), o, a, dev), dynamics, behavior, healthy: req.env.healthy() }), Some(seconds))
         }
     })
 }
@@ -346,11 +372,11 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
     }
     let norm = cfg.normalize_states().then(|| transitions.state_stats());
     let data = Data::new(&transitions, norm.as_ref(), req.device);
-    let mut learner = learner(req, &dataset_sha256, &data, &transitions)?;
+    let (mut learner, pretraining) = learner(req, &dataset_sha256, &data, &transitions)?;
     let names = learner.stat_names();
 
     let mut rng = TrainRng::new(req.seed);
-    let (mut step, mut wall_before, mut scores) = (0usize, 0.0, Vec::new());
+    let (mut step, mut wall_before, mut eval_before, mut scores) = (0usize, 0.0, 0.0, Vec::new());
     if let Some(st) = saved_state {
         let want = learner.optimizer_steps().len();
         if st.optimizer_steps.len() != want {
@@ -358,7 +384,7 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         }
         learner.load_state(&Tensors::load(&state_path)?, &st.optimizer_steps)?;
         rng = TrainRng::from_state(&st.rng).with_context(|| format!("{}: bad rng word_pos", state_path.display()))?;
-        (step, wall_before, scores) = (st.step, st.wall_seconds, st.eval_scores);
+        (step, wall_before, eval_before, scores) = (st.step, st.wall_seconds, st.eval_seconds, st.eval_scores);
         eprintln!("resuming {} at step {step}", req.out.display());
     }
     let metrics_path = dir.file(run_dir::METRICS);
@@ -375,8 +401,9 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
     let t0 = Instant::now();
     let mut interval = (Instant::now(), step);
     let mut saved_at = Instant::now();
-    let save = |step: usize, rng: &TrainRng, scores: &[f64], learner: &dyn Learner| -> anyhow::Result<()> {
-        let state = RunState { algorithm: algo, step, rng: rng.state(), optimizer_steps: learner.optimizer_steps(), wall_seconds: wall_before + t0.elapsed().as_secs_f64(), eval_scores: scores.to_vec() };
+    let mut eval_seconds = eval_before;
+    let save = |step: usize, rng: &TrainRng, scores: &[f64], eval_seconds: f64, learner: &dyn Learner| -> anyhow::Result<()> {
+        let state = RunState { algorithm: algo, step, rng: rng.state(), optimizer_steps: learner.optimizer_steps(), wall_seconds: wall_before + t0.elapsed().as_secs_f64(), eval_scores: scores.to_vec(), eval_seconds };
         Ok(checkpoint::save_with_state(&state_path, &learner.state_tensors(), &state)?)
     };
     while step < run.steps {
@@ -386,6 +413,7 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         bar.inc(1);
         if step % run.eval_every == 0 || step == run.steps {
             // Evaluate exactly what ships: the exported file, through the runtime.
+            let eval_start = Instant::now();
             let policy = ExportedPolicy::from_layers(req.env, &learner.actor_layers(), norm.clone(), meta(step));
             let (st_path, _) = policy.write(&policy_prefix)?;
             let mut runtime = ilq_sim::backends::RuntimePolicy::load(&st_path, req.env)?;
@@ -397,7 +425,8 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
             let values: Vec<String> = stats.iter().map(|t| format!("{:.5}", t.double_value(&[]))).collect();
             writeln!(metrics, "{step},{},{sps:.1},{ret:.3},{score:.3}", values.join(","))?;
             crate::run::plots::plot_run(&req.out, &title)?;
-            save(step, &rng, &scores, learner.as_ref())?;
+            eval_seconds += eval_start.elapsed().as_secs_f64();
+            save(step, &rng, &scores, eval_seconds, learner.as_ref())?;
             saved_at = Instant::now();
             bar.set_message(format!("score {score:.1}"));
             interval = (Instant::now(), step);
@@ -407,17 +436,18 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
                 return Ok(final_score(&scores));
             }
         } else if saved_at.elapsed().as_secs_f64() >= run.checkpoint_minutes * 60.0 {
-            save(step, &rng, &scores, learner.as_ref())?;
+            save(step, &rng, &scores, eval_seconds, learner.as_ref())?;
             saved_at = Instant::now();
         }
         if ilq_sim::signals::stop_requested() && step < run.steps {
-            save(step, &rng, &scores, learner.as_ref())?;
+            save(step, &rng, &scores, eval_seconds, learner.as_ref())?;
             bar.abandon();
             return Err(Stopped { stage: format!("at step {step} of {}", run.steps) }.into());
         }
     }
     bar.finish();
     let final_score = final_score(&scores);
+    let wall_seconds = wall_before + t0.elapsed().as_secs_f64();
     dir.write_summary(&RunSummary {
         algorithm: algo,
         env: req.env.name().into(),
@@ -429,7 +459,8 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         evaluations: scores.len(),
         eval_seed: req.seed.wrapping_add(EVAL_SEED_OFFSET),
         eval_scores: scores,
-        wall_seconds: wall_before + t0.elapsed().as_secs_f64(),
+        wall_seconds,
+        stage_seconds: Some(StageSeconds { pretraining, updates: wall_seconds - eval_seconds, evaluations: eval_seconds }),
         commit: crate::export::COMMIT.into(),
     })?;
     Ok(final_score)
@@ -451,7 +482,8 @@ pub enum Progress {
     Samples,
     /// Gradient steps done, and the training speed of the last logged interval.
     Training { step: usize, steps: usize, steps_per_s: Option<f64> },
-    Finished { steps: usize, final_score: f64 },
+    /// Where its time went, when the run recorded it.
+    Finished { steps: usize, final_score: f64, stage_seconds: Option<StageSeconds> },
 }
 
 impl std::fmt::Display for Progress {
@@ -474,7 +506,24 @@ impl std::fmt::Display for Progress {
                 write!(f, "step {step} of {steps}")?;
                 time_left(f, "training", steps - step, *steps_per_s)
             }
-            Progress::Finished { steps, final_score } => write!(f, "finished {steps} steps, final score {final_score:.1}"),
+            Progress::Finished { steps, final_score, stage_seconds } => {
+                write!(f, "finished {steps} steps, final score {final_score:.1}")?;
+                let Some(t) = stage_seconds else { return Ok(()) };
+                let mut parts = Vec::new();
+                if let Some(p) = &t.pretraining {
+                    parts.extend([("dynamics", p.dynamics), ("diffusion", p.diffusion), ("behavior samples", p.behavior_samples)]);
+                }
+                parts.extend([("updates", Some(t.updates)), ("evaluations", Some(t.evaluations))]);
+                let total: f64 = parts.iter().filter_map(|p| p.1).sum();
+                let shown: Vec<String> = parts
+                    .iter()
+                    .map(|(name, s)| match s {
+                        Some(s) => format!("{name} {:.2} h ({:.0}%)", s / 3600.0, 100.0 * s / total.max(1e-9)),
+                        None => format!("{name} not recorded"),
+                    })
+                    .collect();
+                write!(f, "; time: {}", shown.join(", "))
+            }
         }
     }
 }
@@ -493,7 +542,7 @@ pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
     }
     let run = RunDir::new(dir);
     if let Some(s) = run.summary()? {
-        return Ok(Progress::Finished { steps: s.steps, final_score: s.final_score });
+        return Ok(Progress::Finished { steps: s.steps, final_score: s.final_score, stage_seconds: s.stage_seconds });
     }
     let Some(origin) = RunOrigin::read(dir)? else { return Ok(Progress::Starting) };
     let cfg = AlgoConfig::read(origin.algorithm, &dir.join("config.toml"))?;
