@@ -172,6 +172,7 @@ pub fn plan(grid: &Grid, ilq: &Path, workdir: &Path, out: &Path) -> anyhow::Resu
              #SBATCH --signal=B:TERM@120\n\
              #SBATCH --chdir={}\n\
              #SBATCH --output={}/logs/cell-%a.log\n\
+             #SBATCH --open-mode=append\n\
              set -uo pipefail\n\
              line=$(awk -F'\\t' -v i=\"$SLURM_ARRAY_TASK_ID\" 'NR > 1 && $1 == i {{ print $6 }}' {}/cells.tsv)\n\
              [ -n \"$line\" ] || {{ echo \"no cell $SLURM_ARRAY_TASK_ID in cells.tsv\" >&2; exit 2; }}\n\

@@ -466,6 +466,15 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
     Ok(final_score)
 }
 
+/// Seconds in the unit that keeps them readable.
+fn duration(s: f64) -> String {
+    match s {
+        s if s < 120.0 => format!("{s:.0} s"),
+        s if s < 7200.0 => format!("{:.1} min", s / 60.0),
+        s => format!("{:.2} h", s / 3600.0),
+    }
+}
+
 /// Where a run folder is (`ilq progress`), read from its checkpoints' states.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 #[serde(tag = "stage", rename_all = "kebab-case")]
@@ -518,7 +527,7 @@ impl std::fmt::Display for Progress {
                 let shown: Vec<String> = parts
                     .iter()
                     .map(|(name, s)| match s {
-                        Some(s) => format!("{name} {:.2} h ({:.0}%)", s / 3600.0, 100.0 * s / total.max(1e-9)),
+                        Some(s) => format!("{name} {} ({:.0}%)", duration(*s), 100.0 * s / total.max(1e-9)),
                         None => format!("{name} not recorded"),
                     })
                     .collect();
