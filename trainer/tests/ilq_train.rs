@@ -549,3 +549,19 @@ fn sigterm_checkpoints_and_the_resumed_run_ends_bit_identical() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     same_state(&straight, &stopped);
 }
+
+/// A finished run extended to more steps (`--resume --steps`) keeps its old summary until it
+/// finishes again; `ilq progress` said "finished" all the while.
+#[test]
+fn an_extended_run_reports_training_not_its_old_summary() {
+    let _serial = LIBTORCH.lock().unwrap_or_else(|e| e.into_inner());
+    tch::set_num_threads(1);
+    let out = dir().join("bc-extended");
+    train::train(&request(Algo::Bc, &out, 200)).unwrap();
+    assert!(matches!(train::progress(&out).unwrap(), Progress::Finished { steps: 200, .. }));
+    train::train(&TrainRequest { stop_after: Some(300), ..request(Algo::Bc, &out, 400) }).unwrap();
+    assert!(out.join("summary.json").is_file(), "the 200-step summary is still there");
+    assert!(matches!(train::progress(&out).unwrap(), Progress::Training { step: 300, steps: 400, .. }), "{:?}", train::progress(&out));
+    train::train(&request(Algo::Bc, &out, 400)).unwrap();
+    assert!(matches!(train::progress(&out).unwrap(), Progress::Finished { steps: 400, .. }));
+}

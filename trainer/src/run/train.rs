@@ -550,11 +550,14 @@ pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
         bail!("{}: no such folder (expected the --out folder of `ilq train`)", dir.display());
     }
     let run = RunDir::new(dir);
-    if let Some(s) = run.summary()? {
+    let origin = RunOrigin::read(dir)?;
+    let cfg = origin.as_ref().map(|o| AlgoConfig::read(o.algorithm, &dir.join("config.toml"))).transpose()?;
+    // A summary of fewer steps than the config asks for is that of a run being extended
+    // (`--resume --steps`): it is training again.
+    if let Some(s) = run.summary()?.filter(|s| cfg.as_ref().is_none_or(|c| s.steps >= c.run().steps)) {
         return Ok(Progress::Finished { steps: s.steps, final_score: s.final_score, stage_seconds: s.stage_seconds });
     }
-    let Some(origin) = RunOrigin::read(dir)? else { return Ok(Progress::Starting) };
-    let cfg = AlgoConfig::read(origin.algorithm, &dir.join("config.toml"))?;
+    let Some(cfg) = cfg else { return Ok(Progress::Starting) };
     if let Some(st) = run.state()? {
         // The last logged interval's speed: the `steps_per_s` column of metrics.csv's last row.
         let steps_per_s = run.metrics().ok().and_then(|m| m.last("steps_per_s"));
