@@ -5,6 +5,7 @@ pub mod alloc_count;
 pub use ilq_sim::atomic;
 pub mod bench;
 pub mod checkpoint;
+pub mod cli;
 pub mod checks;
 pub mod data;
 pub mod export;
