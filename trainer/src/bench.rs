@@ -80,6 +80,7 @@ impl Backend {
             Backend::Runtime(Kernel::Avx512) => "runtime-avx512",
             Backend::Runtime(Kernel::Avx2) => "runtime-avx2",
             Backend::Runtime(Kernel::Scalar) => "runtime-scalar",
+            Backend::Runtime(Kernel::Neon) => "runtime-neon",
             Backend::Onnx => "onnx",
             Backend::Torch => "tch",
         }
