@@ -1,7 +1,7 @@
 //! The trainer's libtorch networks driving the runtime's MuJoCo envs through the evaluator.
 
 use ilq_sim::policy::PolicyError;
-use ilq_sim::{evaluate, Env, EnvKind, Policy};
+use ilq_sim::{Env, EnvKind, Policy, evaluate};
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 

@@ -30,7 +30,11 @@ fn the_cortex_m4_firmware_computes_the_hosts_actions() {
 
     // The policy tools/cortex-m-run built into the firmware (any weight format).
     let path = root.join("target/cortex-m/policy.safetensors");
-    assert_eq!(field("policy_bytes").parse::<u64>().unwrap(), std::fs::metadata(&path).unwrap().len(), "the firmware holds another policy: rerun tools/cortex-m-run");
+    assert_eq!(
+        field("policy_bytes").parse::<u64>().unwrap(),
+        std::fs::metadata(&path).unwrap().len(),
+        "the firmware holds another policy: rerun tools/cortex-m-run"
+    );
     let env: ilq_sim::EnvKind = ilq_sim::backends::exported_metadata(&path).unwrap()["env"].parse().unwrap();
     let runtime = ilq_sim::backends::RuntimePolicy::load(&path, env).unwrap();
     let policy = runtime.core().clone().with_kernel(ilq_core::Kernel::Scalar).unwrap();

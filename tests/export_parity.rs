@@ -5,8 +5,8 @@
 use ilq_sim::backends::{OnnxPolicy, RuntimePolicy};
 use ilq_sim::{EnvKind, Policy};
 use ilq_trainer::algos::actor::ActorFile;
-use ilq_trainer::export::ExportedPolicy;
 use ilq_trainer::algos::nets::GaussianActor;
+use ilq_trainer::export::ExportedPolicy;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
@@ -132,7 +132,8 @@ fn every_committed_policy_runs_the_same_in_both_formats() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let mut checked = Vec::new();
     for folder in ["models", "models/ilq"] {
-        let mut files: Vec<_> = std::fs::read_dir(root.join(folder)).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "safetensors")).collect();
+        let mut files: Vec<_> =
+            std::fs::read_dir(root.join(folder)).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "safetensors")).collect();
         files.sort();
         for st in files {
             let env_name = ilq_sim::backends::exported_metadata(&st).unwrap()["env"].clone();
@@ -203,7 +204,10 @@ fn quantized_exports_run_the_same_in_both_runtimes_and_near_f32() {
                     WeightFormat::Bf16 => k0[i].abs() / 128.0,
                     WeightFormat::F32 => 0.0,
                 };
-                assert!(k.iter().zip(k0).enumerate().all(|(i, (x, y))| (x - y).abs() <= step(i) * 0.5 + 1e-7), "{weights:?}: a kernel read back off its rounding");
+                assert!(
+                    k.iter().zip(k0).enumerate().all(|(i, (x, y))| (x - y).abs() <= step(i) * 0.5 + 1e-7),
+                    "{weights:?}: a kernel read back off its rounding"
+                );
             }
         }
     }

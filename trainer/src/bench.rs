@@ -6,9 +6,9 @@ use std::time::Instant;
 
 use anyhow::Context;
 use ilq_core::Kernel;
-use ilq_sim::backends::{self, OnnxPolicy, RuntimePolicy, MAX_WIDTH};
-use ilq_sim::latency::percentile_sorted;
 use ilq_sim::EnvKind;
+use ilq_sim::backends::{self, MAX_WIDTH, OnnxPolicy, RuntimePolicy};
+use ilq_sim::latency::percentile_sorted;
 use serde::Serialize;
 use tch::Tensor;
 
@@ -193,7 +193,6 @@ pub fn to_json(rows: &[Row]) -> String {
     serde_json::to_string(rows).expect("rows serialise")
 }
 
-
 /// The `bench --updates` row of one dynamics epoch on 100k rows.
 pub const EPOCH: &str = "dynamics-epoch-100k";
 
@@ -215,14 +214,14 @@ pub struct UpdateRow {
 /// multiplies, the machine's reference throughput.
 pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: usize) -> Vec<UpdateRow> {
     use crate::algos::bc::{Bc, BcConfig};
-    use crate::pretrain::diffusion::{DiffusionBehavior, DiffusionConfig};
-    use crate::pretrain::dynamics::{Dynamics, DynamicsConfig};
     use crate::algos::ilq::{Ilq, IlqConfig, IlqRun};
     use crate::algos::iql::{Iql, IqlConfig};
     use crate::algos::learner::Learner;
-    use crate::rng::TrainRng;
     use crate::algos::sac::{Batch, Sac, SacConfig};
     use crate::algos::td3bc::{Td3Bc, Td3BcConfig};
+    use crate::pretrain::diffusion::{DiffusionBehavior, DiffusionConfig};
+    use crate::pretrain::dynamics::{Dynamics, DynamicsConfig};
+    use crate::rng::TrainRng;
     let (o, a, n) = (17i64, 6i64, 256i64);
     let mut rng = TrainRng::new(0);
     let b = Batch {
@@ -237,7 +236,12 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
     let cfg = IlqConfig { m_samples, frozen_precision: FrozenPrecision::F32, ..IlqConfig::default() };
     let bf16 = |c: &IlqConfig| IlqConfig { frozen_precision: FrozenPrecision::Bf16, ..c.clone() };
     let stored = |rng: &mut TrainRng| Behavior::Stored(rng.uniform(&[n, m_samples as i64, a], -1.0, 1.0, device));
-    let ilq = |cfg: IlqConfig, behavior: Behavior| IlqRun { ilq: Ilq::new(cfg, o, a, device), dynamics: Dynamics::new(DynamicsConfig::default(), o, a, device), behavior, healthy: ilq_sim::EnvKind::Walker2d.healthy() };
+    let ilq = |cfg: IlqConfig, behavior: Behavior| IlqRun {
+        ilq: Ilq::new(cfg, o, a, device),
+        dynamics: Dynamics::new(DynamicsConfig::default(), o, a, device),
+        behavior,
+        healthy: ilq_sim::EnvKind::Walker2d.healthy(),
+    };
     // The OOD sampling choices the paper leaves open: 10 actions per state (stored behavior
     // samples), and MCQ's 10 at s and s' with fresh behavior samples.
     let ood10 = IlqConfig { ood_actions: 10, ..cfg.clone() };
@@ -255,7 +259,10 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
         ("td3bc", Box::new(Td3Bc::new(Td3BcConfig::default(), o, a, device))),
         ("iql", Box::new(Iql::new(IqlConfig::default(), o, a, device))),
     ];
-    let mut sacs = [("sac", Sac::new(SacConfig { hidden: cfg.hidden.clone(), ..SacConfig::default() }, o, a, device)), ("sac-2x256", Sac::new(SacConfig::default(), o, a, device))];
+    let mut sacs = [
+        ("sac", Sac::new(SacConfig { hidden: cfg.hidden.clone(), ..SacConfig::default() }, o, a, device)),
+        ("sac-2x256", Sac::new(SacConfig::default(), o, a, device)),
+    ];
     let mut diffusion = DiffusionBehavior::new(DiffusionConfig::default(), o, a, device);
     // The machine's reference: one GEMM of the limitation value's shape (2560 x 256 by 256 x 256),
     // in f32 and in bf16 (what `frozen_precision` gains at most).
@@ -270,7 +277,12 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
     let boot = rng.indices(rows, ensemble.cfg.members as usize * rows, device).view([ensemble.cfg.members, rows as i64]);
     // One timed step of algorithm `i` (learners, then the SACs, the diffusion model, the GEMM),
     // synchronised by reading a scalar back (and on a GPU by waiting for its queue).
-    let names: Vec<&'static str> = learners.iter().map(|(n, _)| *n).chain(sacs.iter().map(|(n, _)| *n)).chain(["diffusion-behavior", "gemm-2560x256x256", "gemm-2560x256x256-bf16", EPOCH]).collect();
+    let names: Vec<&'static str> = learners
+        .iter()
+        .map(|(n, _)| *n)
+        .chain(sacs.iter().map(|(n, _)| *n))
+        .chain(["diffusion-behavior", "gemm-2560x256x256", "gemm-2560x256x256-bf16", EPOCH])
+        .collect();
     let diffusion_at = learners.len() + sacs.len();
     let count = names.len();
     let mut step = |i: usize, k: usize, rng: &mut TrainRng| -> f64 {

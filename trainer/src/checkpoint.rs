@@ -123,10 +123,7 @@ impl Tensors {
     }
 
     pub fn get(&self, name: &str, expected: &[i64]) -> Result<&Tensor, CheckpointError> {
-        let t = self
-            .tensors
-            .get(name)
-            .ok_or_else(|| CheckpointError::Missing { path: self.path.clone(), name: name.to_string() })?;
+        let t = self.tensors.get(name).ok_or_else(|| CheckpointError::Missing { path: self.path.clone(), name: name.to_string() })?;
         if t.size() != expected {
             return Err(CheckpointError::Shape { path: self.path.clone(), name: name.into(), got: t.size(), expected: expected.to_vec() });
         }
@@ -134,10 +131,7 @@ impl Tensors {
     }
 
     pub fn meta(&self, key: &str) -> Result<&str, CheckpointError> {
-        self.metadata
-            .get(key)
-            .map(String::as_str)
-            .ok_or_else(|| CheckpointError::MissingMeta { path: self.path.clone(), key: key.into() })
+        self.metadata.get(key).map(String::as_str).ok_or_else(|| CheckpointError::MissingMeta { path: self.path.clone(), key: key.into() })
     }
 
     /// Parses metadata `key`, naming the file and key when it does not parse.
@@ -146,18 +140,18 @@ impl Tensors {
         T::Err: std::fmt::Display,
     {
         let value = self.meta(key)?;
-        value.parse().map_err(|e: T::Err| CheckpointError::BadMeta {
-            path: self.path.clone(),
-            key: key.into(),
-            value: value.into(),
-            reason: e.to_string(),
-        })
+        value.parse().map_err(|e: T::Err| CheckpointError::BadMeta { path: self.path.clone(), key: key.into(), value: value.into(), reason: e.to_string() })
     }
 
     /// The state saved with the tensors by [`save_with_state`].
     pub fn state<S: serde::de::DeserializeOwned>(&self) -> Result<S, CheckpointError> {
         let value = self.meta(STATE_KEY)?;
-        serde_json::from_str(value).map_err(|e| CheckpointError::BadMeta { path: self.path.clone(), key: STATE_KEY.into(), value: value.into(), reason: e.to_string() })
+        serde_json::from_str(value).map_err(|e| CheckpointError::BadMeta {
+            path: self.path.clone(),
+            key: STATE_KEY.into(),
+            value: value.into(),
+            reason: e.to_string(),
+        })
     }
 
     /// Copies every variable of `vs` from the tensor of the same name (`{prefix}{name}`).
@@ -182,7 +176,7 @@ pub fn named(vs: &tch::nn::VarStore, prefix: &str) -> Vec<(String, Tensor)> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use serde_json::{json, Value};
+    use serde_json::{Value, json};
 
     #[test]
     fn state_saved_with_the_tensors_reads_back_and_a_missing_state_is_named() {

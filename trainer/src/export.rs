@@ -60,7 +60,10 @@ pub enum StoredKernel {
     Bf16(Vec<Bf16>),
     /// Symmetric per output column: `scale[c] = max_r |k[r][c]| / 127` (1 for an all-zero
     /// column), `code = round(k / scale)`.
-    Int8 { codes: Vec<i8>, scale: Vec<f32> },
+    Int8 {
+        codes: Vec<i8>,
+        scale: Vec<f32>,
+    },
 }
 
 impl StoredKernel {
@@ -121,7 +124,12 @@ impl ExportedPolicy {
     /// A deterministic actor `tanh(mlp(s))` from its `(kernel [in, out], bias)` layers, of
     /// which the last may have more than act_dim outputs (a Gaussian head's log-std columns,
     /// dropped); `obs_norm` = (mean, std) if the trainer normalised observations.
-    pub fn from_layers(env: EnvKind, layers: &[(Tensor, Tensor)], obs_norm: Option<(Vec<f32>, Vec<f32>)>, mut metadata: Vec<(String, String)>) -> ExportedPolicy {
+    pub fn from_layers(
+        env: EnvKind,
+        layers: &[(Tensor, Tensor)],
+        obs_norm: Option<(Vec<f32>, Vec<f32>)>,
+        mut metadata: Vec<(String, String)>,
+    ) -> ExportedPolicy {
         let (obs_dim, act_dim) = (env.obs_dim(), env.act_dim());
         let mut width = obs_dim;
         let last = layers.len() - 1;
@@ -138,7 +146,16 @@ impl ExportedPolicy {
             .collect();
         let (obs_mean, obs_std) = obs_norm.unwrap_or_else(|| (vec![0.0; obs_dim], vec![1.0; obs_dim]));
         metadata.sort();
-        ExportedPolicy { env, layers, obs_mean, obs_std, action_low: vec![-1.0; act_dim], action_high: vec![1.0; act_dim], metadata, weights: WeightFormat::F32 }
+        ExportedPolicy {
+            env,
+            layers,
+            obs_mean,
+            obs_std,
+            action_low: vec![-1.0; act_dim],
+            action_high: vec![1.0; act_dim],
+            metadata,
+            weights: WeightFormat::F32,
+        }
     }
 
     /// The policy of an exported file of any weight format (checked by the runtime's parser
@@ -168,7 +185,8 @@ impl ExportedPolicy {
             };
             layers.push((stored.dequantize(), bias, inp, out));
         }
-        let mut metadata: Vec<(String, String)> = st.metadata_entries().filter(|(k, _)| !WRITTEN_KEYS.contains(k)).map(|(k, v)| (k.to_string(), v.to_string())).collect();
+        let mut metadata: Vec<(String, String)> =
+            st.metadata_entries().filter(|(k, _)| !WRITTEN_KEYS.contains(k)).map(|(k, v)| (k.to_string(), v.to_string())).collect();
         metadata.sort();
         Ok(ExportedPolicy {
             env,
@@ -226,7 +244,8 @@ impl ExportedPolicy {
 
     pub fn write_safetensors(&self, path: &Path) -> Result<(), crate::checkpoint::CheckpointError> {
         let t = |name: &str, v: &[f32]| (name.to_string(), Dtype::F32, vec![v.len()], v.iter().flat_map(|x| x.to_le_bytes()).collect());
-        let mut tensors = vec![t("obs_mean", &self.obs_mean), t("obs_std", &self.obs_std), t("action_low", &self.action_low), t("action_high", &self.action_high)];
+        let mut tensors =
+            vec![t("obs_mean", &self.obs_mean), t("obs_std", &self.obs_std), t("action_low", &self.action_low), t("action_high", &self.action_high)];
         for (i, ((_, b, inp, out), k)) in self.layers.iter().zip(self.stored_kernels()).enumerate() {
             tensors.extend(k.tensors(i, *inp, *out));
             tensors.push(t(&format!("layers.{i}.bias"), b));
@@ -237,7 +256,7 @@ impl ExportedPolicy {
     /// The ONNX graph `obs [N, obs_dim] -> action [N, act_dim]`.
     pub fn onnx_model(&self) -> onnx::ModelProto {
         use onnx::tensor_proto::DataType;
-        use onnx::tensor_shape_proto::{dimension::Value as Dim, Dimension};
+        use onnx::tensor_shape_proto::{Dimension, dimension::Value as Dim};
         use onnx::type_proto::{Tensor as TensorType, Value as TypeValue};
 
         let init = |name: &str, dims: &[usize], data: Vec<f32>| onnx::TensorProto {

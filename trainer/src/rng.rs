@@ -60,11 +60,7 @@ impl TrainRng {
     }
 
     pub fn state(&self) -> RngState {
-        RngState {
-            seed: self.rng.get_seed(),
-            stream: self.rng.get_stream(),
-            word_pos: self.rng.get_word_pos().to_string(),
-        }
+        RngState { seed: self.rng.get_seed(), stream: self.rng.get_stream(), word_pos: self.rng.get_word_pos().to_string() }
     }
 
     pub fn from_state(s: &RngState) -> Result<Self, std::num::ParseIntError> {

@@ -99,7 +99,12 @@ fn collect_random_then_dataset_info() {
     let trace = dir.join("trace.csv");
     let obs_cols = (0..17).map(|i| format!("obs_{i}"));
     let act_cols = (0..6).map(|i| format!("action_{i}"));
-    let header: Vec<String> = ["episode".to_string(), "step".into()].into_iter().chain(obs_cols).chain(act_cols).chain(["reward".into(), "terminated".into(), "act_ns".into()]).collect();
+    let header: Vec<String> = ["episode".to_string(), "step".into()]
+        .into_iter()
+        .chain(obs_cols)
+        .chain(act_cols)
+        .chain(["reward".into(), "terminated".into(), "act_ns".into()])
+        .collect();
     let rest = ",0,0,0,0,0,0,1.0,0,800";
     let row = |step: usize, v: f64| format!("0,{step},{}{rest}", vec![v.to_string(); 17].join(","));
     let data = ilq_trainer::data::dataset::D4rlData::read(&file, None).unwrap();
@@ -110,7 +115,10 @@ fn collect_random_then_dataset_info() {
     let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
     assert_eq!((v["steps"].as_u64(), v["outside_any"].as_f64()), (Some(2), Some(0.5)), "{v}");
     assert_eq!(v["first_outside"], serde_json::json!([1]));
-    assert_refused(&["dataset", "coverage", file.to_str().unwrap(), "--trace", trace.to_str().unwrap(), "--quantile", "0.7"], "--quantile 0.7: expected a value in (0, 0.5)");
+    assert_refused(
+        &["dataset", "coverage", file.to_str().unwrap(), "--trace", trace.to_str().unwrap(), "--quantile", "0.7"],
+        "--quantile 0.7: expected a value in (0, 0.5)",
+    );
 }
 
 /// A full standard output (`ilq info > /dev/full`) used to panic in `println!` (exit 101).
@@ -154,7 +162,23 @@ fn bench_updates_times_every_algorithm() {
     let names: Vec<&str> = rows.iter().map(|r| r["algorithm"].as_str().unwrap()).collect();
     assert_eq!(
         names,
-        ["ilq", "ilq-bf16", "ilq-ood10", "ilq-ood10-bf16", "ilq-ood10-next-fresh", "ilq-ood10-next-fresh-bf16", "bc", "td3bc", "iql", "sac", "sac-2x256", "diffusion-behavior", "gemm-2560x256x256", "gemm-2560x256x256-bf16", "dynamics-epoch-100k"]
+        [
+            "ilq",
+            "ilq-bf16",
+            "ilq-ood10",
+            "ilq-ood10-bf16",
+            "ilq-ood10-next-fresh",
+            "ilq-ood10-next-fresh-bf16",
+            "bc",
+            "td3bc",
+            "iql",
+            "sac",
+            "sac-2x256",
+            "diffusion-behavior",
+            "gemm-2560x256x256",
+            "gemm-2560x256x256-bf16",
+            "dynamics-epoch-100k"
+        ]
     );
     assert!(rows.iter().all(|r| r["p50_ms"].as_f64().unwrap() > 0.0 && r["threads"] == 1), "{rows:?}");
     let p50 = |name: &str| rows.iter().find(|r| r["algorithm"] == name).unwrap()["p50_ms"].as_f64().unwrap();
@@ -201,7 +225,20 @@ fn a_regenerated_dataset_has_the_same_bytes_on_any_cpu() {
         .enumerate()
         .map(|(i, vars)| {
             let file = dir.join(format!("hopper-medium-{i}.hdf5"));
-            let args = ["collect", "--env", "hopper", "--level", "medium", "--transitions", "2000", "--behavior", behavior, "--out", file.to_str().unwrap(), "--quiet"];
+            let args = [
+                "collect",
+                "--env",
+                "hopper",
+                "--level",
+                "medium",
+                "--transitions",
+                "2000",
+                "--behavior",
+                behavior,
+                "--out",
+                file.to_str().unwrap(),
+                "--quiet",
+            ];
             let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args).envs(vars.iter().copied()).output().unwrap();
             assert!(out.status.success(), "{vars:?}: {}", String::from_utf8_lossy(&out.stderr));
             std::fs::read(&file).unwrap()
@@ -225,7 +262,26 @@ fn a_write_error_at_a_checkpoint_names_the_file_and_keeps_the_last_checkpoint() 
     std::fs::write(&config, "[run]\neval_every = 100\neval_episodes = 1\n").unwrap();
     let run = dir.join("run");
     let args = |steps: &str| -> Vec<String> {
-        ["train", "--algo", "bc", "--dataset", data.to_str().unwrap(), "--env", "hopper", "--config", config.to_str().unwrap(), "--steps", steps, "--seed", "0", "--out", run.to_str().unwrap(), "--quiet"].map(String::from).to_vec()
+        [
+            "train",
+            "--algo",
+            "bc",
+            "--dataset",
+            data.to_str().unwrap(),
+            "--env",
+            "hopper",
+            "--config",
+            config.to_str().unwrap(),
+            "--steps",
+            steps,
+            "--seed",
+            "0",
+            "--out",
+            run.to_str().unwrap(),
+            "--quiet",
+        ]
+        .map(String::from)
+        .to_vec()
     };
     let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args("300")).args(["--stop-after", "100"]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -252,7 +308,10 @@ fn a_write_error_at_a_checkpoint_names_the_file_and_keeps_the_last_checkpoint() 
 fn a_collect_killed_at_any_point_then_rerun_writes_the_same_file() {
     let guard = fresh_dir("kill");
     let dir = guard.path();
-    let args = |out: &std::path::Path| ["collect", "--env", "hopper", "--level", "random", "--transitions", "40000", "--seed", "7", "--out", out.to_str().unwrap(), "--quiet"].map(String::from);
+    let args = |out: &std::path::Path| {
+        ["collect", "--env", "hopper", "--level", "random", "--transitions", "40000", "--seed", "7", "--out", out.to_str().unwrap(), "--quiet"]
+            .map(String::from)
+    };
     let straight = dir.join("straight.hdf5");
     let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&straight)).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -264,7 +323,11 @@ fn a_collect_killed_at_any_point_then_rerun_writes_the_same_file() {
         let _ = child.kill();
         let _ = child.wait();
         if killed.exists() {
-            assert_eq!(ilq_trainer::pretrain::stage_cache::sha256_file(&killed).unwrap(), want, "killed after {ms} ms: a file under the final name is the whole file");
+            assert_eq!(
+                ilq_trainer::pretrain::stage_cache::sha256_file(&killed).unwrap(),
+                want,
+                "killed after {ms} ms: a file under the final name is the whole file"
+            );
         }
     }
     let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).output().unwrap();
@@ -286,7 +349,26 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
     let config = dir.join("config.toml");
     std::fs::write(&config, "hidden = [32, 32]\nm_samples = 4\n[run]\nsteps = 200\neval_every = 100\neval_episodes = 1\n[dynamics]\nhidden = 32\nmax_epochs = 6\n[diffusion]\nhidden = 32\ntrain_steps = 1500\n").unwrap();
     let args = |run: &std::path::Path| {
-        ["--threads", "1", "train", "--algo", "ilq", "--dataset", data.to_str().unwrap(), "--env", "hopper", "--config", config.to_str().unwrap(), "--seed", "1", "--no-pretrained-cache", "--quiet", "--out", run.to_str().unwrap()].map(String::from)
+        [
+            "--threads",
+            "1",
+            "train",
+            "--algo",
+            "ilq",
+            "--dataset",
+            data.to_str().unwrap(),
+            "--env",
+            "hopper",
+            "--config",
+            config.to_str().unwrap(),
+            "--seed",
+            "1",
+            "--no-pretrained-cache",
+            "--quiet",
+            "--out",
+            run.to_str().unwrap(),
+        ]
+        .map(String::from)
     };
     let straight = dir.join("straight");
     let t0 = std::time::Instant::now();
@@ -316,7 +398,9 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
     assert!(stages.contains(&"dynamics") && stages.contains(&"diffusion"), "kills landed in {stages:?}: the pre-training stages must be hit");
     let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let hash = |run: &std::path::Path, f: &str| ilq_trainer::pretrain::stage_cache::sha256_file(&run.join(f)).unwrap_or_else(|e| panic!("{}: {e}", run.join(f).display()));
+    let hash = |run: &std::path::Path, f: &str| {
+        ilq_trainer::pretrain::stage_cache::sha256_file(&run.join(f)).unwrap_or_else(|e| panic!("{}: {e}", run.join(f).display()))
+    };
     assert_eq!(hash(&killed, "pretrained/dynamics.safetensors"), hash(&straight, "pretrained/dynamics.safetensors"));
     for f in ["pretrained/diffusion.safetensors", "pretrained/behavior_samples.safetensors"] {
         same_stage(&killed, &straight, f, "after the kills");
@@ -352,7 +436,26 @@ fn behavior_training_killed_then_rerun_ends_as_an_uninterrupted_run() {
     let guard = fresh_dir("kill-behavior");
     let dir = guard.path();
     let args = |out: &std::path::Path| {
-        ["--threads", "1", "behavior", "train", "--env", "hopper", "--steps", "600", "--checkpoint-every", "200", "--learning-starts", "100", "--seed", "3", "--quiet", "--out", out.to_str().unwrap()].map(String::from)
+        [
+            "--threads",
+            "1",
+            "behavior",
+            "train",
+            "--env",
+            "hopper",
+            "--steps",
+            "600",
+            "--checkpoint-every",
+            "200",
+            "--learning-starts",
+            "100",
+            "--seed",
+            "3",
+            "--quiet",
+            "--out",
+            out.to_str().unwrap(),
+        ]
+        .map(String::from)
     };
     let straight = dir.join("straight");
     let t0 = std::time::Instant::now();
@@ -383,11 +486,32 @@ fn a_sweep_cell_stopped_by_slurm_is_requeued_and_resumes() {
     let guard = fresh_dir("sweep");
     let dir = guard.path();
     let data = dir.join("data");
-    let out = ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "3000", "--seed", "1", "--out", data.join("hopper-random-v2.hdf5").to_str().unwrap(), "--quiet"]);
+    let out = ilq(&[
+        "collect",
+        "--env",
+        "hopper",
+        "--level",
+        "random",
+        "--transitions",
+        "3000",
+        "--seed",
+        "1",
+        "--out",
+        data.join("hopper-random-v2.hdf5").to_str().unwrap(),
+        "--quiet",
+    ]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     std::fs::write(dir.join("bc.toml"), "hidden = [32, 32]\nbatch_size = 64\n[run]\neval_every = 1000\neval_episodes = 1\n").unwrap();
     let grid = dir.join("grid.toml");
-    std::fs::write(&grid, format!("tasks = [\"hopper-random\"]\nalgorithms = [\"bc\"]\nseeds = [4]\nsteps = 3000\nthreads = 1\ndata = \"{}\"\n[configs]\nbc = [\"{}\"]\n", data.display(), dir.join("bc.toml").display())).unwrap();
+    std::fs::write(
+        &grid,
+        format!(
+            "tasks = [\"hopper-random\"]\nalgorithms = [\"bc\"]\nseeds = [4]\nsteps = 3000\nthreads = 1\ndata = \"{}\"\n[configs]\nbc = [\"{}\"]\n",
+            data.display(),
+            dir.join("bc.toml").display()
+        ),
+    )
+    .unwrap();
     let sweep = dir.join("sweep");
     let out = ilq(&["sweep", "--grid", grid.to_str().unwrap(), "--out", sweep.to_str().unwrap()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -441,13 +565,31 @@ fn check_runs_tells_a_runs_data_from_another_file() {
     let dir = guard.path();
     let (ours, other) = (dir.join("ours.hdf5"), dir.join("other.hdf5"));
     for (file, seed) in [(&ours, "1"), (&other, "2")] {
-        let out = ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "3000", "--seed", seed, "--out", file.to_str().unwrap(), "--quiet"]);
+        let out =
+            ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "3000", "--seed", seed, "--out", file.to_str().unwrap(), "--quiet"]);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     }
     let config = dir.join("bc.toml");
     std::fs::write(&config, "hidden = [32, 32]\nbatch_size = 64\n[run]\neval_every = 200\neval_episodes = 1\n").unwrap();
     let run = dir.join("bc");
-    let out = ilq(&["--threads", "1", "train", "--algo", "bc", "--dataset", ours.to_str().unwrap(), "--env", "hopper", "--steps", "200", "--config", config.to_str().unwrap(), "--out", run.to_str().unwrap(), "--quiet"]);
+    let out = ilq(&[
+        "--threads",
+        "1",
+        "train",
+        "--algo",
+        "bc",
+        "--dataset",
+        ours.to_str().unwrap(),
+        "--env",
+        "hopper",
+        "--steps",
+        "200",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+        "--quiet",
+    ]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let check = |file: &std::path::Path| {
         let out = ilq(&["dataset", "check-runs", file.to_str().unwrap(), run.to_str().unwrap()]);
@@ -492,14 +634,39 @@ fn a_maze_dataset_is_collected_trained_on_and_drawn() {
     let run = dir.join("bc");
     let config = dir.join("bc.toml");
     std::fs::write(&config, "[run]\nsteps = 300\neval_every = 300\neval_episodes = 2\n").unwrap();
-    let out = ilq(&["train", "--algo", "bc", "--dataset", data.to_str().unwrap(), "--env", "maze2d-umaze", "--config", config.to_str().unwrap(), "--out", run.to_str().unwrap(), "--quiet"]);
+    let out = ilq(&[
+        "train",
+        "--algo",
+        "bc",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--env",
+        "maze2d-umaze",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+        "--quiet",
+    ]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["env"], "maze2d-umaze");
 
     let svg = dir.join("umaze.svg");
     let policy = run.join("policy");
-    let out = ilq(&["maze-plot", "--env", "maze2d-umaze", "--dataset", data.to_str().unwrap(), "--policy", policy.to_str().unwrap(), "--episodes", "2", "--out", svg.to_str().unwrap()]);
+    let out = ilq(&[
+        "maze-plot",
+        "--env",
+        "maze2d-umaze",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--policy",
+        policy.to_str().unwrap(),
+        "--episodes",
+        "2",
+        "--out",
+        svg.to_str().unwrap(),
+    ]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = std::fs::read_to_string(&svg).unwrap();
     // umaze's 18 wall cells, the background, coverage squares; one line per episode.

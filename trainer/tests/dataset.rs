@@ -39,7 +39,9 @@ fn sample() -> D4rlData {
         act_dim: a,
         // The env's successors: the next row, except after the termination at row 2, whose
         // successor is the state it fell into (50.xx), while row 3 is episode B's reset.
-        next_observations: Some((0..n * o).map(|i| if i / o == 2 { 50.0 + (i % o) as f32 / 100.0 } else { (i / o + 1) as f32 + (i % o) as f32 / 100.0 }).collect()),
+        next_observations: Some(
+            (0..n * o).map(|i| if i / o == 2 { 50.0 + (i % o) as f32 / 100.0 } else { (i / o + 1) as f32 + (i % o) as f32 / 100.0 }).collect(),
+        ),
         observations: obs,
         actions: act,
         rewards: (0..n).map(|i| i as f32 * 0.5).collect(),
@@ -51,10 +53,7 @@ fn sample() -> D4rlData {
             action_log_probs: Some(vec![-1.5; n]),
             goal: None,
         },
-        metadata: BTreeMap::from([
-            ("metadata/algorithm".to_string(), "test".to_string()),
-            ("metadata/policy/step".to_string(), "42".to_string()),
-        ]),
+        metadata: BTreeMap::from([("metadata/algorithm".to_string(), "test".to_string()), ("metadata/policy/step".to_string(), "42".to_string())]),
     }
 }
 
@@ -67,7 +66,8 @@ fn write_then_read_round_trips_every_array() {
     let back = D4rlData::read(&path, Some(EnvKind::Hopper)).unwrap();
     assert_eq!(back, d);
     // No temporary file is left behind.
-    let leftovers: Vec<_> = std::fs::read_dir(path.parent().unwrap()).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains(".tmp-")).collect();
+    let leftovers: Vec<_> =
+        std::fs::read_dir(path.parent().unwrap()).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains(".tmp-")).collect();
     assert!(leftovers.is_empty());
 }
 
@@ -132,9 +132,9 @@ fn a_terminal_rows_successor_is_never_the_next_episodes_reset() {
 /// under CI (tools/setup provides .deps/venv-h5py).
 fn python_with_h5py() -> Option<PathBuf> {
     let deps = Path::new(env!("CARGO_MANIFEST_DIR")).join("../.deps");
-    let py = [deps.join("venv-h5py/bin/python"), deps.join("venv-gym/bin/python"), PathBuf::from("python3")].into_iter().find(|py| {
-        Command::new(py).args(["-c", "import h5py"]).output().map(|o| o.status.success()).unwrap_or(false)
-    });
+    let py = [deps.join("venv-h5py/bin/python"), deps.join("venv-gym/bin/python"), PathBuf::from("python3")]
+        .into_iter()
+        .find(|py| Command::new(py).args(["-c", "import h5py"]).output().map(|o| o.status.success()).unwrap_or(false));
     if py.is_none() {
         eprintln!("SKIPPED: no Python with h5py (tools/setup creates .deps/venv-h5py with it)");
         assert!(std::env::var_os("CI").is_none(), "CI runs tools/setup, which provides .deps/venv-h5py");

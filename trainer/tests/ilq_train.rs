@@ -4,14 +4,14 @@
 
 use std::path::{Path, PathBuf};
 
-use ilq_sim::{EnvKind, Policy};
-use ilq_trainer::checkpoint::Tensors;
-use ilq_trainer::data::collect::{self, CollectRequest, Level};
-use ilq_trainer::algos::algo::{Algo, AlgoConfig};
 use ilq_sim::backends::RuntimePolicy;
+use ilq_sim::{EnvKind, Policy};
+use ilq_trainer::algos::algo::{Algo, AlgoConfig};
+use ilq_trainer::checkpoint::Tensors;
+use ilq_trainer::checks::value_check;
+use ilq_trainer::data::collect::{self, CollectRequest, Level};
 use ilq_trainer::run::run_dir::{RunDir, RunOrigin};
 use ilq_trainer::run::train::{self, Progress, TrainRequest};
-use ilq_trainer::checks::value_check;
 
 /// Tiny networks and budgets: what is tested is the pipeline, not the learning.
 const TINY: &str = r#"
@@ -46,7 +46,15 @@ fn dataset() -> PathBuf {
     static ONCE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
     ONCE.get_or_init(|| {
         let path = dir().join("hopper-random-v2.hdf5");
-        let req = CollectRequest { env: EnvKind::Hopper, level: Level::Random, behavior_dir: PathBuf::new(), transitions: Some(3000), seed: 1, mjcf_dir: ilq_sim::env::default_mjcf_dir(), progress: false };
+        let req = CollectRequest {
+            env: EnvKind::Hopper,
+            level: Level::Random,
+            behavior_dir: PathBuf::new(),
+            transitions: Some(3000),
+            seed: 1,
+            mjcf_dir: ilq_sim::env::default_mjcf_dir(),
+            progress: false,
+        };
         collect::collect(&req).unwrap().write(&path).unwrap();
         path
     })
@@ -66,7 +74,18 @@ fn config(algo: Algo) -> AlgoConfig {
 const RUN: &str = "[run]\neval_every = 100\neval_episodes = 2\n";
 
 fn request(algo: Algo, out: &Path, steps: usize) -> TrainRequest {
-    TrainRequest { dataset: dataset(), env: EnvKind::Hopper, config: config(algo).with_steps(steps), seed: 4, out: out.to_path_buf(), mjcf_dir: ilq_sim::env::default_mjcf_dir(), device: tch::Device::Cpu, progress: false, stop_after: None, pretrained_cache: None }
+    TrainRequest {
+        dataset: dataset(),
+        env: EnvKind::Hopper,
+        config: config(algo).with_steps(steps),
+        seed: 4,
+        out: out.to_path_buf(),
+        mjcf_dir: ilq_sim::env::default_mjcf_dir(),
+        device: tch::Device::Cpu,
+        progress: false,
+        stop_after: None,
+        pretrained_cache: None,
+    }
 }
 
 /// libtorch's seed and thread count are process-wide: runs in parallel tests would interleave.
@@ -76,7 +95,8 @@ static LIBTORCH: std::sync::Mutex<()> = std::sync::Mutex::new(());
 fn same_state(a: &Path, b: &Path) {
     let (a, b) = (Tensors::load(&a.join("state.safetensors")).unwrap(), Tensors::load(&b.join("state.safetensors")).unwrap());
     assert_eq!(a.tensors.len(), b.tensors.len());
-    let mut differ: Vec<(String, f64)> = a.tensors.iter().map(|(name, t)| (name.clone(), (t - &b.tensors[name]).abs().max().double_value(&[]))).filter(|(_, d)| *d != 0.0).collect();
+    let mut differ: Vec<(String, f64)> =
+        a.tensors.iter().map(|(name, t)| (name.clone(), (t - &b.tensors[name]).abs().max().double_value(&[]))).filter(|(_, d)| *d != 0.0).collect();
     differ.sort_by(|x, y| x.0.cmp(&y.0));
     assert!(differ.is_empty(), "tensors that differ after resume (max |diff|): {differ:?}");
 }
@@ -91,7 +111,9 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let straight = dir().join(format!("{algo}-straight"));
     let score = train::train(&request(algo, &straight, 200)).unwrap();
     assert!(score.is_finite());
-    let Progress::Finished { steps: 200, final_score, stage_seconds: Some(t) } = train::progress(&straight).unwrap() else { panic!("{algo}: not finished at 200 steps with its times") };
+    let Progress::Finished { steps: 200, final_score, stage_seconds: Some(t) } = train::progress(&straight).unwrap() else {
+        panic!("{algo}: not finished at 200 steps with its times")
+    };
     assert_eq!(final_score, score);
     assert_eq!(t.pretraining.is_some(), algo == Algo::Ilq, "{algo}: only ILQ pre-trains");
     // Running a finished run again used to rewrite its summary with this binary's commit.
@@ -99,7 +121,10 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     std::fs::write(straight.join("summary.json"), [&summary[..], b" "].concat()).unwrap();
     assert_eq!(train::train(&request(algo, &straight, 200)).unwrap(), score);
     assert_eq!(std::fs::read(straight.join("summary.json")).unwrap(), [&summary[..], b" "].concat(), "{algo}: the summary stays as it was");
-    for f in ["run.json", "config.toml", "metrics.csv", "state.safetensors", "summary.json", "policy.safetensors", "policy.onnx", "score.svg"].iter().chain(extra_files) {
+    for f in ["run.json", "config.toml", "metrics.csv", "state.safetensors", "summary.json", "policy.safetensors", "policy.onnx", "score.svg"]
+        .iter()
+        .chain(extra_files)
+    {
         assert!(straight.join(f).is_file(), "{algo}: {f}");
     }
     // The exported state statistics are those of the file, so they identify the data of a run
@@ -197,7 +222,18 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
 
 #[test]
 fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
-    runs_and_resumes_exactly(Algo::Ilq, &["q_values.svg", "pretrained/dynamics.key.json", "pretrained/diffusion.key.json", "pretrained/behavior_samples.key.json", "pretrained/dynamics.safetensors", "pretrained/diffusion.safetensors", "pretrained/behavior_samples.safetensors"]);
+    runs_and_resumes_exactly(
+        Algo::Ilq,
+        &[
+            "q_values.svg",
+            "pretrained/dynamics.key.json",
+            "pretrained/diffusion.key.json",
+            "pretrained/behavior_samples.key.json",
+            "pretrained/dynamics.safetensors",
+            "pretrained/diffusion.safetensors",
+            "pretrained/behavior_samples.safetensors",
+        ],
+    );
     // A different configuration, or another algorithm, in the same folder is refused.
     let resumed = dir().join("ilq-resumed");
     let mut other = request(Algo::Ilq, &resumed, 300);
@@ -252,7 +288,10 @@ fn progress_gives_the_time_left_of_every_stage() {
     let training = Progress::Training { step: 30_000, steps: 100_000, steps_per_s: Some(9.0) };
     assert_eq!(training.to_string(), "step 30000 of 100000, about 2.2 h of training left at 9.0 steps/s");
     let dynamics = Progress::Dynamics { epochs: 16, max_epochs: 40, stale: 2, patience: 5, seconds_per_epoch: Some(300.0) };
-    assert_eq!(dynamics.to_string(), "dynamics ensemble, epoch 16 of at most 40, 2 in a row without improvement (5 stop it), at most 2.0 h of it left at 5.0 min/epoch");
+    assert_eq!(
+        dynamics.to_string(),
+        "dynamics ensemble, epoch 16 of at most 40, 2 in a row without improvement (5 stop it), at most 2.0 h of it left at 5.0 min/epoch"
+    );
     let unknown = Progress::Diffusion { step: 0, steps: 300_000, steps_per_s: None };
     assert_eq!(unknown.to_string(), "behavior diffusion model, step 0 of 300000");
 }
@@ -269,7 +308,8 @@ fn a_second_ilq_run_reuses_the_shared_pretrained_stages() {
     let (first, second) = (dir().join("ilq-shared-first"), dir().join("ilq-shared-ablation"));
     train::train(&TrainRequest { pretrained_cache: Some(cache.clone()), ..request(Algo::Ilq, &first, 100) }).unwrap();
     let stages_in = |cache: &Path| {
-        let mut names: Vec<String> = std::fs::read_dir(cache).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().split('-').next().unwrap().to_string()).collect();
+        let mut names: Vec<String> =
+            std::fs::read_dir(cache).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().split('-').next().unwrap().to_string()).collect();
         names.sort();
         names
     };
@@ -323,7 +363,15 @@ fn bc_learns_to_score_like_its_data() {
     tch::set_num_threads(1);
     let path = dir().join("hopper-medium-10k.hdf5");
     let behavior = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/behavior/hopper");
-    let req = CollectRequest { env: EnvKind::Hopper, level: Level::Medium, behavior_dir: behavior, transitions: Some(10_000), seed: 3, mjcf_dir: ilq_sim::env::default_mjcf_dir(), progress: false };
+    let req = CollectRequest {
+        env: EnvKind::Hopper,
+        level: Level::Medium,
+        behavior_dir: behavior,
+        transitions: Some(10_000),
+        seed: 3,
+        mjcf_dir: ilq_sim::env::default_mjcf_dir(),
+        progress: false,
+    };
     let data = collect::collect(&req).unwrap();
     data.write(&path).unwrap();
     let data_score = data.summary(&path, EnvKind::Hopper).score_mean;
@@ -331,7 +379,8 @@ fn bc_learns_to_score_like_its_data() {
     let text = "hidden = [64, 64]\nbatch_size = 256\n[run]\neval_every = 500\neval_episodes = 5\n";
     let config = AlgoConfig::from_toml(Algo::Bc, text).unwrap().with_steps(3000);
     train::train(&TrainRequest { dataset: path, config, out: out.clone(), ..request(Algo::Bc, &out, 3000) }).unwrap();
-    let scores: Vec<f64> = std::fs::read_to_string(out.join("metrics.csv")).unwrap().lines().skip(1).map(|l| l.rsplit(',').next().unwrap().parse().unwrap()).collect();
+    let scores: Vec<f64> =
+        std::fs::read_to_string(out.join("metrics.csv")).unwrap().lines().skip(1).map(|l| l.rsplit(',').next().unwrap().parse().unwrap()).collect();
     let (first, last3) = (scores[0], scores[scores.len() - 3..].iter().sum::<f64>() / 3.0);
     eprintln!("data {data_score:.1}, BC evaluations {scores:?}");
     assert!(data_score > 15.0, "the medium data score {data_score}");
@@ -351,7 +400,15 @@ fn a_resume_on_a_regenerated_dataset_is_refused() {
     let req = || TrainRequest { dataset: file.clone(), stop_after: Some(100), ..request(Algo::Bc, &out, 200) };
     train::train(&req()).unwrap();
     let state = std::fs::read(out.join("state.safetensors")).unwrap();
-    let other = CollectRequest { env: EnvKind::Hopper, level: Level::Random, behavior_dir: PathBuf::new(), transitions: Some(3000), seed: 2, mjcf_dir: ilq_sim::env::default_mjcf_dir(), progress: false };
+    let other = CollectRequest {
+        env: EnvKind::Hopper,
+        level: Level::Random,
+        behavior_dir: PathBuf::new(),
+        transitions: Some(3000),
+        seed: 2,
+        mjcf_dir: ilq_sim::env::default_mjcf_dir(),
+        progress: false,
+    };
     collect::collect(&other).unwrap().write(&file).unwrap();
     let e = format!("{:#}", train::train(&req()).unwrap_err());
     assert!(e.contains("that file now has sha256") && e.contains("put back the file it was started on"), "{e}");
@@ -484,7 +541,22 @@ fn a_run_killed_between_evaluations_resumes_from_its_time_checkpoint() {
         let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_ilq"));
         cmd.args(["--threads", "1", "train", "--quiet"]);
         if round == 0 {
-            cmd.args(["--algo", "bc", "--dataset", dataset().to_str().unwrap(), "--env", "hopper", "--steps", "800", "--seed", "4", "--config", config.to_str().unwrap(), "--out", killed.to_str().unwrap()]);
+            cmd.args([
+                "--algo",
+                "bc",
+                "--dataset",
+                dataset().to_str().unwrap(),
+                "--env",
+                "hopper",
+                "--steps",
+                "800",
+                "--seed",
+                "4",
+                "--config",
+                config.to_str().unwrap(),
+                "--out",
+                killed.to_str().unwrap(),
+            ]);
         } else {
             cmd.args(["--resume", killed.to_str().unwrap()]);
             resumes += 1;
@@ -529,7 +601,26 @@ fn sigterm_checkpoints_and_the_resumed_run_ends_bit_identical() {
     let config = dir().join("bc-term.toml");
     std::fs::write(&config, text).unwrap();
     let data = dataset();
-    let args = ["--threads", "1", "train", "--quiet", "--algo", "bc", "--dataset", data.to_str().unwrap(), "--env", "hopper", "--steps", "800", "--seed", "4", "--config", config.to_str().unwrap(), "--out", stopped.to_str().unwrap()];
+    let args = [
+        "--threads",
+        "1",
+        "train",
+        "--quiet",
+        "--algo",
+        "bc",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--env",
+        "hopper",
+        "--steps",
+        "800",
+        "--seed",
+        "4",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        stopped.to_str().unwrap(),
+    ];
     let child = std::process::Command::new(env!("CARGO_BIN_EXE_ilq")).args(args).stderr(std::process::Stdio::piped()).spawn().unwrap();
     // Once training has started (metrics.csv is written before the first step).
     while !stopped.join("metrics.csv").exists() {
@@ -545,7 +636,10 @@ fn sigterm_checkpoints_and_the_resumed_run_ends_bit_identical() {
     let Ok(Progress::Training { step, .. }) = train::progress(&stopped) else { panic!("no checkpoint after SIGTERM: {stderr}") };
     assert!(step > 0 && step < 800 && stderr.contains(&format!("at step {step} of 800")), "checkpoint at {step}: {stderr}");
     eprintln!("SIGTERM checkpoint at step {step}");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_ilq")).args(["--threads", "1", "train", "--quiet", "--resume", stopped.to_str().unwrap()]).output().unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_ilq"))
+        .args(["--threads", "1", "train", "--quiet", "--resume", stopped.to_str().unwrap()])
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     same_state(&straight, &stopped);
 }

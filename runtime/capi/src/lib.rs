@@ -9,7 +9,7 @@
 
 #![no_std]
 
-use core::mem::{align_of, size_of, MaybeUninit};
+use core::mem::{MaybeUninit, align_of, size_of};
 
 use ilq_core::{Error, Policy};
 
@@ -58,9 +58,8 @@ pub unsafe extern "C" fn ilq_policy_forward(storage: *const u8, obs: *const f32,
         return 3;
     }
     // SAFETY: the caller passes the storage that ilq_policy_load filled, and valid buffers.
-    let (p, o, a) = unsafe {
-        (&*storage.wrapping_add(offset).cast::<P>(), core::slice::from_raw_parts(obs, obs_len), core::slice::from_raw_parts_mut(action, action_len))
-    };
+    let (p, o, a) =
+        unsafe { (&*storage.wrapping_add(offset).cast::<P>(), core::slice::from_raw_parts(obs, obs_len), core::slice::from_raw_parts_mut(action, action_len)) };
     match p.forward(o, a) {
         Ok(()) => 0,
         Err(Error::ObsLength { .. } | Error::ActionLength { .. } | Error::ObsNotFinite { .. }) => 3,

@@ -5,7 +5,7 @@
 #[path = "../tests/common/mod.rs"]
 mod common;
 
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use ilq_core::{Kernel, Policy};
 
 fn forward(c: &mut Criterion) {
@@ -19,9 +19,7 @@ fn forward(c: &mut Criterion) {
             let Some(p) = Policy::<256>::load(bytes).unwrap().with_kernel(kernel) else { continue };
             let x: Vec<f32> = (0..obs).map(|i| (i as f32 * 0.3).sin()).collect();
             let mut a = vec![0.0f32; act];
-            group.bench_with_input(BenchmarkId::new(format!("{kernel:?}"), &label), &x, |b, x| {
-                b.iter(|| p.forward(std::hint::black_box(x), &mut a).unwrap())
-            });
+            group.bench_with_input(BenchmarkId::new(format!("{kernel:?}"), &label), &x, |b, x| b.iter(|| p.forward(std::hint::black_box(x), &mut a).unwrap()));
         }
     }
     group.finish();

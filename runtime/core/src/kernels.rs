@@ -18,7 +18,10 @@ pub(crate) enum Weights<'a> {
     F32(&'a [f32]),
     Bf16(&'a [Bf16]),
     /// `kernel[i][o] = codes[i][o] * scale[o]`.
-    Int8 { codes: &'a [i8], scale: &'a [f32] },
+    Int8 {
+        codes: &'a [i8],
+        scale: &'a [f32],
+    },
 }
 
 /// A weight element type the kernels read: whether its layer carries per-output scales.

@@ -14,5 +14,5 @@ pub mod safetensors;
 
 pub use error::{Error, Name};
 pub use kernels::Kernel;
-pub use policy::{Activation, Policy, WeightFormat, MAX_LAYERS};
+pub use policy::{Activation, MAX_LAYERS, Policy, WeightFormat};
 pub use safetensors::{Bf16, Dtype, SafeTensors, TensorInfo};

@@ -19,7 +19,7 @@
 
 use core::str::FromStr;
 
-use crate::error::{name, Error};
+use crate::error::{Error, name};
 use crate::kernels::{Kernel, Weights};
 use crate::safetensors::SafeTensors;
 
@@ -202,16 +202,7 @@ impl<'a, const W: usize> Policy<'a, W> {
         if let Some(index) = action_low.iter().zip(action_high).position(|(l, h)| !(l < h && (h - l).is_finite())) {
             return Err(Error::BadActionBounds { index });
         }
-        Ok(Policy {
-            layers,
-            obs_mean: vector(st, "obs_mean", obs_dim)?,
-            obs_std,
-            action_low,
-            action_high,
-            kernel: Kernel::detect(),
-            weights,
-            env,
-        })
+        Ok(Policy { layers, obs_mean: vector(st, "obs_mean", obs_dim)?, obs_std, action_low, action_high, kernel: Kernel::detect(), weights, env })
     }
 
     /// Forces a kernel (to compare them); refuses one the CPU lacks.

@@ -7,7 +7,7 @@ use core::fmt;
 
 use serde::de::{self, Deserialize, DeserializeSeed, Deserializer, IgnoredAny, MapAccess, Visitor};
 
-use crate::error::{name, Error};
+use crate::error::{Error, name};
 
 pub const MAX_TENSORS: usize = 32;
 pub const MAX_METADATA: usize = 16;

@@ -29,10 +29,7 @@ fn the_core_builds_into_a_no_std_no_alloc_staticlib() {
     let undefined = String::from_utf8_lossy(&nm.stdout);
     for sym in undefined.lines().map(str::trim).filter(|s| !s.is_empty() && !s.ends_with(':')) {
         let lower = sym.to_lowercase();
-        assert!(
-            !(lower.contains("malloc") || lower.contains("free") || lower.contains("rust_alloc") || lower.contains("std")),
-            "the staticlib needs `{sym}`"
-        );
+        assert!(!(lower.contains("malloc") || lower.contains("free") || lower.contains("rust_alloc") || lower.contains("std")), "the staticlib needs `{sym}`");
     }
     assert!(undefined.contains("memcpy"), "nm listed the archive's imports:\n{undefined}");
 }

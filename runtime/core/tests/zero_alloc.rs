@@ -17,7 +17,11 @@ thread_local! {
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         // try_with: thread-locals may be gone while a thread exits.
-        let _ = COUNTING.try_with(|c| if c.get() { ALLOCS.with(|a| a.set(a.get() + 1)) });
+        let _ = COUNTING.try_with(|c| {
+            if c.get() {
+                ALLOCS.with(|a| a.set(a.get() + 1))
+            }
+        });
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {

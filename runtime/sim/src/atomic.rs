@@ -23,7 +23,10 @@ pub fn write_with(path: &Path, fill: impl FnOnce(&mut std::fs::File) -> std::io:
     if let Ok(meta) = std::fs::symlink_metadata(path)
         && !meta.file_type().is_file()
     {
-        return Err(std::io::Error::other(format!("{}: exists and is not a regular file (a symlink, FIFO, device or folder); it is left as it is", path.display())));
+        return Err(std::io::Error::other(format!(
+            "{}: exists and is not a regular file (a symlink, FIFO, device or folder); it is left as it is",
+            path.display()
+        )));
     }
     let tmp = temp_path(path)?;
     let result = (|| {

@@ -8,8 +8,8 @@ use std::sync::OnceLock;
 use ort::session::Session;
 use ort::value::TensorRef;
 
-use crate::policy::{Policy, PolicyError};
 use crate::EnvKind;
+use crate::policy::{Policy, PolicyError};
 
 /// The widest layer the runtime backend holds (the stack buffers are `2 * MAX_WIDTH` floats).
 pub const MAX_WIDTH: usize = 512;
@@ -109,10 +109,7 @@ impl Policy for RuntimePolicy {
 
 /// The ONNX Runtime library: `ORT_DYLIB_PATH` at run time, else the one tools/setup unpacked.
 pub fn ort_library() -> String {
-    std::env::var("ORT_DYLIB_PATH")
-        .ok()
-        .or_else(|| option_env!("ILQ_DEFAULT_ORT_DYLIB").map(String::from))
-        .unwrap_or_else(|| "libonnxruntime.so".into())
+    std::env::var("ORT_DYLIB_PATH").ok().or_else(|| option_env!("ILQ_DEFAULT_ORT_DYLIB").map(String::from)).unwrap_or_else(|| "libonnxruntime.so".into())
 }
 
 fn ort_environment() -> Result<&'static ort::environment::Environment, BackendError> {
@@ -140,15 +137,8 @@ impl OnnxPolicy {
         let bad = |e: ort::Error| BackendError::OrtModel { path: path.into(), reason: e.to_string() };
         let environment = ort_environment()?;
         let bytes = std::fs::read(path).map_err(|error| BackendError::Io { path: path.into(), error })?;
-        let session = Session::builder(environment)
-            .map_err(bad)?
-            .with_intra_threads(1)
-            .map_err(|e| bad(e.into()))?
-            .commit_from_memory(&bytes)
-            .map_err(bad)?;
-        let width = |v: &ort::value::Outlet| -> usize {
-            v.dtype().tensor_shape().and_then(|s| s.last().copied()).map_or(0, |d| d.max(0) as usize)
-        };
+        let session = Session::builder(environment).map_err(bad)?.with_intra_threads(1).map_err(|e| bad(e.into()))?.commit_from_memory(&bytes).map_err(bad)?;
+        let width = |v: &ort::value::Outlet| -> usize { v.dtype().tensor_shape().and_then(|s| s.last().copied()).map_or(0, |d| d.max(0) as usize) };
         let (obs, act) = (session.inputs().first().map_or(0, width), session.outputs().first().map_or(0, width));
         check_env(path, obs, act, env)?;
         Ok(OnnxPolicy { session, obs: vec![0.0; obs], obs_dim: obs, act_dim: act, name: format!("{} (onnxruntime)", path.display()) })

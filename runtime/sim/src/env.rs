@@ -200,8 +200,7 @@ impl Locomotion {
         if !path.is_file() {
             return Err(SimError::MjcfMissing { path });
         }
-        let model = MjModel::from_xml(&path)
-            .map_err(|e| SimError::MjcfInvalid { path: path.clone(), reason: e.to_string() })?;
+        let model = MjModel::from_xml(&path).map_err(|e| SimError::MjcfInvalid { path: path.clone(), reason: e.to_string() })?;
         let ffi = model.ffi();
         let got = (ffi.nq as usize, ffi.nv as usize, ffi.nu as usize);
         if got != kind.model_sizes() {
@@ -265,11 +264,7 @@ impl Locomotion {
             *q = q0 + self.rng.random_range(-scale..scale);
         }
         for (v, v0) in self.data.qvel_mut().iter_mut().zip(&self.init_qvel) {
-            *v = v0 + if gaussian_qvel {
-                scale * self.rng.sample::<f64, _>(StandardNormal)
-            } else {
-                self.rng.random_range(-scale..scale)
-            };
+            *v = v0 + if gaussian_qvel { scale * self.rng.sample::<f64, _>(StandardNormal) } else { self.rng.random_range(-scale..scale) };
         }
         self.begin_episode();
         &self.obs

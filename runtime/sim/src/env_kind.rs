@@ -175,7 +175,9 @@ impl fmt::Display for EnvKind {
 
 /// A name that is none of the tasks.
 #[derive(Debug, thiserror::Error)]
-#[error("unknown environment `{0}`: expected hopper, halfcheetah or walker2d (or a D4RL task name such as hopper-medium-v2), or a Maze2D task: maze2d-umaze, maze2d-medium or maze2d-large, -dense for the dense reward")]
+#[error(
+    "unknown environment `{0}`: expected hopper, halfcheetah or walker2d (or a D4RL task name such as hopper-medium-v2), or a Maze2D task: maze2d-umaze, maze2d-medium or maze2d-large, -dense for the dense reward"
+)]
 pub struct UnknownEnv(pub String);
 
 impl FromStr for EnvKind {

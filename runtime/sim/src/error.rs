@@ -27,6 +27,8 @@ pub enum SimError {
     StateNotFinite { env: &'static str, index: usize },
     #[error("{env}: step after the episode ended; call reset first")]
     EpisodeOver { env: &'static str },
-    #[error("unknown D4RL task `{0}` for scoring: expected hopper-*-v2, halfcheetah-*-v2, walker2d-*-v2, maze2d-{{umaze,medium,large}}[-dense]-v1 or pen-{{human,cloned}}-v0/v1")]
+    #[error(
+        "unknown D4RL task `{0}` for scoring: expected hopper-*-v2, halfcheetah-*-v2, walker2d-*-v2, maze2d-{{umaze,medium,large}}[-dense]-v1 or pen-{{human,cloned}}-v0/v1"
+    )]
     UnknownTask(String),
 }

@@ -3,11 +3,11 @@
 
 use std::time::Instant;
 
+use crate::SimError;
 use crate::env::Env;
 use crate::latency::LatencySummary;
 use crate::policy::{Policy, PolicyError};
 use crate::score;
-use crate::SimError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
@@ -98,7 +98,8 @@ impl TraceCsv {
     pub fn new(kind: crate::EnvKind) -> TraceCsv {
         let obs = (0..kind.obs_dim()).map(|i| format!("obs_{i}"));
         let act = (0..kind.act_dim()).map(|i| format!("action_{i}"));
-        let cols: Vec<String> = ["episode".into(), "step".into()].into_iter().chain(obs).chain(act).chain(["reward".into(), "terminated".into(), "act_ns".into()]).collect();
+        let cols: Vec<String> =
+            ["episode".into(), "step".into()].into_iter().chain(obs).chain(act).chain(["reward".into(), "terminated".into(), "act_ns".into()]).collect();
         TraceCsv { text: cols.join(",") + "\n" }
     }
 

@@ -17,8 +17,8 @@ pub mod score;
 pub mod signals;
 pub mod stdout;
 
-pub use env::{Env, Step, MAX_EPISODE_STEPS};
+pub use env::{Env, MAX_EPISODE_STEPS, Step};
 pub use env_kind::{EnvKind, Healthy};
 pub use error::SimError;
-pub use eval::{evaluate, EvalReport};
+pub use eval::{EvalReport, evaluate};
 pub use policy::Policy;

@@ -98,7 +98,8 @@ impl Maze {
     /// order, then the goal cell (D4RL's `empty_and_goal_locations`).
     pub fn start_cells(self) -> Vec<(usize, usize)> {
         let (h, w) = self.shape();
-        let mut cells: Vec<(usize, usize)> = (0..h).flat_map(|r| (0..w).map(move |c| (r, c))).filter(|&(r, c)| self.tile(r as i64, c as i64) == Tile::Empty).collect();
+        let mut cells: Vec<(usize, usize)> =
+            (0..h).flat_map(|r| (0..w).map(move |c| (r, c))).filter(|&(r, c)| self.tile(r as i64, c as i64) == Tile::Empty).collect();
         cells.push(self.goal());
         cells
     }
@@ -120,7 +121,8 @@ impl Maze {
         for r in 0..h {
             for c in 0..w {
                 if self.tile(r as i64, c as i64) == Tile::Wall {
-                    walls += &format!("    <geom conaffinity=\"1\" type=\"box\" name=\"wall_{r}_{c}\" pos=\"{}.0 {}.0 0\" size=\"0.5 0.5 0.2\"/>\n", r + 1, c + 1);
+                    walls +=
+                        &format!("    <geom conaffinity=\"1\" type=\"box\" name=\"wall_{r}_{c}\" pos=\"{}.0 {}.0 0\" size=\"0.5 0.5 0.2\"/>\n", r + 1, c + 1);
                 }
             }
         }
@@ -242,7 +244,8 @@ impl MazeEnv {
         let model = MjModel::from_xml_string(&task.maze.mjcf()).map_err(|e| SimError::Mujoco(format!("{task}'s generated MJCF: {e}")))?;
         let data = MjData::try_new(Arc::new(model)).map_err(|e| SimError::Mujoco(e.to_string()))?;
         let (r, c) = task.maze.goal();
-        let mut env = MazeEnv { task, data, rng: ChaCha8Rng::seed_from_u64(seed), target: [r as f64, c as f64], obs: [0.0; 4], t: 0, limit, episode_over: true };
+        let mut env =
+            MazeEnv { task, data, rng: ChaCha8Rng::seed_from_u64(seed), target: [r as f64, c as f64], obs: [0.0; 4], t: 0, limit, episode_over: true };
         env.reset();
         Ok(env)
     }

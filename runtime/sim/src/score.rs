@@ -48,9 +48,7 @@ pub fn ref_returns(task: &str) -> Result<RefReturns, SimError> {
         "maze2d-medium-dense-v1" => Ok(refs(44.264742, 297.4552547777125)),
         "maze2d-large-v1" => Ok(refs(6.7, 273.99)),
         "maze2d-large-dense-v1" => Ok(refs(30.569041, 303.4857382709002)),
-        "pen-human-v0" | "pen-human-v1" | "pen-cloned-v0" | "pen-cloned-v1" => {
-            Ok(refs(96.262799, 3076.8331017826877))
-        }
+        "pen-human-v0" | "pen-human-v1" | "pen-cloned-v0" | "pen-cloned-v1" => Ok(refs(96.262799, 3076.8331017826877)),
         _ => Err(unknown()),
     }
 }

@@ -63,7 +63,8 @@ fn trace_has_one_row_per_control_step_and_adds_up_to_the_returns() {
 #[test]
 fn a_full_standard_output_is_an_error_not_a_panic() {
     let full = std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_ilq-eval")).args(["--policy", "zero", "--env", "hopper", "--episodes", "1", "--json"]).stdout(full).output().unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_ilq-eval")).args(["--policy", "zero", "--env", "hopper", "--episodes", "1", "--json"]).stdout(full).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert_eq!(out.status.code(), Some(1), "{stderr}");
@@ -99,7 +100,8 @@ fn published_ilq_policies_score_what_their_runs_logged_in_both_formats() {
             continue;
         }
         let task = path.file_stem().unwrap().to_str().unwrap().to_string();
-        let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(root.join(format!("results/runs/{task}/ilq-seed0/summary.json"))).unwrap()).unwrap();
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(root.join(format!("results/runs/{task}/ilq-seed0/summary.json"))).unwrap()).unwrap();
         let logged = summary["eval_scores"].as_array().unwrap().last().unwrap().as_f64().unwrap();
         let seed = summary["eval_seed"].to_string();
         for (file, backend) in [(path.clone(), "runtime"), (path.with_extension("onnx"), "onnx")] {
@@ -110,7 +112,11 @@ fn published_ilq_policies_score_what_their_runs_logged_in_both_formats() {
             assert!((score - logged).abs() < 1.0, "{task}: ilq-eval --backend {backend} scores {score}, the run logged {logged}");
             assert!(score > 1.0, "{task} {backend}: score {score}");
             let steps = summary["steps"].to_string();
-            assert_eq!((v["metadata"]["algorithm"].as_str(), v["metadata"]["step"].as_str()), (Some("ilq"), Some(steps.as_str())), "{task} {backend}: what ilq-eval says it ran");
+            assert_eq!(
+                (v["metadata"]["algorithm"].as_str(), v["metadata"]["step"].as_str()),
+                (Some("ilq"), Some(steps.as_str())),
+                "{task} {backend}: what ilq-eval says it ran"
+            );
         }
         checked += 1;
     }
@@ -133,16 +139,19 @@ fn bad_arguments_are_refused_clearly() {
     // Each of these used to be accepted silently, or refused with a misleading message.
     assert_refused(&["--policy", "random", "--env", "hopper-bogus-v9"], "unknown environment `hopper-bogus-v9`");
     let models = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models");
-    assert_refused(&["--policy", &format!("{models}/halfcheetah-expert"), "--env", "walker2d"], "was exported for `halfcheetah` (the `env` of its metadata), not --env walker2d");
-    assert_refused(&["--policy", &format!("{models}/hopper-expert.onnx"), "--env", "hopper"], "is a .onnx file, and --backend runtime runs .safetensors files: pass --backend onnx");
+    assert_refused(
+        &["--policy", &format!("{models}/halfcheetah-expert"), "--env", "walker2d"],
+        "was exported for `halfcheetah` (the `env` of its metadata), not --env walker2d",
+    );
+    assert_refused(
+        &["--policy", &format!("{models}/hopper-expert.onnx"), "--env", "hopper"],
+        "is a .onnx file, and --backend runtime runs .safetensors files: pass --backend onnx",
+    );
     for n in ["0", "-1", "two"] {
         let out = ilq_eval(&["--policy", "zero", "--env", "hopper", "--episodes", n]);
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "--episodes {n}: {stderr}");
         assert!(stderr.contains(&format!("expected a whole number of episodes, at least 1 (got `{n}`)")), "{stderr}");
     }
-    assert_refused(
-        &["--policy", "zero", "--env", "walker2d", "--mjcf-dir", "/nonexistent"],
-        "MJCF file /nonexistent/walker2d.xml does not exist",
-    );
+    assert_refused(&["--policy", "zero", "--env", "walker2d", "--mjcf-dir", "/nonexistent"], "MJCF file /nonexistent/walker2d.xml does not exist");
 }

@@ -2,7 +2,7 @@
 //! that can fall, and the refusal of bad input.
 
 use ilq_sim::env::default_mjcf_dir;
-use ilq_sim::{Env, EnvKind, SimError, MAX_EPISODE_STEPS};
+use ilq_sim::{Env, EnvKind, MAX_EPISODE_STEPS, SimError};
 
 fn rollout(kind: EnvKind, seed: u64, steps: usize) -> Vec<f64> {
     let mut env = Env::new(kind, &default_mjcf_dir(), seed).unwrap();
@@ -114,7 +114,12 @@ fn unknown_env_names_are_refused() {
         let e = Env::from_name(name, 0).err().expect(name);
         assert!(e.to_string().starts_with(&format!("unknown environment `{name}`")), "{e}");
     }
-    for (name, kind) in [("hopper-medium-replay-v2", EnvKind::Hopper), ("walker2d-expert", EnvKind::Walker2d), ("halfcheetah-random-v0", EnvKind::HalfCheetah), ("hopper", EnvKind::Hopper)] {
+    for (name, kind) in [
+        ("hopper-medium-replay-v2", EnvKind::Hopper),
+        ("walker2d-expert", EnvKind::Walker2d),
+        ("halfcheetah-random-v0", EnvKind::HalfCheetah),
+        ("hopper", EnvKind::Hopper),
+    ] {
         assert_eq!(name.parse::<EnvKind>().unwrap(), kind, "{name}");
     }
 }

@@ -4,7 +4,7 @@
 //! actions along the way to the goal.
 
 use ilq_sim::maze::{Maze, MazeEnv, MazeReward, MazeTask};
-use ilq_sim::maze_expert::{plan, WaypointController};
+use ilq_sim::maze_expert::{WaypointController, plan};
 use serde::Deserialize;
 
 #[derive(Deserialize)]
@@ -99,7 +99,9 @@ fn the_plan_is_d4rls_waypoints_without_jitter() {
 
 #[test]
 fn maze_tasks_name_resets_and_rewards_as_d4rl() {
-    for (name, maze, reward, steps) in [("maze2d-umaze-v1", Maze::Umaze, MazeReward::Sparse, 300), ("maze2d-large-dense-v1", Maze::Large, MazeReward::Dense, 800)] {
+    for (name, maze, reward, steps) in
+        [("maze2d-umaze-v1", Maze::Umaze, MazeReward::Sparse, 300), ("maze2d-large-dense-v1", Maze::Large, MazeReward::Dense, 800)]
+    {
         let ilq_sim::EnvKind::Maze2d(task) = name.parse().unwrap() else { panic!("{name} is a maze") };
         assert_eq!((task, task.d4rl_name(), maze.max_episode_steps()), (MazeTask { maze, reward }, name, steps));
         assert!(ilq_sim::score::ref_returns(task.d4rl_name()).is_ok(), "{name} has reference returns");

@@ -6,7 +6,7 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use crate::algos::learner::{load_optimizers, load_stores, save_parts};
-use crate::algos::nets::{without_weight_grads, GaussianActor, Mlp, Target};
+use crate::algos::nets::{GaussianActor, Mlp, Target, without_weight_grads};
 use crate::algos::optim::Adam;
 use crate::checkpoint::{CheckpointError, Tensors};
 use crate::rng::TrainRng;
@@ -125,7 +125,11 @@ impl ActorCritic {
 
     pub fn load_state(&mut self, t: &Tensors, optimizer_steps: &[i64]) -> Result<(), CheckpointError> {
         load_stores(t, &self.stores())?;
-        load_optimizers(t, &mut [("adam_actor", &mut self.actor_opt), ("adam_critic", &mut self.critic_opt), ("adam_alpha", &mut self.alpha_opt)], optimizer_steps)
+        load_optimizers(
+            t,
+            &mut [("adam_actor", &mut self.actor_opt), ("adam_critic", &mut self.critic_opt), ("adam_alpha", &mut self.alpha_opt)],
+            optimizer_steps,
+        )
     }
 
     #[cfg(test)]

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::algos::learner::{first_failure, learning_rates, widths, load_optimizers, load_stores, save_parts, Learner, RunConfig};
+use crate::algos::learner::{Learner, RunConfig, first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths};
 use crate::algos::nets::Mlp;
 use crate::algos::optim::Adam;
 use crate::algos::sac::Batch;
@@ -36,11 +36,7 @@ impl Default for BcConfig {
 
 impl BcConfig {
     pub fn validate(&self) -> Result<(), String> {
-        first_failure([
-            widths(&self.hidden),
-            learning_rates(&[("lr", self.lr)]),
-            (self.batch_size >= 1, "batch_size = 0: expected at least 1".to_string()),
-        ])
+        first_failure([widths(&self.hidden), learning_rates(&[("lr", self.lr)]), (self.batch_size >= 1, "batch_size = 0: expected at least 1".to_string())])
     }
 }
 

@@ -14,9 +14,9 @@
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use crate::algos::actor_critic::{q, twin_mse, ActorCritic};
-use crate::algos::learner::{cosine_factor, first_failure, learning_rates, widths, Learner, RunConfig};
-use crate::algos::nets::{frozen, Precision};
+use crate::algos::actor_critic::{ActorCritic, q, twin_mse};
+use crate::algos::learner::{Learner, RunConfig, cosine_factor, first_failure, learning_rates, widths};
+use crate::algos::nets::{Precision, frozen};
 use crate::algos::sac::Batch;
 use crate::checkpoint::{CheckpointError, Tensors};
 use crate::pretrain::diffusion::{DiffusionBehavior, DiffusionConfig};
@@ -305,7 +305,16 @@ impl Ilq {
     /// `healthy` is the env's termination test for imagined states (`None`: never terminates).
     // Each argument is one of Algorithm 1's inputs; a struct of them would only rename them.
     #[allow(clippy::too_many_arguments)]
-    pub fn targets(&self, b: &Batch, idx: &Tensor, behavior: &Behavior, dynamics: &Dynamics, healthy: Option<Healthy>, precision: Precision, rng: &mut TrainRng) -> Targets {
+    pub fn targets(
+        &self,
+        b: &Batch,
+        idx: &Tensor,
+        behavior: &Behavior,
+        dynamics: &Dynamics,
+        healthy: Option<Healthy>,
+        precision: Precision,
+        rng: &mut TrainRng,
+    ) -> Targets {
         let n = b.obs.size()[0];
         let alpha_v = if self.cfg.entropy_backup { self.alpha().double_value(&[0]) } else { 0.0 };
         let (cfg, ac) = (&self.cfg, &self.ac);
@@ -339,7 +348,16 @@ impl Ilq {
 
     /// One iteration of Algorithm 1 (lines 7-12) on the minibatch `b` of dataset rows `idx`.
     #[allow(clippy::too_many_arguments)]
-    pub fn update(&mut self, step: usize, b: &Batch, idx: &Tensor, behavior: &Behavior, dynamics: &Dynamics, healthy: Option<Healthy>, rng: &mut TrainRng) -> IlqStats {
+    pub fn update(
+        &mut self,
+        step: usize,
+        b: &Batch,
+        idx: &Tensor,
+        behavior: &Behavior,
+        dynamics: &Dynamics,
+        healthy: Option<Healthy>,
+        rng: &mut TrainRng,
+    ) -> IlqStats {
         self.schedule(step);
         let alpha = self.alpha();
         let Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood } = self.targets(b, idx, behavior, dynamics, healthy, self.precision, rng);
@@ -563,7 +581,13 @@ mod tests {
         tch::set_num_threads(1);
         let (o, a, n) = (3, 2, 16);
         let mut rng = TrainRng::new(1);
-        let b = Batch { obs: rng.normal(&[n, o], Device::Cpu), act: rng.uniform(&[n, a], -1.0, 1.0, Device::Cpu), rew: rng.normal(&[n], Device::Cpu), next_obs: rng.normal(&[n, o], Device::Cpu), done: Tensor::zeros([n], (Kind::Float, Device::Cpu)) };
+        let b = Batch {
+            obs: rng.normal(&[n, o], Device::Cpu),
+            act: rng.uniform(&[n, a], -1.0, 1.0, Device::Cpu),
+            rew: rng.normal(&[n], Device::Cpu),
+            next_obs: rng.normal(&[n, o], Device::Cpu),
+            done: Tensor::zeros([n], (Kind::Float, Device::Cpu)),
+        };
         let behavior = Behavior::Stored(rng.uniform(&[n, 4, a], -1.0, 1.0, Device::Cpu));
         let idx = Tensor::arange(n, (Kind::Int64, Device::Cpu));
         let dynamics = Dynamics::new(DynamicsConfig { members: 3, elites: 2, hidden: 8, hidden_layers: 1, ..Default::default() }, o, a, Device::Cpu);

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context};
+use anyhow::{Context, bail};
 use tch::Device;
 
 use crate::algos::algo::AlgoConfig;
@@ -39,7 +39,8 @@ impl IlqRunDir {
     pub fn dynamics(&self, device: Device) -> anyhow::Result<Dynamics> {
         let (o, a) = self.dims();
         let mut d = Dynamics::new(self.cfg.dynamics.clone(), o, a, device);
-        d.load(&self.dir.join("pretrained/dynamics.safetensors")).with_context(|| format!("{}: the dynamics stage is not trained yet or not readable", self.dir.display()))?;
+        d.load(&self.dir.join("pretrained/dynamics.safetensors"))
+            .with_context(|| format!("{}: the dynamics stage is not trained yet or not readable", self.dir.display()))?;
         Ok(d)
     }
 
@@ -53,7 +54,8 @@ impl IlqRunDir {
     pub fn diffusion(&self, device: Device) -> anyhow::Result<DiffusionBehavior> {
         let (o, a) = self.dims();
         let mut d = DiffusionBehavior::new(self.cfg.diffusion.clone(), o, a, device);
-        d.load(&self.dir.join("pretrained/diffusion.safetensors")).with_context(|| format!("{}: the diffusion stage is not trained yet or not readable", self.dir.display()))?;
+        d.load(&self.dir.join("pretrained/diffusion.safetensors"))
+            .with_context(|| format!("{}: the diffusion stage is not trained yet or not readable", self.dir.display()))?;
         Ok(d)
     }
 

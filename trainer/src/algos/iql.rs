@@ -10,7 +10,7 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use crate::algos::actor_critic::{q, twin_mse};
-use crate::algos::learner::{cosine_factor, first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths, Learner, RunConfig};
+use crate::algos::learner::{Learner, RunConfig, cosine_factor, first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths};
 use crate::algos::nets::{Mlp, Target};
 use crate::algos::optim::Adam;
 use crate::algos::sac::Batch;
@@ -286,7 +286,13 @@ mod tests {
         let (mut lo, mut hi) = (-10.0f64, 10.0f64);
         for _ in 0..60 {
             let m = (lo + hi) / 2.0;
-            let g: f64 = qs.iter().map(|&x| { let u = x as f64 - m; if u > 0.0 { 0.9 * u } else { 0.1 * u } }).sum();
+            let g: f64 = qs
+                .iter()
+                .map(|&x| {
+                    let u = x as f64 - m;
+                    if u > 0.0 { 0.9 * u } else { 0.1 * u }
+                })
+                .sum();
             if g > 0.0 { lo = m } else { hi = m }
         }
         assert!((v - lo).abs() < 1e-3, "V {v} vs expectile {lo}");

@@ -3,8 +3,8 @@
 //! them is `algo.rs`.
 
 use serde::{Deserialize, Serialize};
-use tch::nn::VarStore;
 use tch::Tensor;
+use tch::nn::VarStore;
 
 use crate::algos::optim::Adam;
 use crate::algos::sac::Batch;
@@ -38,7 +38,10 @@ impl RunConfig {
             (self.steps >= 1, "run.steps = 0: expected at least 1 gradient step".to_string()),
             (self.eval_every >= 1, "run.eval_every = 0: expected at least 1".to_string()),
             (self.eval_episodes >= 1, "run.eval_episodes = 0: expected at least 1 episode".to_string()),
-            (self.checkpoint_minutes >= 0.0 && self.checkpoint_minutes.is_finite(), format!("run.checkpoint_minutes = {}: expected a finite number of minutes, 0 or more", self.checkpoint_minutes)),
+            (
+                self.checkpoint_minutes >= 0.0 && self.checkpoint_minutes.is_finite(),
+                format!("run.checkpoint_minutes = {}: expected a finite number of minutes, 0 or more", self.checkpoint_minutes),
+            ),
         ])
     }
 }

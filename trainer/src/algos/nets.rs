@@ -226,8 +226,8 @@ impl GaussianActor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::nn::VarStore;
     use tch::Device;
+    use tch::nn::VarStore;
 
     #[test]
     fn ensemble_members_are_independent_mlps() {

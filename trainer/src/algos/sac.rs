@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use crate::algos::actor_critic::{q, twin_mse, ActorCritic};
+use crate::algos::actor_critic::{ActorCritic, q, twin_mse};
 use crate::rng::TrainRng;
 
 /// Every SAC hyperparameter, with rlkit's defaults as D4RL used them.
@@ -31,16 +31,7 @@ pub struct SacConfig {
 
 impl Default for SacConfig {
     fn default() -> Self {
-        SacConfig {
-            hidden: vec![256, 256],
-            actor_lr: 3e-4,
-            critic_lr: 3e-4,
-            alpha_lr: 3e-4,
-            gamma: 0.99,
-            tau: 5e-3,
-            batch_size: 256,
-            target_entropy: None,
-        }
+        SacConfig { hidden: vec![256, 256], actor_lr: 3e-4, critic_lr: 3e-4, alpha_lr: 3e-4, gamma: 0.99, tau: 5e-3, batch_size: 256, target_entropy: None }
     }
 }
 

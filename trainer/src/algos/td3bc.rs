@@ -7,8 +7,8 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use crate::algos::actor_critic::{q, twin_mse};
-use crate::algos::learner::{first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths, Learner, RunConfig};
-use crate::algos::nets::{without_weight_grads, Mlp, Target};
+use crate::algos::learner::{Learner, RunConfig, first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths};
+use crate::algos::nets::{Mlp, Target, without_weight_grads};
 use crate::algos::optim::Adam;
 use crate::algos::sac::Batch;
 use crate::checkpoint::{CheckpointError, Tensors};
@@ -234,7 +234,13 @@ mod tests {
         for step in 0..400 {
             let obs = rng.uniform(&[128, 2], -1.0, 1.0, Device::Cpu);
             let act = obs.narrow(1, 0, 1) * 0.5;
-            let b = Batch { rew: Tensor::zeros([128], (Kind::Float, Device::Cpu)), done: Tensor::zeros([128], (Kind::Float, Device::Cpu)), next_obs: obs.shallow_clone(), obs, act };
+            let b = Batch {
+                rew: Tensor::zeros([128], (Kind::Float, Device::Cpu)),
+                done: Tensor::zeros([128], (Kind::Float, Device::Cpu)),
+                next_obs: obs.shallow_clone(),
+                obs,
+                act,
+            };
             t.update(step, &b, &mut rng);
         }
         let s = Tensor::from_slice(&[0.8f32, 0.0, -0.6, 0.3]).reshape([2, 2]);

@@ -115,7 +115,15 @@ mod tests {
 
     fn fitted(t: &Transitions) -> Dynamics {
         tch::manual_seed(3);
-        let cfg = DynamicsConfig { members: 3, elites: 2, hidden: 64, hidden_layers: 2, max_epochs: 30, weight_decay: vec![2.5e-5, 5e-5, 1e-4], ..Default::default() };
+        let cfg = DynamicsConfig {
+            members: 3,
+            elites: 2,
+            hidden: 64,
+            hidden_layers: 2,
+            max_epochs: 30,
+            weight_decay: vec![2.5e-5, 5e-5, 1e-4],
+            ..Default::default()
+        };
         let mut model = Dynamics::new(cfg, 11, 3, Device::Cpu);
         model.train(t, &mut TrainRng::new(4), false, None).unwrap();
         model

@@ -8,9 +8,9 @@ use anyhow::bail;
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
-use crate::algos::ilq::{img_binds, Behavior, Targets};
+use crate::algos::ilq::{Behavior, Targets, img_binds};
 use crate::algos::ilq_run::IlqRunDir;
-use crate::algos::nets::{frozen, Precision};
+use crate::algos::nets::{Precision, frozen};
 use crate::rng::TrainRng;
 use crate::run::train::Data;
 

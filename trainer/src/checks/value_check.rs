@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Context};
+use anyhow::{Context, bail};
 use serde::Serialize;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
@@ -124,11 +124,13 @@ fn check_trace(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Res
     let act = Tensor::from_slice(&trace.act).view([n, a as i64]).to_kind(Kind::Float);
     // IQL's critics learn rewards scaled by 1000 / (max - min episode return) of the data.
     let scale = if cfg.scale_rewards() {
-        crate::algos::iql::dataset_reward_scale(&crate::data::dataset::D4rlData::read(&origin.dataset, Some(origin.env))?).map_err(|e| anyhow::anyhow!("{}: {e}", origin.dataset.display()))?
+        crate::algos::iql::dataset_reward_scale(&crate::data::dataset::D4rlData::read(&origin.dataset, Some(origin.env))?)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", origin.dataset.display()))?
     } else {
         1.0
     };
-    let min_q = |obs: &Tensor, act: &Tensor| tch::no_grad(|| crate::algos::actor_critic::q(&net, obs, act).amin(&[0i64][..], false).to_kind(Kind::Double) / scale);
+    let min_q =
+        |obs: &Tensor, act: &Tensor| tch::no_grad(|| crate::algos::actor_critic::q(&net, obs, act).amin(&[0i64][..], false).to_kind(Kind::Double) / scale);
     let q = Vec::<f64>::try_from(min_q(&obs, &act))?;
     let random = TrainRng::new(0).uniform(&[RANDOM_ACTIONS, n, a as i64], -1.0, 1.0, Device::Cpu);
     let q_random_mean = min_q(&obs.unsqueeze(0).expand([RANDOM_ACTIONS, n, o as i64], false), &random).mean(Kind::Double).double_value(&[]);
@@ -178,7 +180,12 @@ fn dynamics_errors(run: &crate::algos::ilq_run::IlqRunDir, trace: &Trace) -> any
     let trace_mse = (dynamics.elite_mean(&s, &act) - target.unsqueeze(0)).square().mean(Kind::Double).double_value(&[]);
     let report = run.dynamics_report()?;
     let holdout: Vec<f64> = dynamics.elites.iter().filter_map(|&e| report.holdout_mse.get(e as usize).copied()).collect();
-    anyhow::ensure!(holdout.len() == dynamics.elites.len(), "{}: pretrained/dynamics.json has no holdout_mse for every elite {:?}", run.dir.display(), dynamics.elites);
+    anyhow::ensure!(
+        holdout.len() == dynamics.elites.len(),
+        "{}: pretrained/dynamics.json has no holdout_mse for every elite {:?}",
+        run.dir.display(),
+        dynamics.elites
+    );
     Ok((trace_mse, holdout.iter().sum::<f64>() / holdout.len() as f64))
 }
 

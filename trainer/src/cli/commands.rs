@@ -28,13 +28,18 @@ pub fn behavior_cmd(cmd: BehaviorCommand) -> anyhow::Result<()> {
             }
             let cfg = BehaviorConfig { total_steps: steps, checkpoint_every, learning_starts, ..BehaviorConfig::new(kind, seed) };
             let mjcf = ilq_sim::env::default_mjcf_dir();
-            behavior::train(&out, &cfg, &mjcf, system::default_device(), !quiet)
-                .with_context(|| format!("behavior training in {}", out.display()))
+            behavior::train(&out, &cfg, &mjcf, system::default_device(), !quiet).with_context(|| format!("behavior training in {}", out.display()))
         }
         BehaviorCommand::Levels { dir, json } => {
             let lv = collect::levels(&dir)?;
             for (name, c) in [("medium", &lv.medium), ("expert", &lv.expert)] {
-                ilq_sim::say!("{name:>6}: step {:>7}, eval return {:.1} ± {:.1}, D4RL score {:.1}", c.step, c.eval_return_mean, c.eval_return_std, c.eval_score_mean);
+                ilq_sim::say!(
+                    "{name:>6}: step {:>7}, eval return {:.1} ± {:.1}, D4RL score {:.1}",
+                    c.step,
+                    c.eval_return_mean,
+                    c.eval_return_std,
+                    c.eval_score_mean
+                );
             }
             if json {
                 ilq_sim::say!("{}", serde_json::json!({"medium": lv.medium, "expert": lv.expert}));
@@ -44,7 +49,15 @@ pub fn behavior_cmd(cmd: BehaviorCommand) -> anyhow::Result<()> {
     }
 }
 
-pub fn collect_cmd(env: String, level: String, out: PathBuf, transitions: Option<usize>, seed: u64, behavior: Option<PathBuf>, quiet: bool) -> anyhow::Result<()> {
+pub fn collect_cmd(
+    env: String,
+    level: String,
+    out: PathBuf,
+    transitions: Option<usize>,
+    seed: u64,
+    behavior: Option<PathBuf>,
+    quiet: bool,
+) -> anyhow::Result<()> {
     let kind: EnvKind = env.parse()?;
     if transitions == Some(0) {
         anyhow::bail!("--transitions must be at least 1");
@@ -67,12 +80,25 @@ pub fn collect_cmd(env: String, level: String, out: PathBuf, transitions: Option
     let s = data.summary(&out, kind);
     ilq_sim::say!(
         "{}: {} transitions, {} episodes, return {:.1} ± {:.1}, D4RL score {:.1}, {:.0} steps/s",
-        out.display(), s.rows, s.episodes, s.return_mean, s.return_std, s.score_mean, s.rows as f64 / secs
+        out.display(),
+        s.rows,
+        s.episodes,
+        s.return_mean,
+        s.return_std,
+        s.score_mean,
+        s.rows as f64 / secs
     );
     Ok(())
 }
 
-pub fn collect_locomotion(kind: EnvKind, level: Level, transitions: Option<usize>, seed: u64, behavior: Option<PathBuf>, quiet: bool) -> anyhow::Result<crate::data::dataset::D4rlData> {
+pub fn collect_locomotion(
+    kind: EnvKind,
+    level: Level,
+    transitions: Option<usize>,
+    seed: u64,
+    behavior: Option<PathBuf>,
+    quiet: bool,
+) -> anyhow::Result<crate::data::dataset::D4rlData> {
     let req = CollectRequest {
         env: kind,
         level,
@@ -103,15 +129,34 @@ pub fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
             (dataset.expect("clap requires --dataset"), env, cfg, seed.unwrap_or(0), out.expect("clap requires --out"))
         }
     };
-    let req = TrainRequest { dataset, env, config: cfg, seed, out, mjcf_dir: ilq_sim::env::default_mjcf_dir(), device: system::default_device(), progress: !quiet, stop_after, pretrained_cache: if no_pretrained_cache { None } else { pretrained_cache.or_else(stage_cache::default_shared_root) } };
+    let req = TrainRequest {
+        dataset,
+        env,
+        config: cfg,
+        seed,
+        out,
+        mjcf_dir: ilq_sim::env::default_mjcf_dir(),
+        device: system::default_device(),
+        progress: !quiet,
+        stop_after,
+        pretrained_cache: if no_pretrained_cache { None } else { pretrained_cache.or_else(stage_cache::default_shared_root) },
+    };
     let score = crate::run::train::train(&req).with_context(|| format!("training in {}", req.out.display()))?;
     ilq_sim::say!("{}: final D4RL score (mean of the last 10 evaluations) {score:.1}", req.out.display());
     Ok(())
 }
 
-pub fn report_cmd(runs: &std::path::Path, paper: &std::path::Path, out: &std::path::Path, plots: &std::path::Path, diagnosis: &[String], steps: usize) -> anyhow::Result<()> {
+pub fn report_cmd(
+    runs: &std::path::Path,
+    paper: &std::path::Path,
+    out: &std::path::Path,
+    plots: &std::path::Path,
+    diagnosis: &[String],
+    steps: usize,
+) -> anyhow::Result<()> {
     use crate::run::report;
-    let md = if diagnosis.is_empty() { report::report(runs, &report::read_paper_scores(paper)?, plots)? } else { report::diagnosis(runs, diagnosis, steps, plots)? };
+    let md =
+        if diagnosis.is_empty() { report::report(runs, &report::read_paper_scores(paper)?, plots)? } else { report::diagnosis(runs, diagnosis, steps, plots)? };
     report::splice(out, &md)?;
     ilq_sim::say!("{}: table of the runs under {}; curves in {}", out.display(), runs.display(), plots.display());
     Ok(())
@@ -137,7 +182,15 @@ pub fn export_cmd(checkpoint: Option<&std::path::Path>, policy: Option<&std::pat
     let (st, onnx) = policy.write(out)?;
     let hidden: Vec<usize> = policy.layers[..policy.layers.len() - 1].iter().map(|l| l.3).collect();
     let size = std::fs::metadata(&st).with_context(|| format!("{}", st.display()))?.len();
-    ilq_sim::say!("{} ({} -> {hidden:?} -> {}, {} weights, {size} bytes): {} and {}", source.display(), policy.obs_dim(), policy.act_dim(), weights.name(), st.display(), onnx.display());
+    ilq_sim::say!(
+        "{} ({} -> {hidden:?} -> {}, {} weights, {size} bytes): {} and {}",
+        source.display(),
+        policy.obs_dim(),
+        policy.act_dim(),
+        weights.name(),
+        st.display(),
+        onnx.display()
+    );
     Ok(())
 }
 
@@ -174,9 +227,9 @@ pub fn bench_cmd(prefix: &std::path::Path, env: Option<String>, rounds: usize, c
 pub fn read_dataset(file: &std::path::Path, env: Option<String>) -> anyhow::Result<(D4rlData, EnvKind)> {
     let env: Option<EnvKind> = env.map(|e| e.parse()).transpose()?;
     let data = D4rlData::read(file, env)?;
-    let kind = env.or_else(|| data.infer_env(file)).with_context(|| {
-        format!("{}: cannot tell hopper, halfcheetah or walker2d apart from the data; pass --env", file.display())
-    })?;
+    let kind = env
+        .or_else(|| data.infer_env(file))
+        .with_context(|| format!("{}: cannot tell hopper, halfcheetah or walker2d apart from the data; pass --env", file.display()))?;
     data.check_env(file, kind)?;
     Ok((data, kind))
 }
@@ -206,7 +259,12 @@ pub fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
             let c = coverage::coverage(&data.observations, &t, quantile);
             let pct = |x: f64| 100.0 * x;
             ilq_sim::say!("{} against {} ({kind}): {} steps in {} episodes", trace.display(), file.display(), c.steps, c.first_outside.len());
-            ilq_sim::say!("  outside the data's [{:.1}%, {:.1}%] range in some dimension: {:.1}% of the steps", pct(quantile), pct(1.0 - quantile), pct(c.outside_any));
+            ilq_sim::say!(
+                "  outside the data's [{:.1}%, {:.1}%] range in some dimension: {:.1}% of the steps",
+                pct(quantile),
+                pct(1.0 - quantile),
+                pct(c.outside_any)
+            );
             for (d, ((lo, hi), out)) in c.lo.iter().zip(&c.hi).zip(&c.outside).enumerate() {
                 ilq_sim::say!("  obs_{d:<2} range [{lo:>9.3}, {hi:>9.3}]  outside {:>5.1}%", pct(*out));
             }
@@ -223,7 +281,14 @@ pub fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
             let sha256 = crate::pretrain::stage_cache::sha256_file(&file).with_context(|| format!("{}", file.display()))?;
             ilq_sim::say!("{} ({})", s.file, s.env);
             ilq_sim::say!("  sha256 {sha256} (runs record it in run.json)");
-            ilq_sim::say!("  rows {}, q-learning transitions {}, episodes {} ({} terminals, {} timeouts)", s.rows, s.transitions, s.episodes, s.terminals, s.timeouts);
+            ilq_sim::say!(
+                "  rows {}, q-learning transitions {}, episodes {} ({} terminals, {} timeouts)",
+                s.rows,
+                s.transitions,
+                s.episodes,
+                s.terminals,
+                s.timeouts
+            );
             ilq_sim::say!("  episode return {:.1} ± {:.1} (min {:.1}, max {:.1})", s.return_mean, s.return_std, s.return_min, s.return_max);
             ilq_sim::say!("  D4RL normalized score {:.1} ± {:.1}", s.score_mean, s.score_std);
             match s.next_observations_mismatches {
@@ -256,7 +321,12 @@ pub fn value_check_cmd(run: &std::path::Path, trace: &std::path::Path, json: boo
     if let (Some(q), Some(g)) = (v.q_last, v.return_last) {
         ilq_sim::say!("  last steps before a fall: Q {q:.1}, discounted return {g:.1} (Q - return {:+.1})", q - g);
     }
-    ilq_sim::say!("  Q at {} uniform random actions per step: {:.1} (the policy's {:+.1} above)", crate::checks::value_check::RANDOM_ACTIONS, v.q_random_mean, v.q_mean - v.q_random_mean);
+    ilq_sim::say!(
+        "  Q at {} uniform random actions per step: {:.1} (the policy's {:+.1} above)",
+        crate::checks::value_check::RANDOM_ACTIONS,
+        v.q_random_mean,
+        v.q_mean - v.q_random_mean
+    );
     if let (Some(t), Some(h)) = (v.dynamics_trace_mse, v.dynamics_holdout_mse) {
         ilq_sim::say!("  dynamics elites' MSE of (reward, state change): {t:.5} on the trace's steps, {h:.5} on the dataset's holdout");
     }
@@ -280,14 +350,25 @@ pub fn fall_check_cmd(run: &std::path::Path, json: bool) -> anyhow::Result<()> {
     let (origin, dev) = (&dir.origin, system::default_device());
     let dynamics = dir.dynamics(dev)?;
     let t = dir.transitions()?;
-    anyhow::ensure!(t.terminal_successors, "{}: the file has no next_observations, so the true successors of its terminal rows are not known", origin.dataset.display());
+    anyhow::ensure!(
+        t.terminal_successors,
+        "{}: the file has no next_observations, so the true successors of its terminal rows are not known",
+        origin.dataset.display()
+    );
     let Some(c) = crate::checks::fall_check::check(&dynamics, &t, origin.env.healthy(), origin.seed, dev) else {
         ilq_sim::say!("{}: {} never terminates, nothing can fall", run.display(), origin.env);
         return Ok(());
     };
     let pct = |x: f64| 100.0 * x;
     let elites: Vec<String> = c.elite_mean_fails.iter().map(|&f| format!("{:.1}%", pct(f))).collect();
-    ilq_sim::say!("{} ({}, {}): {} terminal rows, {:.1}% of their successors fail the healthy test", run.display(), origin.dataset.display(), origin.env, c.terminal_rows, pct(c.successor_fails));
+    ilq_sim::say!(
+        "{} ({}, {}): {} terminal rows, {:.1}% of their successors fail the healthy test",
+        run.display(),
+        origin.dataset.display(),
+        origin.env,
+        c.terminal_rows,
+        pct(c.successor_fails)
+    );
     ilq_sim::say!("  predicted to fail it: elites' means {}, sampled {:.1}%", elites.join(" "), pct(c.sampled_fails));
     ilq_sim::say!("  obs_0 (height) median: successor {:.3}, predicted {:.3}", c.successor_obs0_median, c.predicted_obs0_median);
     ilq_sim::say!("  false falls on {} other rows: sampled {:.2}%", c.other_rows, pct(c.other_sampled_fails));
@@ -300,7 +381,14 @@ pub fn fall_check_cmd(run: &std::path::Path, json: bool) -> anyhow::Result<()> {
 pub fn limitation_check_cmd(run: &std::path::Path, states: usize, draws: usize, json: bool) -> anyhow::Result<()> {
     let c = crate::checks::limitation_check::check(run, states, draws, system::default_device())?;
     ilq_sim::say!("{}: y_lmt over {} states, M = {}, one draw against {} fresh ones (delta {})", run.display(), c.states, c.m_samples, c.draws, c.delta);
-    ilq_sim::say!("  mean y_lmt {:.2}; |difference| mean {:.3}, median {:.3}, p90 {:.3}; std across draws {:.3}", c.y_lmt_mean, c.abs_diff_mean, c.abs_diff_p50, c.abs_diff_p90, c.std_across_draws);
+    ilq_sim::say!(
+        "  mean y_lmt {:.2}; |difference| mean {:.3}, median {:.3}, p90 {:.3}; std across draws {:.3}",
+        c.y_lmt_mean,
+        c.abs_diff_mean,
+        c.abs_diff_p50,
+        c.abs_diff_p90,
+        c.std_across_draws
+    );
     ilq_sim::say!("  first draw minus the mean of the fresh ones: {:+.3} (|delta| = {})", c.first_minus_fresh_mean, c.delta.abs());
     if json {
         ilq_sim::say!("{}", serde_json::to_string(&c)?);
@@ -312,9 +400,21 @@ pub fn precision_check_cmd(run: &std::path::Path, batches: usize, json: bool) ->
     let c = crate::checks::precision_check::check(run, batches, system::default_device())?;
     ilq_sim::say!("{}: ILQ targets on {} rows, bf16 against f32 (delta {})", run.display(), c.rows, c.delta);
     for (name, d) in [("y_in", &c.y_in), ("y_img", &c.y_img), ("y_lmt", &c.y_lmt), ("y_ood", &c.y_ood)] {
-        ilq_sim::say!("  {name:<5} mean {:.3} (f32) {:.3} (bf16); |bf16 - f32| mean {:.4}, p90 {:.4}, max {:.4}", d.mean_f32, d.mean_bf16, d.abs_mean, d.abs_p90, d.abs_max);
+        ilq_sim::say!(
+            "  {name:<5} mean {:.3} (f32) {:.3} (bf16); |bf16 - f32| mean {:.4}, p90 {:.4}, max {:.4}",
+            d.mean_f32,
+            d.mean_bf16,
+            d.abs_mean,
+            d.abs_p90,
+            d.abs_max
+        );
     }
-    ilq_sim::say!("  y_img < y_lmt on {:.1}% (f32) {:.1}% (bf16) of the OOD rows; the side changes on {:.2}%", 100.0 * c.img_binds_f32, 100.0 * c.img_binds_bf16, 100.0 * c.binding_side_changes);
+    ilq_sim::say!(
+        "  y_img < y_lmt on {:.1}% (f32) {:.1}% (bf16) of the OOD rows; the side changes on {:.2}%",
+        100.0 * c.img_binds_f32,
+        100.0 * c.img_binds_bf16,
+        100.0 * c.binding_side_changes
+    );
     if json {
         ilq_sim::say!("{}", serde_json::to_string(&c)?);
     }
@@ -329,7 +429,16 @@ pub fn sweep_cmd(grid: Option<PathBuf>, out: Option<PathBuf>) -> anyhow::Result<
     let workdir = std::env::current_dir().context("the current folder")?;
     let cells = crate::run::sweep::plan(&g, &ilq, &workdir, &out)?;
     let algos: Vec<String> = g.algorithms.iter().map(|a| format!("sbatch {}/slurm-{a}.sh", out.display())).collect();
-    ilq_sim::say!("{}: {} cells ({} tasks x {} algorithms x {} seeds); run {}/prepare.sh once, then {}", out.display(), cells.len(), g.tasks.len(), g.algorithms.len(), g.seeds.len(), out.display(), algos.join("; "));
+    ilq_sim::say!(
+        "{}: {} cells ({} tasks x {} algorithms x {} seeds); run {}/prepare.sh once, then {}",
+        out.display(),
+        cells.len(),
+        g.tasks.len(),
+        g.algorithms.len(),
+        g.seeds.len(),
+        out.display(),
+        algos.join("; ")
+    );
     Ok(())
 }
 

@@ -7,7 +7,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Context};
+use anyhow::{Context, bail};
 use ilq_sim::eval::mean_std;
 use ilq_sim::{Env, EnvKind};
 use serde::{Deserialize, Serialize};
@@ -17,7 +17,7 @@ use crate::algos::actor::{self, TorchPolicy};
 use crate::algos::sac::{Sac, SacConfig};
 use crate::checkpoint::Tensors;
 use crate::data::replay::Replay;
-use crate::data::rollout::{self, to_f32, Sample};
+use crate::data::rollout::{self, Sample, to_f32};
 use crate::rng::{RngState, TrainRng};
 
 /// The online run that produces one env's behavior checkpoints.
@@ -113,7 +113,6 @@ pub fn read_config(dir: &Path) -> anyhow::Result<BehaviorConfig> {
     serde_json::from_str(&text).with_context(|| format!("{}", p.display()))
 }
 
-
 /// Replays the training-time interaction of `dir`'s run for steps `[0, upto)`: each interval
 /// between checkpoints is acted by that interval's first checkpoint, with the training-time
 /// exploration (uniform before `learning_starts`) and a seed derived from the run's seed and
@@ -179,7 +178,10 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
     let t0 = Instant::now();
     let mut log = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("progress.csv"))?;
     if log.metadata()?.len() == 0 {
-        writeln!(log, "step,wall_s,eval_return_mean,eval_return_std,eval_score_mean,train_episodes,train_return_recent,critic_loss,actor_loss,alpha,q_mean,steps_per_s")?;
+        writeln!(
+            log,
+            "step,wall_s,eval_return_mean,eval_return_std,eval_score_mean,train_episodes,train_return_recent,critic_loss,actor_loss,alpha,q_mean,steps_per_s"
+        )?;
     }
     let mut last_stats = None;
     let mut interval_start = (Instant::now(), step);
@@ -194,7 +196,15 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
             let report = ilq_sim::eval::evaluate_seeded(cfg.env, mjcf_dir, eval_seed(cfg), &mut policy, cfg.eval_episodes)?;
             let (rm, rs) = mean_std(&report.returns);
             let (sm, ss) = mean_std(&report.scores());
-            let info = CheckpointInfo { step, eval_episodes: cfg.eval_episodes, eval_return_mean: rm, eval_return_std: rs, eval_score_mean: sm, eval_score_std: ss, wall_seconds: wall };
+            let info = CheckpointInfo {
+                step,
+                eval_episodes: cfg.eval_episodes,
+                eval_return_mean: rm,
+                eval_return_std: rs,
+                eval_score_mean: sm,
+                eval_score_std: ss,
+                wall_seconds: wall,
+            };
             crate::atomic::write_json(&info_path(dir, step), &info)?;
             replay.save(&dir.join("replay.safetensors"), step)?;
             let state = RunState { step, rng: rng.state(), optimizer_steps: sac.ac.optimizer_steps(), train_episodes, wall_seconds: wall };

@@ -6,14 +6,14 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
-use anyhow::{bail, Context};
+use anyhow::{Context, bail};
 use ilq_sim::{Env, EnvKind};
 use tch::Device;
 
 use crate::algos::actor;
 use crate::data::behavior::{self, CheckpointInfo};
 use crate::data::dataset::{D4rlData, Infos};
-use crate::data::rollout::{rollout, Sample};
+use crate::data::rollout::{Sample, rollout};
 use crate::rng::TrainRng;
 
 /// D4RL's dataset levels.
@@ -153,11 +153,7 @@ pub fn levels(behavior_dir: &Path) -> anyhow::Result<Levels> {
         .max_by(|a, b| a.eval_return_mean.total_cmp(&b.eval_return_mean))
         .cloned()
         .with_context(|| format!("{}: no behavior checkpoints (actor-*.json)", behavior_dir.display()))?;
-    let medium = cps
-        .iter()
-        .find(|c| c.step > 0 && c.eval_return_mean >= expert.eval_return_mean / 3.0)
-        .cloned()
-        .unwrap_or_else(|| expert.clone());
+    let medium = cps.iter().find(|c| c.step > 0 && c.eval_return_mean >= expert.eval_return_mean / 3.0).cloned().unwrap_or_else(|| expert.clone());
     Ok(Levels { expert, medium })
 }
 

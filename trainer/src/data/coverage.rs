@@ -43,7 +43,12 @@ impl Trace {
             let fields: Vec<&str> = line.split(',').collect();
             let value = |c: usize| {
                 let v = fields.get(c).copied().unwrap_or("");
-                v.parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| TraceError::Value { path: path.into(), line: i + 2, column: header[c].into(), value: v.into() })
+                v.parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| TraceError::Value {
+                    path: path.into(),
+                    line: i + 2,
+                    column: header[c].into(),
+                    value: v.into(),
+                })
             };
             trace.episode.push(value(episode_col)? as usize);
             for &c in &obs_cols {

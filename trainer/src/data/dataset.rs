@@ -251,7 +251,9 @@ impl Reader<'_> {
             TypeDescriptor::Boolean => ds.read_raw::<bool>().map_err(read)?.into_iter().map(f64::from).collect(),
             TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => ds.read_raw::<i64>().map_err(read)?.into_iter().map(|v| v as f64).collect(),
             TypeDescriptor::Float(_) => ds.read_raw::<f64>().map_err(read)?,
-            other => return Err(DatasetError::Dtype { path: self.path.into(), key: key.into(), got: describe(&other), expected: "bool, integer or float".into() }),
+            other => {
+                return Err(DatasetError::Dtype { path: self.path.into(), key: key.into(), got: describe(&other), expected: "bool, integer or float".into() });
+            }
         };
         Ok(Array { shape: ds.shape(), values })
     }
@@ -380,9 +382,7 @@ impl D4rlData {
         let result = (|| -> hdf5::Result<()> {
             let f = hdf5::File::create(&tmp)?;
             let n = self.len();
-            let matrix = |name: &str, data: &[f32], w: usize| -> hdf5::Result<()> {
-                f.new_dataset::<f32>().shape([n, w]).create(name)?.write_raw(data)
-            };
+            let matrix = |name: &str, data: &[f32], w: usize| -> hdf5::Result<()> { f.new_dataset::<f32>().shape([n, w]).create(name)?.write_raw(data) };
             matrix("observations", &self.observations, self.obs_dim)?;
             matrix("actions", &self.actions, self.act_dim)?;
             if let Some(next) = &self.next_observations {
@@ -542,13 +542,9 @@ impl D4rlData {
     /// else the only env with these dimensions.
     pub fn infer_env(&self, path: &Path) -> Option<EnvKind> {
         let from_name = |s: &str| s.parse::<EnvKind>().ok();
-        self.metadata
-            .get("metadata/env")
-            .and_then(|e| from_name(e))
-            .or_else(|| path.file_stem().and_then(|n| n.to_str()).and_then(from_name))
-            .or_else(|| {
-                let fits: Vec<EnvKind> = EnvKind::ALL.into_iter().filter(|e| e.obs_dim() == self.obs_dim && e.act_dim() == self.act_dim).collect();
-                (fits.len() == 1).then(|| fits[0])
-            })
+        self.metadata.get("metadata/env").and_then(|e| from_name(e)).or_else(|| path.file_stem().and_then(|n| n.to_str()).and_then(from_name)).or_else(|| {
+            let fits: Vec<EnvKind> = EnvKind::ALL.into_iter().filter(|e| e.obs_dim() == self.obs_dim && e.act_dim() == self.act_dim).collect();
+            (fits.len() == 1).then(|| fits[0])
+        })
     }
 }

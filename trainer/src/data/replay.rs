@@ -106,12 +106,17 @@ impl Replay {
         }
         let n = t.tensors.get("rew").map(|r| r.size()[0]).unwrap_or(0);
         let mut r = Replay::new(cap, obs_dim, act_dim);
-        let get = |name: &str, w: usize| -> Result<Vec<f32>, CheckpointError> {
-            Ok(Vec::<f32>::try_from(t.get(name, &[n, w as i64])?.reshape([-1])).expect("f32"))
-        };
+        let get =
+            |name: &str, w: usize| -> Result<Vec<f32>, CheckpointError> { Ok(Vec::<f32>::try_from(t.get(name, &[n, w as i64])?.reshape([-1])).expect("f32")) };
         let (obs, act, rew, next_obs, done) = (get("obs", obs_dim)?, get("act", act_dim)?, get("rew", 1)?, get("next_obs", obs_dim)?, get("done", 1)?);
         for i in 0..n as usize {
-            r.push(&obs[i * obs_dim..(i + 1) * obs_dim], &act[i * act_dim..(i + 1) * act_dim], rew[i], &next_obs[i * obs_dim..(i + 1) * obs_dim], done[i] > 0.5);
+            r.push(
+                &obs[i * obs_dim..(i + 1) * obs_dim],
+                &act[i * act_dim..(i + 1) * act_dim],
+                rew[i],
+                &next_obs[i * obs_dim..(i + 1) * obs_dim],
+                done[i] > 0.5,
+            );
         }
         Ok(Some(r))
     }

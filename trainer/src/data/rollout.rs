@@ -44,7 +44,14 @@ pub(crate) fn to_f32(x: &[f64]) -> Vec<f32> {
 
 /// Runs `steps` env steps with `actor` (resetting after each episode end) and hands every step
 /// to `sink`. `uniform_until` steps act uniformly first (SAC's warm-up).
-pub fn rollout(env: &mut Env, actor: Option<&GaussianActor>, uniform_until: usize, steps: usize, rng: &mut TrainRng, mut sink: impl FnMut(&Sample)) -> anyhow::Result<()> {
+pub fn rollout(
+    env: &mut Env,
+    actor: Option<&GaussianActor>,
+    uniform_until: usize,
+    steps: usize,
+    rng: &mut TrainRng,
+    mut sink: impl FnMut(&Sample),
+) -> anyhow::Result<()> {
     let act_dim = env.act_dim();
     let mut obs = to_f32(env.obs());
     let mut action = vec![0.0f64; act_dim];
@@ -56,7 +63,17 @@ pub fn rollout(env: &mut Env, actor: Option<&GaussianActor>, uniform_until: usiz
         }
         let s = env.step(&action)?;
         let next = to_f32(env.obs());
-        sink(&Sample { obs: &obs, act: &a, reward: s.reward as f32, next_obs: &next, terminated: s.terminated, truncated: s.truncated, qpos: &qpos, qvel: &qvel, log_prob });
+        sink(&Sample {
+            obs: &obs,
+            act: &a,
+            reward: s.reward as f32,
+            next_obs: &next,
+            terminated: s.terminated,
+            truncated: s.truncated,
+            qpos: &qpos,
+            qvel: &qvel,
+            log_prob,
+        });
         obs = if s.done() { to_f32(env.reset()) } else { next };
     }
     Ok(())

@@ -220,7 +220,8 @@ impl Dynamics {
             .into_iter()
             .filter(|(name, _)| !name.starts_with("in_"))
             .map(|(name, t)| {
-                let decay = name.strip_prefix("net.w").and_then(|i| i.parse::<usize>().ok()).map_or(0.0, |i| self.cfg.weight_decay.get(i).copied().unwrap_or(0.0));
+                let decay =
+                    name.strip_prefix("net.w").and_then(|i| i.parse::<usize>().ok()).map_or(0.0, |i| self.cfg.weight_decay.get(i).copied().unwrap_or(0.0));
                 (name, t, decay)
             })
             .collect();
@@ -242,7 +243,6 @@ impl Dynamics {
             start += len;
         }
     }
-
 
     /// Fits the ensemble to `data` (MOPO's procedure); sets the elites. With `resume`, the
     /// state is checkpointed after every epoch and a matching checkpoint is continued from.
@@ -330,7 +330,19 @@ impl Dynamics {
                 tensors.extend(opt.state("adam"));
                 let seconds_per_epoch = Some(t0.elapsed().as_secs_f64() / (epochs - first_epoch) as f64);
                 let wall_seconds = wall_before.map(|w| w + t0.elapsed().as_secs_f64());
-                c.save(&tensors, &EpochState { key: c.key.clone(), epochs, stale, best: best.clone(), rng: rng.state(), optimizer_steps: opt.steps_taken(), seconds_per_epoch, wall_seconds })?;
+                c.save(
+                    &tensors,
+                    &EpochState {
+                        key: c.key.clone(),
+                        epochs,
+                        stale,
+                        best: best.clone(),
+                        rng: rng.state(),
+                        optimizer_steps: opt.steps_taken(),
+                        seconds_per_epoch,
+                        wall_seconds,
+                    },
+                )?;
                 if ilq_sim::signals::stop_requested() && stale < self.cfg.patience && epochs < self.cfg.max_epochs {
                     bar.abandon();
                     return Err(crate::stop::Stopped { stage: format!("in the dynamics stage after epoch {epochs} of at most {}", self.cfg.max_epochs) }.into());
@@ -391,7 +403,12 @@ impl Dynamics {
     pub fn load(&mut self, path: &std::path::Path) -> Result<(), CheckpointError> {
         let t = Tensors::load(path)?;
         t.load_into(&self.vs, "")?;
-        let bad = |reason: &str| CheckpointError::BadMeta { path: path.into(), key: "elites".into(), value: t.metadata.get("elites").cloned().unwrap_or_default(), reason: reason.into() };
+        let bad = |reason: &str| CheckpointError::BadMeta {
+            path: path.into(),
+            key: "elites".into(),
+            value: t.metadata.get("elites").cloned().unwrap_or_default(),
+            reason: reason.into(),
+        };
         let elites: Vec<i64> = t.meta("elites")?.split(',').map(|s| s.parse().map_err(|_| bad("expected member indices"))).collect::<Result<_, _>>()?;
         if elites.is_empty() || elites.iter().any(|&e| e < 0 || e >= self.cfg.members) {
             return Err(bad("member index out of range"));
@@ -422,7 +439,15 @@ mod tests {
     fn fits_known_dynamics_and_their_noise() {
         tch::manual_seed(0);
         tch::set_num_threads(1);
-        let cfg = DynamicsConfig { members: 3, elites: 2, hidden: 64, hidden_layers: 2, max_epochs: 100, weight_decay: vec![2.5e-5, 5e-5, 1e-4], ..Default::default() };
+        let cfg = DynamicsConfig {
+            members: 3,
+            elites: 2,
+            hidden: 64,
+            hidden_layers: 2,
+            max_epochs: 100,
+            weight_decay: vec![2.5e-5, 5e-5, 1e-4],
+            ..Default::default()
+        };
         let mut model = Dynamics::new(cfg, 3, 2, Device::Cpu);
         let mut rng = TrainRng::new(1);
         let report = model.train(&data(4000, 2), &mut rng, false, None).unwrap();
@@ -466,7 +491,16 @@ mod tests {
     #[test]
     fn training_killed_after_an_epoch_resumes_exactly() {
         tch::set_num_threads(1);
-        let cfg = |max_epochs| DynamicsConfig { members: 3, elites: 2, hidden: 16, hidden_layers: 1, max_epochs, patience: 100, weight_decay: vec![2.5e-5, 1e-4], ..Default::default() };
+        let cfg = |max_epochs| DynamicsConfig {
+            members: 3,
+            elites: 2,
+            hidden: 16,
+            hidden_layers: 1,
+            max_epochs,
+            patience: 100,
+            weight_decay: vec![2.5e-5, 1e-4],
+            ..Default::default()
+        };
         // The initial weights are copied, not re-drawn from libtorch's global generator: tests
         // in parallel draw from it too (this test failed now and then for it).
         let init = Dynamics::new(cfg(4), 3, 2, Device::Cpu);

@@ -4,8 +4,8 @@
 
 use std::path::{Path, PathBuf};
 
-use ilq_sim::maze::{MazeTask, Tile};
 use ilq_sim::Policy;
+use ilq_sim::maze::{MazeTask, Tile};
 use plotters::prelude::*;
 
 use crate::data::dataset::D4rlData;
@@ -49,14 +49,22 @@ pub fn plot(task: MazeTask, data: Option<&D4rlData>, policies: &[PathBuf], episo
     let (x_range, y_range) = (-0.7..(w as f64 - 0.7), (h as f64 - 0.7)..-0.7);
     let paths: Vec<Episodes> = policies
         .iter()
-        .map(|p| Ok((p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned()), trajectories(task, p, episodes, crate::run::train::EVAL_SEED_OFFSET)?)))
+        .map(|p| {
+            Ok((
+                p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned()),
+                trajectories(task, p, episodes, crate::run::train::EVAL_SEED_OFFSET)?,
+            ))
+        })
         .collect::<anyhow::Result<_>>()?;
     let tmp = crate::atomic::temp_path(out)?;
     {
         let cell = 60u32;
         let root = SVGBackend::new(&tmp, (cell * w as u32 + 40, cell * h as u32 + 80)).into_drawing_area();
         root.fill(&WHITE)?;
-        let mut chart = ChartBuilder::on(&root).caption(format!("{}: data coverage and closed-loop episodes", task.d4rl_name()), ("sans-serif", 18)).margin(10).build_cartesian_2d(x_range, y_range)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(format!("{}: data coverage and closed-loop episodes", task.d4rl_name()), ("sans-serif", 18))
+            .margin(10)
+            .build_cartesian_2d(x_range, y_range)?;
         if let Some(d) = data {
             let (bh, bw) = (h * BINS_PER_CELL, w * BINS_PER_CELL);
             let mut counts = vec![0u32; bh * bw];
@@ -80,7 +88,10 @@ pub fn plot(task: MazeTask, data: Option<&D4rlData>, policies: &[PathBuf], episo
             Rectangle::new([(x - 0.5, y - 0.5), (x + 0.5, y + 0.5)], RGBColor(120, 90, 60).filled())
         }))?;
         let (gr, gc) = maze.goal();
-        chart.draw_series(std::iter::once(Circle::new((gc as f64, gr as f64), 8, RGBColor(200, 40, 40).filled())))?.label("goal").legend(|(x, y)| Circle::new((x + 8, y), 5, RGBColor(200, 40, 40).filled()));
+        chart
+            .draw_series(std::iter::once(Circle::new((gc as f64, gr as f64), 8, RGBColor(200, 40, 40).filled())))?
+            .label("goal")
+            .legend(|(x, y)| Circle::new((x + 8, y), 5, RGBColor(200, 40, 40).filled()));
         for (i, (name, runs)) in paths.iter().enumerate() {
             let color = Palette99::pick(i + 1).to_rgba();
             for (j, run) in runs.iter().enumerate() {

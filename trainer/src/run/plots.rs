@@ -46,7 +46,12 @@ pub(crate) fn chart(path: &Path, panels: &[(&str, &str, &Lines)]) -> anyhow::Res
     {
         let root = SVGBackend::new(&tmp, (800, 480 + 240 * (panels.len() as u32 - 1))).into_drawing_area();
         root.fill(&WHITE)?;
-        let areas = if panels.len() == 1 { vec![root.clone()] } else { let (top, bottom) = root.split_vertically(480); vec![top, bottom] };
+        let areas = if panels.len() == 1 {
+            vec![root.clone()]
+        } else {
+            let (top, bottom) = root.split_vertically(480);
+            vec![top, bottom]
+        };
         for (area, (title, y_label, lines)) in areas.iter().zip(&panels) {
             panel(area, title, y_label, lines)?;
         }
@@ -60,11 +65,15 @@ pub(crate) fn chart(path: &Path, panels: &[(&str, &str, &Lines)]) -> anyhow::Res
 pub fn plot_run(run_dir: &Path, title: &str) -> anyhow::Result<()> {
     let m = crate::run::run_dir::RunDir::new(run_dir).metrics()?;
     chart(&run_dir.join("score.svg"), &[(&format!("{title}: D4RL normalized score"), "score", &[("eval score", m.series("eval_score"))])])?;
-    let named = |names: &[&'static str]| -> Vec<(&'static str, Vec<(f64, f64)>)> { names.iter().map(|n| (*n, m.series(n))).filter(|(_, s)| !s.is_empty()).collect() };
+    let named =
+        |names: &[&'static str]| -> Vec<(&'static str, Vec<(f64, f64)>)> { names.iter().map(|n| (*n, m.series(n))).filter(|(_, s)| !s.is_empty()).collect() };
     let q = named(&["q_in", "q_ood", "y_in", "y_ood", "y_img", "y_lmt", "gap_min", "gap_max", "v_mean", "adv_mean"]);
     // A fraction, on its own axes below the values.
     let binds = named(&["img_binds"]);
-    chart(&run_dir.join("q_values.svg"), &[(&format!("{title}: Q-values and targets"), "value", &q), ("fraction of OOD rows where y_img < y_lmt", "fraction", &binds)])
+    chart(
+        &run_dir.join("q_values.svg"),
+        &[(&format!("{title}: Q-values and targets"), "value", &q), ("fraction of OOD rows where y_img < y_lmt", "fraction", &binds)],
+    )
 }
 
 #[cfg(test)]
@@ -74,14 +83,19 @@ mod tests {
         let guard = tempfile::Builder::new().prefix("ilq-plots-").tempdir().unwrap();
         let dir = guard.path().to_path_buf();
         std::fs::create_dir_all(&dir).unwrap();
-        std::fs::write(dir.join("metrics.csv"), "step,q_in,q_ood,y_img,y_lmt,gap_min,gap_max,eval_score\n100,1,2,3,4,-1,2,5.5\n200,2,3,4,5,-2,3,\n300,3,4,5,6,-1,1,9\n").unwrap();
+        std::fs::write(
+            dir.join("metrics.csv"),
+            "step,q_in,q_ood,y_img,y_lmt,gap_min,gap_max,eval_score\n100,1,2,3,4,-1,2,5.5\n200,2,3,4,5,-2,3,\n300,3,4,5,6,-1,1,9\n",
+        )
+        .unwrap();
         super::plot_run(&dir, "test").unwrap();
         let svg = std::fs::read_to_string(dir.join("score.svg")).unwrap();
         assert!(svg.contains("<svg") && svg.contains("eval score"));
         let q = std::fs::read_to_string(dir.join("q_values.svg")).unwrap();
         assert!(q.contains("y_lmt") && !q.contains("fraction of OOD rows"), "runs logged before img_binds get one panel");
         // ILQ's metrics with the targets' means and which side of the min binds.
-        std::fs::write(dir.join("metrics.csv"), "step,q_in,y_in,y_ood,y_img,y_lmt,img_binds,eval_score\n100,1,2,3,4,5,0.25,5.5\n200,2,3,4,5,6,0.5,7\n").unwrap();
+        std::fs::write(dir.join("metrics.csv"), "step,q_in,y_in,y_ood,y_img,y_lmt,img_binds,eval_score\n100,1,2,3,4,5,0.25,5.5\n200,2,3,4,5,6,0.5,7\n")
+            .unwrap();
         super::plot_run(&dir, "test").unwrap();
         let q = std::fs::read_to_string(dir.join("q_values.svg")).unwrap();
         assert!(q.contains("y_ood") && q.contains("img_binds") && q.contains("fraction of OOD rows"));

@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context};
+use anyhow::{Context, bail};
 use ilq_sim::eval::mean_std;
 
 use crate::algos::algo::Algo;
@@ -52,12 +52,26 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
         let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or_default();
         let seed = match name.rsplit_once("-seed").and_then(|(_, s)| s.parse().ok()) {
             Some(s) => s,
-            None => crate::run::run_dir::RunOrigin::read(dir)?.with_context(|| format!("{}: expected a folder named <algo>-seed<S>, or a run.json", dir.display()))?.seed,
+            None => {
+                crate::run::run_dir::RunOrigin::read(dir)?
+                    .with_context(|| format!("{}: expected a folder named <algo>-seed<S>, or a run.json", dir.display()))?
+                    .seed
+            }
         };
         let config_path = dir.join("config.toml");
-        let config: toml::Value = toml::from_str(&std::fs::read_to_string(&config_path).with_context(|| format!("{}", config_path.display()))?).with_context(|| format!("{}", config_path.display()))?;
-        let planned = config.get("run").and_then(|r| r.get("steps")).and_then(|s| s.as_integer()).with_context(|| format!("{}: no run.steps", config_path.display()))? as usize;
-        let summary = Summary { algorithm: p.algorithm, steps: p.step, seed, final_score: crate::run::train::final_score(&p.eval_scores), wall_seconds: p.wall_seconds, commit: "(in progress)".into() };
+        let config: toml::Value = toml::from_str(&std::fs::read_to_string(&config_path).with_context(|| format!("{}", config_path.display()))?)
+            .with_context(|| format!("{}", config_path.display()))?;
+        let planned =
+            config.get("run").and_then(|r| r.get("steps")).and_then(|s| s.as_integer()).with_context(|| format!("{}: no run.steps", config_path.display()))?
+                as usize;
+        let summary = Summary {
+            algorithm: p.algorithm,
+            steps: p.step,
+            seed,
+            final_score: crate::run::train::final_score(&p.eval_scores),
+            wall_seconds: p.wall_seconds,
+            commit: "(in progress)".into(),
+        };
         (summary, Some(planned))
     };
     let metrics = run.metrics()?;
@@ -72,7 +86,8 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
 fn runs(root: &Path) -> anyhow::Result<BTreeMap<String, Vec<Run>>> {
     let mut out: BTreeMap<String, Vec<Run>> = BTreeMap::new();
     let entries = |d: &Path| -> anyhow::Result<Vec<PathBuf>> {
-        let mut v: Vec<PathBuf> = std::fs::read_dir(d).with_context(|| format!("{}", d.display()))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
+        let mut v: Vec<PathBuf> =
+            std::fs::read_dir(d).with_context(|| format!("{}", d.display()))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
         v.sort();
         Ok(v)
     };
@@ -131,7 +146,13 @@ pub fn report(root: &Path, paper: &PaperScores, plots_dir: &Path) -> anyhow::Res
                 };
                 runs_md.push_str(&format!(
                     "| {task} | {} | {} | {steps} | {:.1} | {:.2} | {:.1} | `{}` | `{}` |\n",
-                    a.label(), s.seed, s.final_score, s.wall_seconds / 3600.0, 1e3 * s.wall_seconds / s.steps.max(1) as f64, r.dir.display(), s.commit
+                    a.label(),
+                    s.seed,
+                    s.final_score,
+                    s.wall_seconds / 3600.0,
+                    1e3 * s.wall_seconds / s.steps.max(1) as f64,
+                    r.dir.display(),
+                    s.commit
                 ));
                 per_step.entry(a).or_default().push(s.wall_seconds / s.steps.max(1) as f64);
                 lines.push((format!("{} seed {}", a.label(), s.seed), r.curve.clone()));
@@ -160,7 +181,8 @@ fn flatten(prefix: &str, v: &toml::Value, out: &mut BTreeMap<String, String>) {
 
 fn config_of(dir: &Path) -> anyhow::Result<BTreeMap<String, String>> {
     let path = dir.join("config.toml");
-    let v: toml::Value = toml::from_str(&std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?).with_context(|| format!("{}", path.display()))?;
+    let v: toml::Value =
+        toml::from_str(&std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?).with_context(|| format!("{}", path.display()))?;
     let mut out = BTreeMap::new();
     flatten("", &v, &mut out);
     // The step budget is the protocol's, not a difference between rows.
@@ -188,13 +210,19 @@ type Curve = (String, Vec<(f64, f64)>);
 /// (the mean of its last 10 evaluations up to `steps`); `<task>.svg` curves into `plots_dir`.
 pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -> anyhow::Result<String> {
     let tasks: Vec<String> = {
-        let mut v: Vec<String> = std::fs::read_dir(root).with_context(|| format!("{}", root.display()))?.filter_map(|e| e.ok()).filter(|e| e.path().is_dir()).filter_map(|e| e.file_name().to_str().map(String::from)).collect();
+        let mut v: Vec<String> = std::fs::read_dir(root)
+            .with_context(|| format!("{}", root.display()))?
+            .filter_map(|e| e.ok())
+            .filter(|e| e.path().is_dir())
+            .filter_map(|e| e.file_name().to_str().map(String::from))
+            .collect();
         v.sort();
         v
     };
     std::fs::create_dir_all(plots_dir).with_context(|| format!("{}", plots_dir.display()))?;
     let dir = |task: &str, row: &str| root.join(task).join(row);
-    let base = tasks.iter().find_map(|t| config_of(&dir(t, &rows[0])).ok()).with_context(|| format!("{}: no run of the first row, {}", root.display(), rows[0]))?;
+    let base =
+        tasks.iter().find_map(|t| config_of(&dir(t, &rows[0])).ok()).with_context(|| format!("{}: no run of the first row, {}", root.display(), rows[0]))?;
     let defaults = {
         let v: toml::Value = toml::from_str(&crate::algos::algo::AlgoConfig::default_for(Algo::Ilq).to_toml()).context("ILQ's default config")?;
         let mut out = BTreeMap::new();
@@ -233,7 +261,14 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
                 loops.push_str(&match crate::checks::value_check::closed_loop(&d, CLOSED_LOOP_EPISODES, &ilq_sim::env::default_mjcf_dir()) {
                     Ok(v) => format!(
                         "| {row} | {task} | {} | {:.1} ({:.1}) | {} ({}) | {:+.1} | {} / {} |\n",
-                        run.summary.steps, v.q_start, v.return_start, opt(v.q_last, 1), opt(v.return_last, 1), v.q_mean - v.q_random_mean, opt(v.dynamics_trace_mse, 4), opt(v.dynamics_holdout_mse, 4)
+                        run.summary.steps,
+                        v.q_start,
+                        v.return_start,
+                        opt(v.q_last, 1),
+                        opt(v.return_last, 1),
+                        v.q_mean - v.q_random_mean,
+                        opt(v.dynamics_trace_mse, 4),
+                        opt(v.dynamics_holdout_mse, 4)
                     ),
                     Err(e) => format!("| {row} | {task} | {} | not checked: {} | | | |\n", run.summary.steps, format!("{e:#}").replace('|', "/")),
                 });
@@ -249,7 +284,10 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
     ));
     for (task, lines) in &curves {
         let refs: Vec<(&str, Vec<(f64, f64)>)> = lines.iter().map(|(n, c)| (n.as_str(), c.clone())).collect();
-        crate::run::plots::chart(&plots_dir.join(format!("{task}.svg")), &[(&format!("{task} (regenerated): ILQ diagnosis, D4RL normalized score"), "score", &refs)])?;
+        crate::run::plots::chart(
+            &plots_dir.join(format!("{task}.svg")),
+            &[(&format!("{task} (regenerated): ILQ diagnosis, D4RL normalized score"), "score", &refs)],
+        )?;
     }
     Ok(md)
 }
@@ -312,7 +350,15 @@ mod tests {
         // A TD3+BC run killed at step 500 of 1000.
         let dir = root.join("hopper-medium/td3bc-seed2");
         std::fs::create_dir_all(&dir).unwrap();
-        let state = run_dir::RunState { algorithm: Algo::Td3bc, step: 500, rng: crate::rng::TrainRng::new(0).state(), optimizer_steps: vec![], wall_seconds: 5.0, eval_scores: vec![30.0, 40.0], eval_seconds: 1.0 };
+        let state = run_dir::RunState {
+            algorithm: Algo::Td3bc,
+            step: 500,
+            rng: crate::rng::TrainRng::new(0).state(),
+            optimizer_steps: vec![],
+            wall_seconds: 5.0,
+            eval_scores: vec![30.0, 40.0],
+            eval_seconds: 1.0,
+        };
         crate::checkpoint::save_with_state(&dir.join("state.safetensors"), &[("w".to_string(), tch::Tensor::from_slice(&[0.0f32]))], &state).unwrap();
         std::fs::write(dir.join("config.toml"), "alpha = 2.5\n[run]\nsteps = 1000\n").unwrap();
         std::fs::write(dir.join("metrics.csv"), "step,critic_loss,eval_score\n250,1,30\n500,1,40\n").unwrap();
@@ -327,7 +373,9 @@ mod tests {
         // The diagnosis: rows are variant folders, compared by config and scored up to a step.
         let diag = root.join("diagnosis");
         // `same`: a field newer than the reference's file, at its default, is no difference.
-        for (row, extra, scores) in [("fix", "", [10.0, 20.0, 30.0]), ("ood10", "ood_actions = 10\n", [40.0, 50.0, 90.0]), ("same", "critic_layer_norm = false\n", [1.0, 2.0, 3.0])] {
+        for (row, extra, scores) in
+            [("fix", "", [10.0, 20.0, 30.0]), ("ood10", "ood_actions = 10\n", [40.0, 50.0, 90.0]), ("same", "critic_layer_norm = false\n", [1.0, 2.0, 3.0])]
+        {
             let d = diag.join("hopper-medium").join(row);
             std::fs::create_dir_all(d.join("pretrained")).unwrap();
             summary(&d, Algo::Ilq, 15000, 0, 0.0);

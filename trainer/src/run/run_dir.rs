@@ -34,7 +34,9 @@ impl RunOrigin {
         for name in ["run.json", "summary.json"] {
             let path = run_dir.join(name);
             match std::fs::read_to_string(&path) {
-                Ok(text) => return Ok(Some(serde_json::from_str(&text).with_context(|| format!("{}: expected {{algorithm, dataset, env, seed}}", path.display()))?)),
+                Ok(text) => {
+                    return Ok(Some(serde_json::from_str(&text).with_context(|| format!("{}: expected {{algorithm, dataset, env, seed}}", path.display()))?));
+                }
                 Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
                 Err(e) => return Err(e).with_context(|| format!("{}", path.display())),
             }
@@ -189,11 +191,7 @@ impl Metrics {
 /// The data lines of `metrics.csv` text whose step is at most `step` (what a resume keeps of the
 /// rows a killed run logged), each with its newline.
 pub fn metrics_lines_up_to(text: &str, step: usize) -> String {
-    text.lines()
-        .skip(1)
-        .filter(|l| l.split(',').next().and_then(|s| s.parse::<usize>().ok()).is_some_and(|s| s <= step))
-        .map(|l| format!("{l}\n"))
-        .collect()
+    text.lines().skip(1).filter(|l| l.split(',').next().and_then(|s| s.parse::<usize>().ok()).is_some_and(|s| s <= step)).map(|l| format!("{l}\n")).collect()
 }
 
 /// How a run's dataset was compared with a file.

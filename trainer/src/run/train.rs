@@ -8,9 +8,9 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Context};
-use ilq_sim::eval::mean_std;
+use anyhow::{Context, bail};
 use ilq_sim::EnvKind;
+use ilq_sim::eval::mean_std;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor};
 
@@ -28,7 +28,7 @@ use crate::pretrain::diffusion::DiffusionBehavior;
 use crate::pretrain::dynamics::{Dynamics, DynamicsReport, EpochCheckpoint};
 use crate::pretrain::stage_cache::{self, StageKey, Stages};
 use crate::rng::{RngState, Stream, TrainRng};
-use crate::run::run_dir::{self, RunDir, RunOrigin, PretrainSeconds, RunState, RunSummary, StageSeconds};
+use crate::run::run_dir::{self, PretrainSeconds, RunDir, RunOrigin, RunState, RunSummary, StageSeconds};
 use crate::stop::Stopped;
 
 pub struct TrainRequest {
@@ -51,8 +51,9 @@ pub struct TrainRequest {
 /// The request that continues the run in `run_dir` as it was started (`--resume`), with its
 /// saved config; `steps` extends or shortens it.
 pub fn resume_request(run_dir: &Path, steps: Option<usize>) -> anyhow::Result<(RunOrigin, AlgoConfig)> {
-    let origin = RunOrigin::read(run_dir)?
-        .with_context(|| format!("{}: no run.json (not a run folder, or started before run.json existed: resume it once with its full ilq train command)", run_dir.display()))?;
+    let origin = RunOrigin::read(run_dir)?.with_context(|| {
+        format!("{}: no run.json (not a run folder, or started before run.json existed: resume it once with its full ilq train command)", run_dir.display())
+    })?;
     let mut config = AlgoConfig::read(origin.algorithm, &run_dir.join("config.toml"))?;
     if let Some(n) = steps {
         config = config.with_steps(n);
@@ -124,7 +125,14 @@ impl Data {
 /// trained into the run's folder and shared; the diffusion model also checkpoints during
 /// training. Every stage seeds its own weights and random stream, so a reused stage changes
 /// nothing downstream.
-fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &TrainRequest, data: &Data, transitions: &Transitions) -> anyhow::Result<(Dynamics, Behavior, PretrainSeconds)> {
+fn pretrained(
+    stages: &Stages,
+    dataset_sha256: &str,
+    cfg: &IlqConfig,
+    req: &TrainRequest,
+    data: &Data,
+    transitions: &Transitions,
+) -> anyhow::Result<(Dynamics, Behavior, PretrainSeconds)> {
     let dir = stages.run.as_path();
     let (o, a) = (req.env.obs_dim() as i64, req.env.act_dim() as i64);
     let key = |config: serde_json::Value| StageKey { dataset_sha256: dataset_sha256.to_string(), seed: req.seed, config };
@@ -152,7 +160,10 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
         stages.share(&stage_cache::DYNAMICS, &dyn_key);
     }
     let mut seconds = PretrainSeconds {
-        dynamics: std::fs::read_to_string(dir.join("dynamics.json")).ok().and_then(|s| serde_json::from_str::<DynamicsReport>(&s).ok()).and_then(|r| r.wall_seconds),
+        dynamics: std::fs::read_to_string(dir.join("dynamics.json"))
+            .ok()
+            .and_then(|s| serde_json::from_str::<DynamicsReport>(&s).ok())
+            .and_then(|r| r.wall_seconds),
         ..PretrainSeconds::default()
     };
 
@@ -187,7 +198,11 @@ fn pretrained(stages: &Stages, dataset_sha256: &str, cfg: &IlqConfig, req: &Trai
     let t0 = Instant::now();
     let samples = diffusion.sample_per_state(&data.obs, cfg.m_samples, &mut TrainRng::stream(req.seed, Stream::BehaviorSamples));
     let wall = t0.elapsed().as_secs_f64();
-    checkpoint::save(&samples_path, &[("samples".to_string(), samples.shallow_clone())], &[(WALL_SECONDS.to_string(), wall.to_string())].into_iter().collect())?;
+    checkpoint::save(
+        &samples_path,
+        &[("samples".to_string(), samples.shallow_clone())],
+        &[(WALL_SECONDS.to_string(), wall.to_string())].into_iter().collect(),
+    )?;
     crate::atomic::write_json(&dir.join("behavior_samples.key.json"), &samples_key)?;
     stages.share(&stage_cache::SAMPLES, &samples_key);
     seconds.behavior_samples = Some(wall);
@@ -203,7 +218,14 @@ fn recorded_seconds(path: &Path) -> anyhow::Result<Option<f64>> {
 }
 
 /// Eq. 8's training of the behavior model, resumable from `diffusion-partial.*`.
-fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior, data: &Data, (seed, device, progress): (u64, Device, bool), checkpoints: DiffusionCheckpoints) -> anyhow::Result<()> {
+fn train_diffusion(
+    dir: &Path,
+    key: StageKey,
+    diffusion: &mut DiffusionBehavior,
+    data: &Data,
+    (seed, device, progress): (u64, Device, bool),
+    checkpoints: DiffusionCheckpoints,
+) -> anyhow::Result<()> {
     let cfg = diffusion.cfg.clone();
     let partial = dir.join("diffusion-partial.safetensors");
     let mut rng = TrainRng::stream(seed, Stream::DiffusionTraining);
@@ -228,7 +250,8 @@ fn train_diffusion(dir: &Path, key: StageKey, diffusion: &mut DiffusionBehavior,
         if (step % checkpoints.every == 0 || stop) && step < cfg.train_steps {
             let steps_per_s = Some((step - first_step) as f64 / t0.elapsed().as_secs_f64());
             let wall_seconds = wall_before.map(|w| w + t0.elapsed().as_secs_f64());
-            let progress = DiffusionProgress { key: key.clone(), step, rng: rng.state(), optimizer_steps: diffusion.optimizer_steps(), steps_per_s, wall_seconds };
+            let progress =
+                DiffusionProgress { key: key.clone(), step, rng: rng.state(), optimizer_steps: diffusion.optimizer_steps(), steps_per_s, wall_seconds };
             checkpoint::save_with_state(&partial, &diffusion.state_tensors(), &progress)?;
             if stop {
                 bar.abandon();
@@ -295,7 +318,10 @@ pub fn train(req: &TrainRequest) -> anyhow::Result<f64> {
     let result = train_locked(req, &run);
     // A start that failed before writing anything leaves no folder behind: the user's tree is as
     // it was, and the same command works once the input is fixed.
-    if result.is_err() && created && std::fs::read_dir(&req.out).is_ok_and(|d| d.filter_map(|e| e.ok()).all(|e| e.file_name() == crate::run::run_lock::LOCK_FILE)) {
+    if result.is_err()
+        && created
+        && std::fs::read_dir(&req.out).is_ok_and(|d| d.filter_map(|e| e.ok()).all(|e| e.file_name() == crate::run::run_lock::LOCK_FILE))
+    {
         drop(lock);
         let _ = std::fs::remove_dir_all(&req.out);
         // And the folders created above it, each only while empty.
@@ -327,7 +353,12 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         }
         // Refused: the run would end at once, as if it had trained.
         if st.step > run.steps {
-            bail!("{}: the run has done {} steps, more than --steps {}: a run is extended, never shortened (train into another --out for a shorter one)", req.out.display(), st.step, run.steps);
+            bail!(
+                "{}: the run has done {} steps, more than --steps {}: a run is extended, never shortened (train into another --out for a shorter one)",
+                req.out.display(),
+                st.step,
+                run.steps
+            );
         }
     }
     let dataset_sha256 = stage_cache::sha256_file(&req.dataset).context("the --dataset file")?;
@@ -336,7 +367,14 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         if !saved.same_dataset(&req.dataset) || saved.algorithm != algo || saved.env != req.env || saved.seed != req.seed {
             bail!(
                 "{}: the run was started with --algo {} --dataset {} --env {} --seed {}, not --algo {algo} --dataset {} --env {} --seed {}",
-                req.out.display(), saved.algorithm, saved.dataset.display(), saved.env, saved.seed, req.dataset.display(), req.env, req.seed
+                req.out.display(),
+                saved.algorithm,
+                saved.dataset.display(),
+                saved.env,
+                saved.seed,
+                req.dataset.display(),
+                req.env,
+                req.seed
             );
         }
         // Other bytes under the same name: training on would mix two datasets in one run, and
@@ -344,7 +382,8 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         if let Some(started) = saved.dataset_sha256.as_ref().filter(|s| **s != dataset_sha256) {
             bail!(
                 "{}: the run was started on {} with sha256 {started}, and that file now has sha256 {dataset_sha256} (regenerated or replaced since): put back the file it was started on, or train into another --out",
-                req.out.display(), req.dataset.display()
+                req.out.display(),
+                req.dataset.display()
             );
         }
     }
@@ -394,7 +433,13 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
     crate::atomic::write(&metrics_path, (header + &kept).as_bytes())?;
     let mut metrics = std::fs::OpenOptions::new().append(true).open(&metrics_path)?;
     let policy_prefix = req.out.join("policy");
-    let meta = |step: usize| vec![("algorithm".to_string(), algo.name().to_string()), ("step".to_string(), step.to_string()), ("dataset".to_string(), req.dataset.display().to_string())];
+    let meta = |step: usize| {
+        vec![
+            ("algorithm".to_string(), algo.name().to_string()),
+            ("step".to_string(), step.to_string()),
+            ("dataset".to_string(), req.dataset.display().to_string()),
+        ]
+    };
     let title = format!("{} {}", algo.label(), req.dataset.file_stem().and_then(|s| s.to_str()).unwrap_or(""));
     let bar = crate::progress::bar(run.steps as u64, req.progress);
     bar.set_position(step as u64);
@@ -403,7 +448,15 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
     let mut saved_at = Instant::now();
     let mut eval_seconds = eval_before;
     let save = |step: usize, rng: &TrainRng, scores: &[f64], eval_seconds: f64, learner: &dyn Learner| -> anyhow::Result<()> {
-        let state = RunState { algorithm: algo, step, rng: rng.state(), optimizer_steps: learner.optimizer_steps(), wall_seconds: wall_before + t0.elapsed().as_secs_f64(), eval_scores: scores.to_vec(), eval_seconds };
+        let state = RunState {
+            algorithm: algo,
+            step,
+            rng: rng.state(),
+            optimizer_steps: learner.optimizer_steps(),
+            wall_seconds: wall_before + t0.elapsed().as_secs_f64(),
+            eval_scores: scores.to_vec(),
+            eval_seconds,
+        };
         Ok(checkpoint::save_with_state(&state_path, &learner.state_tensors(), &state)?)
     };
     while step < run.steps {
@@ -502,7 +555,9 @@ impl std::fmt::Display for Progress {
             Progress::Dynamics { epochs, max_epochs, stale, patience, seconds_per_epoch } => {
                 write!(f, "dynamics ensemble, epoch {epochs} of at most {max_epochs}, {stale} in a row without improvement ({patience} stop it)")?;
                 match seconds_per_epoch {
-                    Some(s) if *s > 0.0 => write!(f, ", at most {:.1} h of it left at {:.1} min/epoch", max_epochs.saturating_sub(*epochs) as f64 * s / 3600.0, s / 60.0),
+                    Some(s) if *s > 0.0 => {
+                        write!(f, ", at most {:.1} h of it left at {:.1} min/epoch", max_epochs.saturating_sub(*epochs) as f64 * s / 3600.0, s / 60.0)
+                    }
                     _ => Ok(()),
                 }
             }
@@ -569,7 +624,13 @@ pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
             return Ok(Progress::Diffusion { step: p.step, steps: c.diffusion.train_steps, steps_per_s: p.steps_per_s });
         }
         if let Some(p) = EpochCheckpoint::saved_progress(&pre)? {
-            return Ok(Progress::Dynamics { epochs: p.epochs, max_epochs: c.dynamics.max_epochs, stale: p.stale, patience: c.dynamics.patience, seconds_per_epoch: p.seconds_per_epoch });
+            return Ok(Progress::Dynamics {
+                epochs: p.epochs,
+                max_epochs: c.dynamics.max_epochs,
+                stale: p.stale,
+                patience: c.dynamics.patience,
+                seconds_per_epoch: p.seconds_per_epoch,
+            });
         }
         // Finished stages before the next one's first checkpoint. The samples' key is written
         // once they are drawn: from then on the run trains towards its first checkpoint.
@@ -603,7 +664,16 @@ mod tests {
         tch::set_num_threads(1);
         let n = 64;
         let wave = |k: usize, f: f32| (0..n * k).map(|i| (i as f32 * f).sin()).collect::<Vec<f32>>();
-        let t = Transitions { obs_dim: 3, act_dim: 2, obs: wave(3, 0.37), act: wave(2, 0.71), rew: vec![0.0; n], next_obs: wave(3, 0.53), done: vec![0.0; n], terminal_successors: true };
+        let t = Transitions {
+            obs_dim: 3,
+            act_dim: 2,
+            obs: wave(3, 0.37),
+            act: wave(2, 0.71),
+            rew: vec![0.0; n],
+            next_obs: wave(3, 0.53),
+            done: vec![0.0; n],
+            terminal_successors: true,
+        };
         let data = Data::new(&t, None, Device::Cpu);
         let cfg = DiffusionConfig { hidden: 16, batch_size: 8, train_steps: 50, ..DiffusionConfig::default() };
         let key = StageKey { dataset_sha256: "test".into(), seed: 3, config: serde_json::to_value(&cfg).unwrap() };

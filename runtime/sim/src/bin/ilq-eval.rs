@@ -4,10 +4,10 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::{bail, Context};
+use anyhow::{Context, bail};
 use clap::Parser;
 use ilq_sim::backends::{self, OnnxPolicy, RuntimePolicy};
-use ilq_sim::eval::{evaluate_traced, mean_std, seeded_env, TraceCsv};
+use ilq_sim::eval::{TraceCsv, evaluate_traced, mean_std, seeded_env};
 use ilq_sim::policy::{UniformRandom, Zero};
 use ilq_sim::{EnvKind, Policy};
 
@@ -78,11 +78,17 @@ fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow
     let named = PathBuf::from(spec);
     // An explicit file of the other format is refused, not swapped silently for its sibling.
     if let Some(given) = named.extension().and_then(|e| e.to_str()).filter(|e| ["safetensors", "onnx"].contains(e) && *e != ext) {
-        bail!("--policy {spec} is a .{given} file, and --backend {backend} runs .{ext} files: pass --backend {}, or the prefix without an extension", if given == "onnx" { "onnx" } else { "runtime" });
+        bail!(
+            "--policy {spec} is a .{given} file, and --backend {backend} runs .{ext} files: pass --backend {}, or the prefix without an extension",
+            if given == "onnx" { "onnx" } else { "runtime" }
+        );
     }
     let file = backends::sibling(&named, ext);
     if !file.exists() {
-        bail!("--policy `{spec}`: expected `random`, `zero` or an exported policy (PREFIX, PREFIX.safetensors or PREFIX.onnx), and {} does not exist", file.display());
+        bail!(
+            "--policy `{spec}`: expected `random`, `zero` or an exported policy (PREFIX, PREFIX.safetensors or PREFIX.onnx), and {} does not exist",
+            file.display()
+        );
     }
     let (policy, backend): (Box<dyn Policy>, _) =
         if backend == "onnx" { (Box::new(OnnxPolicy::load(&file, env)?), "onnx") } else { (Box::new(RuntimePolicy::load(&file, env)?), "runtime") };
@@ -122,13 +128,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     let (score_mean, score_std) = mean_std(&scores);
     let lat = report.latency().context("no control steps were timed")?;
     ilq_sim::say!("{kind} {}: return {return_mean:.2} ± {return_std:.2}, D4RL score {score_mean:.2} ± {score_std:.2}", report.policy);
-    ilq_sim::say!(
-        "env {:.0} steps/s; policy latency p50 {:.3} us, p99 {:.3} us, max {:.3} us",
-        report.env_steps_per_s(),
-        lat.p50_us,
-        lat.p99_us,
-        lat.max_us
-    );
+    ilq_sim::say!("env {:.0} steps/s; policy latency p50 {:.3} us, p99 {:.3} us, max {:.3} us", report.env_steps_per_s(), lat.p50_us, lat.p99_us, lat.max_us);
     if args.json {
         let summary = serde_json::json!({
             "env": kind.name(),

@@ -5,9 +5,9 @@
 use std::process::ExitCode;
 
 use clap::Parser;
+use ilq_sim::EnvKind;
 use ilq_sim::maze::{MazeEnv, MazeTask};
 use ilq_sim::maze_expert::WaypointController;
-use ilq_sim::EnvKind;
 use rand::{Rng, SeedableRng};
 
 #[derive(Parser)]
@@ -55,7 +55,12 @@ fn run(args: Args) -> anyhow::Result<()> {
         let mean = returns.iter().sum::<f64>() / returns.len() as f64;
         let refs = ilq_sim::score::ref_returns(task.d4rl_name())?;
         let score = refs.normalize(mean);
-        ilq_sim::say!("{}: mean return {mean:.2} over {} episodes (D4RL ref_max {:.2}): normalized score {score:.1}", task.d4rl_name(), args.episodes, refs.max);
+        ilq_sim::say!(
+            "{}: mean return {mean:.2} over {} episodes (D4RL ref_max {:.2}): normalized score {score:.1}",
+            task.d4rl_name(),
+            args.episodes,
+            refs.max
+        );
         rows.push(serde_json::json!({"task": task.d4rl_name(), "episodes": args.episodes, "seed": args.seed, "return_mean": mean, "ref_max": refs.max, "ref_min": refs.min, "score": score}));
     }
     ilq_sim::say!("{}", serde_json::Value::Array(rows));
