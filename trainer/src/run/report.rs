@@ -242,7 +242,11 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
             };
             if changes.is_none() {
                 let c = config_of(&d)?;
-                // A field the reference's file predates counts as the default it ran with.
+                // Against the first row on the same task (the tasks' paper configs differ), else
+                // on the first task it ran; a field the reference's file predates counts as the
+                // default it ran with.
+                let same_task = config_of(&dir(task, &rows[0])).ok();
+                let base = same_task.as_ref().unwrap_or(&base);
                 let reference = |k: &String| base.get(k).or_else(|| defaults.get(k));
                 let diff: Vec<String> = c.iter().filter(|(k, v)| reference(k) != Some(v)).map(|(k, v)| format!("{k} = {v}")).collect();
                 changes = Some(if diff.is_empty() { "–".to_string() } else { diff.join(", ") });
@@ -383,11 +387,18 @@ mod tests {
             std::fs::write(d.join("metrics.csv"), format!("step,eval_score\n5000,{}\n10000,{}\n15000,{}\n", scores[0], scores[1], scores[2])).unwrap();
             std::fs::write(d.join("pretrained/dynamics.key.json"), r#"{"config": {"targets": "next_observations"}}"#).unwrap();
         }
+        // The first row on another task, with that task's paper config: a row that ran only on
+        // hopper-medium is compared with the first row there (it listed halfcheetah's eta).
+        let other = diag.join("halfcheetah-medium-replay").join("fix");
+        std::fs::create_dir_all(&other).unwrap();
+        summary(&other, Algo::Ilq, 15000, 0, 0.0);
+        std::fs::write(other.join("config.toml"), "eta = 0.95\n[run]\nsteps = 15000\n").unwrap();
+        std::fs::write(other.join("metrics.csv"), "step,eval_score\n5000,1\n").unwrap();
         let md = diagnosis(&diag, &["fix".into(), "ood10".into(), "same".into(), "absent".into()], 10000, &root.join("plots-diag")).unwrap();
-        assert!(md.contains("| same | – | next_observations | 1.5 |"), "{md}");
-        assert!(md.contains("| fix | – | next_observations | 15.0 |"), "{md}");
-        assert!(md.contains("| ood10 | ood_actions = 10 | next_observations | 45.0 |"), "{md}");
-        assert!(md.contains("| absent | – | – | – |"), "{md}");
+        assert!(md.contains("| same | – | next_observations | – | 1.5 |"), "{md}");
+        assert!(md.contains("| fix | – | – | 1.0 † (5000 steps) | 15.0 |"), "{md}");
+        assert!(md.contains("| ood10 | ood_actions = 10 | next_observations | – | 45.0 |"), "{md}");
+        assert!(md.contains("| absent | – | – | – | – |"), "{md}");
         assert!(md.contains("| ood10 | hopper-medium | 40.0, 50.0 |"), "{md}");
         // A finished row whose networks cannot be read says so in the closed-loop table.
         assert!(md.contains("| fix | hopper-medium | 15000 | not checked: "), "{md}");
