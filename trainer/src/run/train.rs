@@ -144,9 +144,11 @@ fn pretrained(
     // The targets are part of the key: an ensemble fitted to the next rows (a terminal row's is
     // the next episode's reset) is never reused for one fitted to the true successors.
     let dyn_key = key(serde_json::json!({ "model": &cfg.dynamics, "targets": transitions.dynamics_targets() }));
-    if stages.find(&stage_cache::DYNAMICS, &dyn_key) {
+    let dynamics_seconds = if stages.find(&stage_cache::DYNAMICS, &dyn_key) {
         dynamics.load(&dir.join("dynamics.safetensors"))?;
         eprintln!("reusing the pre-trained dynamics ensemble in {}", dir.display());
+        // The time of the run that trained it (`None` from before it was recorded).
+        std::fs::read_to_string(dir.join("dynamics.json")).ok().and_then(|s| serde_json::from_str::<DynamicsReport>(&s).ok()).and_then(|r| r.wall_seconds)
     } else {
         let rows = transitions.for_dynamics();
         eprintln!("pre-training the dynamics ensemble ({} transitions, successors from {}) ...", rows.len(), transitions.dynamics_targets());
@@ -158,14 +160,9 @@ fn pretrained(
         // Only now: a kill before the key is written resumes from the last epoch, not epoch 0.
         epochs.remove();
         stages.share(&stage_cache::DYNAMICS, &dyn_key);
-    }
-    let mut seconds = PretrainSeconds {
-        dynamics: std::fs::read_to_string(dir.join("dynamics.json"))
-            .ok()
-            .and_then(|s| serde_json::from_str::<DynamicsReport>(&s).ok())
-            .and_then(|r| r.wall_seconds),
-        ..PretrainSeconds::default()
+        report.wall_seconds
     };
+    let mut seconds = PretrainSeconds { dynamics: dynamics_seconds, ..PretrainSeconds::default() };
 
     let samples_key = key(serde_json::json!({ "diffusion": &cfg.diffusion, "m_samples": cfg.m_samples }));
     let samples_path = dir.join("behavior_samples.safetensors");
