@@ -288,7 +288,7 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
     let mut step = |i: usize, k: usize, rng: &mut TrainRng| -> f64 {
         let t0 = Instant::now();
         let loss = if let Some((_, l)) = learners.get_mut(i) {
-            l.update(k, &b, &idx, rng).swap_remove(0)
+            l.update(k, &b, &idx, rng).swap_remove(0).1
         } else if let Some((_, s)) = sacs.get_mut(i - learners.len()) {
             s.update(&b, rng).critic_loss
         } else if i == diffusion_at {

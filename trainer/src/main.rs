@@ -23,11 +23,11 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Info { json } => info(json, malloc_tuned),
         Command::Behavior { command } => behavior_cmd(command),
-        Command::Collect { env, level, out, transitions, seed, behavior, quiet } => collect_cmd(env, level, out, transitions, seed, behavior, quiet),
+        Command::Collect(args) => collect_cmd(args),
         Command::Dataset { command } => dataset_cmd(command),
         Command::Progress { runs, json } => progress_cmd(&runs, json),
         Command::ValueCheck { run, trace, json } => value_check_cmd(&run, &trace, json),
-        Command::MazePlot { env, dataset, policy, episodes, out } => maze_plot_cmd(&env, dataset.as_deref(), &policy, episodes, &out),
+        Command::MazePlot { env, dataset, policy, episodes, out } => maze_plot_cmd(env, dataset.as_deref(), &policy, episodes, &out),
         Command::FallCheck { run, json } => fall_check_cmd(&run, json),
         Command::PrecisionCheck { run, batches, json } => precision_check_cmd(&run, batches, json),
         Command::LimitationCheck { run, states, draws, json } => limitation_check_cmd(&run, states, draws, json),

@@ -45,6 +45,14 @@ fn assert_refused(args: &[&str], expected: &str) {
     assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
 }
 
+/// A flag clap refuses (a value outside its type): exit 2, as for any usage error.
+fn assert_usage_error(args: &[&str], expected: &str) {
+    let out = ilq(args);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{args:?}: {stderr}");
+    assert!(stderr.contains(expected), "{args:?}: {stderr}");
+}
+
 #[test]
 fn collect_random_then_dataset_info() {
     let guard = fresh_dir("test");
@@ -146,8 +154,8 @@ fn a_closed_output_pipe_ends_the_process_quietly() {
 
 #[test]
 fn bad_arguments_are_refused_clearly() {
-    assert_refused(&["collect", "--env", "hopper", "--level", "good", "--out", "/tmp/x.hdf5"], "unknown level `good`");
-    assert_refused(&["collect", "--env", "ant", "--level", "random", "--out", "/tmp/x.hdf5"], "unknown environment `ant`");
+    assert_usage_error(&["collect", "--env", "hopper", "--level", "good", "--out", "/tmp/x.hdf5"], "invalid value 'good' for '--level <LEVEL>'");
+    assert_usage_error(&["collect", "--env", "ant", "--level", "random", "--out", "/tmp/x.hdf5"], "unknown environment `ant`");
     assert_refused(&["collect", "--env", "hopper", "--level", "medium", "--behavior", "/nonexistent", "--out", "/tmp/x.hdf5"], "/nonexistent");
     assert_refused(&["dataset", "info", "/nonexistent.hdf5"], "/nonexistent.hdf5: no such file");
     assert_refused(&["behavior", "train", "--env", "hopper", "--out", "/tmp/x", "--checkpoint-every", "0"], "--checkpoint-every must be at least 1");

@@ -124,20 +124,29 @@ fn published_ilq_policies_score_what_their_runs_logged_in_both_formats() {
 }
 
 fn assert_refused(args: &[&str], expected: &str) {
+    assert_exit(args, 1, expected);
+}
+
+/// A value clap refuses by the flag's type: exit 2, as any usage error.
+fn assert_usage_error(args: &[&str], expected: &str) {
+    assert_exit(args, 2, expected);
+}
+
+fn assert_exit(args: &[&str], code: i32, expected: &str) {
     let out = ilq_eval(args);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{args:?}: {stderr}");
+    assert_eq!(out.status.code(), Some(code), "{args:?}: {stderr}");
     assert!(stderr.contains(expected), "{args:?}: {stderr}");
     assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
 }
 
 #[test]
 fn bad_arguments_are_refused_clearly() {
-    assert_refused(&["--policy", "random", "--env", "ant"], "unknown environment `ant`");
+    assert_usage_error(&["--policy", "random", "--env", "ant"], "unknown environment `ant`");
     assert_refused(&["--policy", "greedy", "--env", "hopper"], "--policy `greedy`: expected `random`, `zero` or an exported policy");
-    assert_refused(&["--policy", "x", "--env", "hopper", "--backend", "gpu"], "--backend `gpu`: expected `runtime` or `onnx`");
+    assert_usage_error(&["--policy", "x", "--env", "hopper", "--backend", "gpu"], "invalid value 'gpu' for '--backend <BACKEND>'");
     // Each of these used to be accepted silently, or refused with a misleading message.
-    assert_refused(&["--policy", "random", "--env", "hopper-bogus-v9"], "unknown environment `hopper-bogus-v9`");
+    assert_usage_error(&["--policy", "random", "--env", "hopper-bogus-v9"], "unknown environment `hopper-bogus-v9`");
     let models = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models");
     assert_refused(
         &["--policy", &format!("{models}/halfcheetah-expert"), "--env", "walker2d"],

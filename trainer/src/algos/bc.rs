@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::algos::learner::{Learner, RunConfig, first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths};
+use crate::algos::learner::{Learner, RunConfig, Stats, first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths};
 use crate::algos::nets::Mlp;
 use crate::algos::optim::Adam;
 use crate::algos::sac::Batch;
@@ -73,12 +73,8 @@ impl Bc {
 }
 
 impl Learner for Bc {
-    fn stat_names(&self) -> &'static [&'static str] {
-        &["actor_loss"]
-    }
-
-    fn update(&mut self, _step: usize, b: &Batch, _idx: &Tensor, _rng: &mut TrainRng) -> Vec<Tensor> {
-        vec![Bc::update(self, &b.obs, &b.act)]
+    fn update(&mut self, _step: usize, b: &Batch, _idx: &Tensor, _rng: &mut TrainRng) -> Stats {
+        vec![("actor_loss", Bc::update(self, &b.obs, &b.act))]
     }
 
     fn actor_layers(&self) -> Vec<(Tensor, Tensor)> {

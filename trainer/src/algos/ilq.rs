@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use crate::algos::actor_critic::{ActorCritic, q, twin_mse};
-use crate::algos::learner::{Learner, RunConfig, cosine_factor, first_failure, learning_rates, widths};
+use crate::algos::learner::{Learner, RunConfig, Stats, cosine_factor, first_failure, learning_rates, widths};
 use crate::algos::nets::{Precision, frozen};
 use crate::algos::sac::Batch;
 use crate::checkpoint::{CheckpointError, Tensors};
@@ -250,26 +250,6 @@ impl Behavior {
     }
 }
 
-/// What one gradient step measured (left on the device until logged).
-pub struct IlqStats {
-    pub critic_loss: Tensor,
-    pub actor_loss: Tensor,
-    pub alpha: Tensor,
-    /// Mean Q of in-sample and of OOD actions.
-    pub q_in: Tensor,
-    pub q_ood: Tensor,
-    /// Batch means of the in-sample target (Eq. 12) and of the OOD target (Eq. 13).
-    pub y_in: Tensor,
-    pub y_ood: Tensor,
-    pub y_img: Tensor,
-    pub y_lmt: Tensor,
-    /// The fraction of OOD rows where y_img < y_lmt: the imagined side of the min binds.
-    pub img_binds: Tensor,
-    /// min and max of y_img - y_lmt over the batch (the paper's appendix figure).
-    pub gap_min: Tensor,
-    pub gap_max: Tensor,
-}
-
 pub struct Ilq {
     pub cfg: IlqConfig,
     pub ac: ActorCritic,
@@ -357,7 +337,7 @@ impl Ilq {
         dynamics: &Dynamics,
         healthy: Option<Healthy>,
         rng: &mut TrainRng,
-    ) -> IlqStats {
+    ) -> Stats {
         self.schedule(step);
         let alpha = self.alpha();
         let Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood } = self.targets(b, idx, behavior, dynamics, healthy, self.precision, rng);
@@ -374,20 +354,22 @@ impl Ilq {
         }
         ac.soft_update(cfg.tau);
         let gap = &y_img - &y_lmt;
-        IlqStats {
-            critic_loss: critic_loss.detach(),
-            actor_loss,
-            alpha,
-            q_in: q_in.detach().mean(Kind::Float),
-            q_ood: q_ood.detach().mean(Kind::Float),
-            y_in: y_in.mean(Kind::Float),
-            y_ood: y_ood.mean(Kind::Float),
-            y_img: y_img.mean(Kind::Float),
-            y_lmt: y_lmt.mean(Kind::Float),
-            img_binds: img_binds(&y_img, &y_lmt).mean(Kind::Float),
-            gap_min: gap.min(),
-            gap_max: gap.max(),
-        }
+        // The targets' means and which side of Eq. 13's min binds (the paper's appendix figure
+        // plots the gap y_img - y_lmt over the batch).
+        vec![
+            ("critic_loss", critic_loss.detach()),
+            ("actor_loss", actor_loss),
+            ("q_in", q_in.detach().mean(Kind::Float)),
+            ("q_ood", q_ood.detach().mean(Kind::Float)),
+            ("y_in", y_in.mean(Kind::Float)),
+            ("y_ood", y_ood.mean(Kind::Float)),
+            ("y_img", y_img.mean(Kind::Float)),
+            ("y_lmt", y_lmt.mean(Kind::Float)),
+            ("img_binds", img_binds(&y_img, &y_lmt).mean(Kind::Float)),
+            ("gap_min", gap.min()),
+            ("gap_max", gap.max()),
+            ("alpha", alpha.view([])),
+        ]
     }
 }
 
@@ -401,13 +383,8 @@ pub struct IlqRun {
 }
 
 impl Learner for IlqRun {
-    fn stat_names(&self) -> &'static [&'static str] {
-        &["critic_loss", "actor_loss", "q_in", "q_ood", "y_in", "y_ood", "y_img", "y_lmt", "img_binds", "gap_min", "gap_max", "alpha"]
-    }
-
-    fn update(&mut self, step: usize, b: &Batch, idx: &Tensor, rng: &mut TrainRng) -> Vec<Tensor> {
-        let s = self.ilq.update(step, b, idx, &self.behavior, &self.dynamics, self.healthy, rng);
-        vec![s.critic_loss, s.actor_loss, s.q_in, s.q_ood, s.y_in, s.y_ood, s.y_img, s.y_lmt, s.img_binds, s.gap_min, s.gap_max, s.alpha.view([])]
+    fn update(&mut self, step: usize, b: &Batch, idx: &Tensor, rng: &mut TrainRng) -> Stats {
+        self.ilq.update(step, b, idx, &self.behavior, &self.dynamics, self.healthy, rng)
     }
 
     fn actor_layers(&self) -> Vec<(Tensor, Tensor)> {
@@ -635,10 +612,11 @@ mod tests {
         let idx = Tensor::arange(n, (Kind::Int64, Device::Cpu));
         let before = ilq.ac.critic_vars()[0].1.copy();
         for step in 0..5 {
-            let s = ilq.update(step, &b, &idx, &behavior, &dynamics, None, &mut rng);
-            assert!(s.critic_loss.double_value(&[]).is_finite() && s.actor_loss.double_value(&[]).is_finite());
-            assert!(s.gap_min.double_value(&[]) <= s.gap_max.double_value(&[]));
-            assert!(s.y_in.double_value(&[]).is_finite() && s.y_ood.double_value(&[]).is_finite());
+            let stats = ilq.update(step, &b, &idx, &behavior, &dynamics, None, &mut rng);
+            let s = |name: &str| stats.iter().find(|(n, _)| *n == name).map(|(_, t)| t.double_value(&[])).unwrap();
+            assert!(["critic_loss", "actor_loss", "y_in", "y_ood"].iter().all(|n| s(n).is_finite()));
+            assert!(s("gap_min") <= s("gap_max"));
+            assert!((0.0..=1.0).contains(&s("img_binds")));
         }
         let after = &ilq.ac.critic_vars()[0].1;
         assert!((after - before).abs().max().double_value(&[]) > 0.0, "the critics learn");

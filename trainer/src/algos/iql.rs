@@ -10,7 +10,7 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use crate::algos::actor_critic::{q, twin_mse};
-use crate::algos::learner::{Learner, RunConfig, cosine_factor, first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths};
+use crate::algos::learner::{Learner, RunConfig, Stats, cosine_factor, first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths};
 use crate::algos::nets::{Mlp, Target};
 use crate::algos::optim::Adam;
 use crate::algos::sac::Batch;
@@ -166,7 +166,7 @@ impl Iql {
     }
 
     /// One update in the order of IQL's code: value, actor, critics, target.
-    pub fn step(&mut self, step: usize, b: &Batch) -> [Tensor; 6] {
+    pub fn step(&mut self, step: usize, b: &Batch) -> Stats {
         if self.cfg.actor_cosine_schedule {
             let f = cosine_factor(step, self.cfg.run.steps);
             self.actor_opt.lr = self.cfg.actor_lr * f;
@@ -188,7 +188,14 @@ impl Iql {
         let critic_loss = twin_mse(&q_sa, &y);
         self.critic_opt.backward_step(&critic_loss);
         self.target.update(self.cfg.tau);
-        [value_loss.detach(), critic_loss.detach(), actor_loss.detach(), q_sa.detach().mean(Kind::Float), v.detach().mean(Kind::Float), adv.mean(Kind::Float)]
+        vec![
+            ("value_loss", value_loss.detach()),
+            ("critic_loss", critic_loss.detach()),
+            ("actor_loss", actor_loss.detach()),
+            ("q_in", q_sa.detach().mean(Kind::Float)),
+            ("v_mean", v.detach().mean(Kind::Float)),
+            ("adv_mean", adv.mean(Kind::Float)),
+        ]
     }
 }
 
@@ -199,12 +206,8 @@ impl Iql {
 }
 
 impl Learner for Iql {
-    fn stat_names(&self) -> &'static [&'static str] {
-        &["value_loss", "critic_loss", "actor_loss", "q_in", "v_mean", "adv_mean"]
-    }
-
-    fn update(&mut self, step: usize, b: &Batch, _idx: &Tensor, _rng: &mut TrainRng) -> Vec<Tensor> {
-        self.step(step, b).into()
+    fn update(&mut self, step: usize, b: &Batch, _idx: &Tensor, _rng: &mut TrainRng) -> Stats {
+        self.step(step, b)
     }
 
     fn actor_layers(&self) -> Vec<(Tensor, Tensor)> {

@@ -77,13 +77,14 @@ pub fn first_failure<const N: usize>(checks: [(bool, String); N]) -> Result<(), 
     }
 }
 
+/// What one gradient step measured, by name (metrics.csv's columns after `step`, in this
+/// order): scalar tensors left on the device until logged.
+pub type Stats = Vec<(&'static str, Tensor)>;
+
 /// An offline learner as the training loop drives it.
 pub trait Learner {
-    /// Names of the scalars `update` returns: metrics.csv's columns after `step`.
-    fn stat_names(&self) -> &'static [&'static str];
-    /// One gradient step on the minibatch `batch` (dataset rows `idx`). Returns scalar
-    /// tensors, left on the device until logged.
-    fn update(&mut self, step: usize, batch: &Batch, idx: &Tensor, rng: &mut TrainRng) -> Vec<Tensor>;
+    /// One gradient step on the minibatch `batch` (dataset rows `idx`).
+    fn update(&mut self, step: usize, batch: &Batch, idx: &Tensor, rng: &mut TrainRng) -> Stats;
     /// The deterministic actor as `(kernel [in, out], bias [out])` per layer, ReLU between
     /// layers; the action is tanh of the last layer's first `act_dim` outputs.
     fn actor_layers(&self) -> Vec<(Tensor, Tensor)>;

@@ -7,7 +7,7 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use crate::algos::actor_critic::{q, twin_mse};
-use crate::algos::learner::{Learner, RunConfig, first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths};
+use crate::algos::learner::{Learner, RunConfig, Stats, first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths};
 use crate::algos::nets::{Mlp, Target, without_weight_grads};
 use crate::algos::optim::Adam;
 use crate::algos::sac::Batch;
@@ -176,13 +176,9 @@ impl Td3Bc {
 }
 
 impl Learner for Td3Bc {
-    fn stat_names(&self) -> &'static [&'static str] {
-        &["critic_loss", "actor_loss", "q_in"]
-    }
-
-    fn update(&mut self, step: usize, b: &Batch, _idx: &Tensor, rng: &mut TrainRng) -> Vec<Tensor> {
+    fn update(&mut self, step: usize, b: &Batch, _idx: &Tensor, rng: &mut TrainRng) -> Stats {
         let s = Td3Bc::update(self, step, b, rng);
-        vec![s.critic_loss, self.last_actor_loss.shallow_clone(), s.q_mean]
+        vec![("critic_loss", s.critic_loss), ("actor_loss", self.last_actor_loss.shallow_clone()), ("q_in", s.q_mean)]
     }
 
     fn actor_layers(&self) -> Vec<(Tensor, Tensor)> {

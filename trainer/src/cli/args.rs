@@ -4,8 +4,10 @@ use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
 use ilq_core::WeightFormat;
+use ilq_sim::EnvKind;
 
 use crate::algos::algo::Algo;
+use crate::data::collect::Level;
 
 #[derive(Parser)]
 #[command(version, about = "Offline RL from D4RL-format data: Imagination-Limited Q-learning and tools")]
@@ -26,28 +28,7 @@ pub enum Command {
     },
     /// Regenerate a D4RL dataset by D4RL's protocol: locomotion from the behavior checkpoints,
     /// Maze2D (`--env maze2d-umaze`, ...) from D4RL's waypoint expert.
-    Collect {
-        #[arg(long)]
-        env: String,
-        /// random, medium, medium-replay, medium-expert or expert; for Maze2D noisy (action noise
-        /// sigma 0.5) or noiseless.
-        #[arg(long)]
-        level: String,
-        /// The HDF5 file to write (D4RL layout).
-        #[arg(long)]
-        out: PathBuf,
-        /// Transitions (default as D4RL: 1M, medium-expert 2M, medium-replay all of the run up to
-        /// medium; Maze2D umaze 1M, medium 2M, large 4M).
-        #[arg(long)]
-        transitions: Option<usize>,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Behavior run folder (default models/behavior/<env>).
-        #[arg(long)]
-        behavior: Option<PathBuf>,
-        #[arg(long)]
-        quiet: bool,
-    },
+    Collect(CollectArgs),
     /// Train offline on a D4RL-format dataset (resumes when OUT holds a run).
     Train(TrainArgs),
     /// The results table (into the report markers of OUT) and per-task score curves of every
@@ -112,7 +93,7 @@ pub enum Command {
         updates: bool,
         /// The env the policy is for (default: the policy's metadata).
         #[arg(long)]
-        env: Option<String>,
+        env: Option<EnvKind>,
         #[arg(long, default_value_t = 20)]
         rounds: usize,
         /// Batch-1 calls per backend per round (batch b: calls / b, at least 10).
@@ -148,7 +129,7 @@ pub enum Command {
     MazePlot {
         /// maze2d-umaze, maze2d-medium-dense, ...
         #[arg(long)]
-        env: String,
+        env: EnvKind,
         /// A dataset of the maze whose positions shade the picture.
         #[arg(long)]
         dataset: Option<PathBuf>,
@@ -217,7 +198,7 @@ pub enum DatasetCommand {
         file: PathBuf,
         /// The env (default: from metadata/env, the file name, or the dimensions).
         #[arg(long)]
-        env: Option<String>,
+        env: Option<EnvKind>,
         /// One JSON object on the last line of stdout.
         #[arg(long)]
         json: bool,
@@ -242,7 +223,7 @@ pub enum DatasetCommand {
         trace: PathBuf,
         /// The env (default: from metadata/env, the file name, or the dimensions).
         #[arg(long)]
-        env: Option<String>,
+        env: Option<EnvKind>,
         /// The central range of each dimension is the data's [q, 1 - q] quantile interval.
         #[arg(long, default_value_t = 0.001)]
         quantile: f64,
@@ -269,7 +250,7 @@ pub enum BehaviorCommand {
     Train {
         /// hopper, halfcheetah or walker2d.
         #[arg(long)]
-        env: String,
+        env: EnvKind,
         /// Run folder: config.json, actor-<step>.safetensors/.json, state.*, progress.csv.
         #[arg(long)]
         out: PathBuf,
@@ -295,11 +276,62 @@ pub enum BehaviorCommand {
 }
 
 #[derive(clap::Args)]
+pub struct CollectArgs {
+    #[arg(long)]
+    pub env: EnvKind,
+    /// random, medium, medium-replay, medium-expert or expert; for Maze2D noisy (action noise
+    /// sigma 0.5) or noiseless.
+    #[arg(long)]
+    pub level: CollectLevel,
+    /// The HDF5 file to write (D4RL layout).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Transitions (default as D4RL: 1M, medium-expert 2M, medium-replay all of the run up to
+    /// medium; Maze2D umaze 1M, medium 2M, large 4M).
+    #[arg(long)]
+    pub transitions: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Behavior run folder (default models/behavior/<env>).
+    #[arg(long)]
+    pub behavior: Option<PathBuf>,
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// `ilq collect --level`: D4RL's locomotion levels, and Maze2D's two (whether the waypoint
+/// expert's actions carry noise).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum CollectLevel {
+    Random,
+    Medium,
+    MediumReplay,
+    MediumExpert,
+    Expert,
+    Noisy,
+    Noiseless,
+}
+
+impl CollectLevel {
+    /// The locomotion level, `None` for Maze2D's.
+    pub fn locomotion(self) -> Option<Level> {
+        match self {
+            CollectLevel::Random => Some(Level::Random),
+            CollectLevel::Medium => Some(Level::Medium),
+            CollectLevel::MediumReplay => Some(Level::MediumReplay),
+            CollectLevel::MediumExpert => Some(Level::MediumExpert),
+            CollectLevel::Expert => Some(Level::Expert),
+            CollectLevel::Noisy | CollectLevel::Noiseless => None,
+        }
+    }
+}
+
+#[derive(clap::Args)]
 pub struct TrainArgs {
     #[arg(long, required_unless_present = "resume")]
     pub dataset: Option<PathBuf>,
     #[arg(long, required_unless_present = "resume")]
-    pub env: Option<String>,
+    pub env: Option<EnvKind>,
     /// bc, td3bc, iql or ilq.
     #[arg(long, default_value = "ilq", conflicts_with = "resume")]
     pub algo: Algo,

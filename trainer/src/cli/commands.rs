@@ -8,7 +8,9 @@ use ilq_core::WeightFormat;
 use ilq_sim::EnvKind;
 use tch::{Kind, Tensor};
 
-use super::args::{BehaviorCommand, DatasetCommand, TrainArgs};
+use clap::ValueEnum;
+
+use super::args::{BehaviorCommand, CollectArgs, CollectLevel, DatasetCommand, TrainArgs};
 use crate::algos::algo::AlgoConfig;
 use crate::data::behavior::{self, BehaviorConfig};
 use crate::data::collect::{self, CollectRequest, Level};
@@ -21,8 +23,7 @@ use crate::system;
 
 pub fn behavior_cmd(cmd: BehaviorCommand) -> anyhow::Result<()> {
     match cmd {
-        BehaviorCommand::Train { env, out, steps, checkpoint_every, learning_starts, seed, quiet } => {
-            let kind: EnvKind = env.parse()?;
+        BehaviorCommand::Train { env: kind, out, steps, checkpoint_every, learning_starts, seed, quiet } => {
             if checkpoint_every == 0 {
                 anyhow::bail!("--checkpoint-every must be at least 1");
             }
@@ -49,30 +50,20 @@ pub fn behavior_cmd(cmd: BehaviorCommand) -> anyhow::Result<()> {
     }
 }
 
-pub fn collect_cmd(
-    env: String,
-    level: String,
-    out: PathBuf,
-    transitions: Option<usize>,
-    seed: u64,
-    behavior: Option<PathBuf>,
-    quiet: bool,
-) -> anyhow::Result<()> {
-    let kind: EnvKind = env.parse()?;
+pub fn collect_cmd(args: CollectArgs) -> anyhow::Result<()> {
+    let CollectArgs { env: kind, level, out, transitions, seed, behavior, quiet } = args;
     if transitions == Some(0) {
         anyhow::bail!("--transitions must be at least 1");
     }
+    let level_name = level.to_possible_value().map(|v| v.get_name().to_string()).unwrap_or_default();
     let t0 = Instant::now();
-    let data = match kind {
-        EnvKind::Maze2d(task) => {
-            let noisy = match level.as_str() {
-                "noisy" => true,
-                "noiseless" => false,
-                _ => anyhow::bail!("unknown level `{level}` for {kind}: expected noisy or noiseless"),
-            };
-            crate::data::maze::collect(task, transitions.unwrap_or(crate::data::maze::default_rows(task)), noisy, seed)?
+    let data = match (kind, level.locomotion()) {
+        (EnvKind::Maze2d(task), None) => {
+            crate::data::maze::collect(task, transitions.unwrap_or(crate::data::maze::default_rows(task)), level == CollectLevel::Noisy, seed)?
         }
-        _ => collect_locomotion(kind, level.parse()?, transitions, seed, behavior, quiet)?,
+        (EnvKind::Maze2d(_), Some(_)) => anyhow::bail!("unknown level `{level_name}` for {kind}: expected noisy or noiseless"),
+        (_, None) => anyhow::bail!("--level {level_name} is a Maze2D level: for {kind} expected random, medium, medium-replay, medium-expert or expert"),
+        (_, Some(l)) => collect_locomotion(kind, l, transitions, seed, behavior, quiet)?,
     };
     let secs = t0.elapsed().as_secs_f64();
     ilq_sim::atomic::create_parents(&out, "--out").with_context(|| format!("{}", out.display()))?;
@@ -125,8 +116,7 @@ pub fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
             if let Some(n) = steps {
                 cfg = cfg.with_steps(n);
             }
-            let env: EnvKind = env.expect("clap requires --env").parse()?;
-            (dataset.expect("clap requires --dataset"), env, cfg, seed.unwrap_or(0), out.expect("clap requires --out"))
+            (dataset.expect("clap requires --dataset"), env.expect("clap requires --env"), cfg, seed.unwrap_or(0), out.expect("clap requires --out"))
         }
     };
     let req = TrainRequest {
@@ -162,9 +152,8 @@ pub fn report_cmd(
     Ok(())
 }
 
-pub fn maze_plot_cmd(env: &str, dataset: Option<&std::path::Path>, policies: &[PathBuf], episodes: usize, out: &std::path::Path) -> anyhow::Result<()> {
-    let kind: EnvKind = env.parse()?;
-    let EnvKind::Maze2d(task) = kind else { anyhow::bail!("--env {env}: maze-plot draws a Maze2D task (maze2d-umaze, maze2d-medium, maze2d-large, -dense)") };
+pub fn maze_plot_cmd(kind: EnvKind, dataset: Option<&std::path::Path>, policies: &[PathBuf], episodes: usize, out: &std::path::Path) -> anyhow::Result<()> {
+    let EnvKind::Maze2d(task) = kind else { anyhow::bail!("--env {kind}: maze-plot draws a Maze2D task (maze2d-umaze, maze2d-medium, maze2d-large, -dense)") };
     let data = dataset.map(|d| crate::data::dataset::D4rlData::read(d, Some(kind))).transpose()?;
     ilq_sim::atomic::create_parents(out, "--out").with_context(|| format!("{}", out.display()))?;
     crate::run::maze_plot::plot(task, data.as_ref(), policies, episodes, out)?;
@@ -208,10 +197,10 @@ pub fn updates_cmd(rounds: usize, calls: usize, json: bool) -> anyhow::Result<()
     Ok(())
 }
 
-pub fn bench_cmd(prefix: &std::path::Path, env: Option<String>, rounds: usize, calls: usize, json: bool) -> anyhow::Result<()> {
+pub fn bench_cmd(prefix: &std::path::Path, env: Option<EnvKind>, rounds: usize, calls: usize, json: bool) -> anyhow::Result<()> {
     let st = ilq_sim::backends::sibling(prefix, "safetensors");
     let env: EnvKind = match env {
-        Some(e) => e.parse()?,
+        Some(e) => e,
         None => crate::checkpoint::Tensors::load(&st)?.meta("env")?.parse()?,
     };
     tch::set_num_threads(1);
@@ -224,8 +213,7 @@ pub fn bench_cmd(prefix: &std::path::Path, env: Option<String>, rounds: usize, c
 }
 
 /// A D4RL file and its env: `--env`, or what the file says.
-pub fn read_dataset(file: &std::path::Path, env: Option<String>) -> anyhow::Result<(D4rlData, EnvKind)> {
-    let env: Option<EnvKind> = env.map(|e| e.parse()).transpose()?;
+pub fn read_dataset(file: &std::path::Path, env: Option<EnvKind>) -> anyhow::Result<(D4rlData, EnvKind)> {
     let data = D4rlData::read(file, env)?;
     let kind = env
         .or_else(|| data.infer_env(file))

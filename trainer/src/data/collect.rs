@@ -4,7 +4,6 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 
 use anyhow::{Context, bail};
 use ilq_sim::{Env, EnvKind};
@@ -47,16 +46,6 @@ impl Level {
             Level::MediumExpert => Some(2_000_000),
             _ => Some(1_000_000),
         }
-    }
-}
-
-impl FromStr for Level {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> anyhow::Result<Level> {
-        Level::ALL
-            .into_iter()
-            .find(|l| l.name() == s)
-            .ok_or_else(|| anyhow::anyhow!("unknown level `{s}`: expected random, medium, medium-replay, medium-expert or expert"))
     }
 }
 

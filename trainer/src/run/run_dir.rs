@@ -238,6 +238,56 @@ impl RunDir {
     }
 }
 
+/// `metrics.csv` as a run appends to it: its columns are the names of the first row logged (the
+/// learner's statistics, then the loop's), and a resume keeps the rows up to its checkpoint.
+pub struct MetricsLog {
+    path: PathBuf,
+    header: Option<Vec<String>>,
+    file: std::fs::File,
+}
+
+impl MetricsLog {
+    /// Opens `path` for a run at `step`; the rows a killed run logged after its last checkpoint
+    /// go, since the resume logs them again.
+    pub fn open(path: &Path, step: usize) -> anyhow::Result<MetricsLog> {
+        let header = match std::fs::read_to_string(path) {
+            Ok(text) => {
+                let header = text.lines().next().filter(|l| !l.is_empty()).map(|l| l.split(',').map(String::from).collect::<Vec<_>>());
+                let kept = header.as_ref().map(|h| format!("{}\n{}", h.join(","), metrics_lines_up_to(&text, step))).unwrap_or_default();
+                crate::atomic::write(path, kept.as_bytes())?;
+                header
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => return Err(e).with_context(|| format!("{}", path.display())),
+        };
+        let file = std::fs::OpenOptions::new().create(true).append(true).open(path).with_context(|| format!("{}", path.display()))?;
+        Ok(MetricsLog { path: path.into(), header, file })
+    }
+
+    /// Appends one row of `(column, cell)`; the first row of a new file writes the header. A
+    /// row with other columns than the file's is refused: a resume by a version that logs other
+    /// statistics would shift every cell under the wrong name.
+    pub fn append(&mut self, row: &[(&str, String)]) -> anyhow::Result<()> {
+        use std::io::Write;
+        let names: Vec<&str> = row.iter().map(|(n, _)| *n).collect();
+        match &self.header {
+            None => {
+                writeln!(self.file, "{}", names.join(",")).with_context(|| format!("{}", self.path.display()))?;
+                self.header = Some(names.iter().map(|n| n.to_string()).collect());
+            }
+            Some(h) if !h.iter().map(String::as_str).eq(names.iter().copied()) => anyhow::bail!(
+                "{}: has the columns {}, this version logs {}: resume with the version that started the run, or start a new one",
+                self.path.display(),
+                h.join(","),
+                names.join(",")
+            ),
+            Some(_) => {}
+        }
+        let cells: Vec<&str> = row.iter().map(|(_, v)| v.as_str()).collect();
+        writeln!(self.file, "{}", cells.join(",")).with_context(|| format!("{}", self.path.display()))
+    }
+}
+
 /// Whether `dir` looks like a run folder (a summary or a checkpoint).
 pub fn is_run(dir: &Path) -> bool {
     dir.join(SUMMARY).is_file() || dir.join(STATE).is_file()
@@ -257,6 +307,37 @@ mod tests {
         assert!(m.column("absent").unwrap_err().to_string().contains("no `absent` column"));
         assert_eq!(metrics_lines_up_to("step,q\n100,1\n200,2\n300,3\n", 200), "100,1\n200,2\n");
         assert!(Metrics::parse("").is_err());
+    }
+
+    #[test]
+    fn metrics_log_writes_its_header_from_the_first_row_and_a_resume_keeps_rows_up_to_its_step() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(METRICS);
+        let row = |step: usize, q: f64| vec![("step", step.to_string()), ("q", q.to_string())];
+        let mut log = MetricsLog::open(&path, 0).unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "", "no header before the first row");
+        for (step, q) in [(100, 1.0), (200, 2.0), (300, 3.0)] {
+            log.append(&row(step, q)).unwrap();
+        }
+        drop(log);
+        // Killed after its checkpoint at 200: the row of 300 is logged again by the resume.
+        let mut log = MetricsLog::open(&path, 200).unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "step,q\n100,1\n200,2\n");
+        log.append(&row(300, 3.5)).unwrap();
+        assert_eq!(RunDir::new(dir.path()).metrics().unwrap().series("q"), [(100.0, 1.0), (200.0, 2.0), (300.0, 3.5)]);
+    }
+
+    /// The header used to be rewritten from the resuming version's names, over rows of the
+    /// starting version's columns.
+    #[test]
+    fn a_resume_that_logs_other_columns_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(METRICS);
+        std::fs::write(&path, "step,q,eval_score\n100,1,5\n").unwrap();
+        let mut log = MetricsLog::open(&path, 100).unwrap();
+        let err = log.append(&[("step", "200".into()), ("q", "2".into()), ("img_binds", "0.1".into()), ("eval_score", "6".into())]).unwrap_err().to_string();
+        assert!(err.contains("metrics.csv: has the columns step,q,eval_score, this version logs step,q,img_binds,eval_score"), "{err}");
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "step,q,eval_score\n100,1,5\n", "nothing written");
     }
 
     #[test]

@@ -4,7 +4,6 @@
 //! gradient steps with periodic closed-loop evaluation of the exported policy through the
 //! runtime, metrics, atomic checkpoints (exact resume on CPU) and plots.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -409,7 +408,6 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
     let norm = cfg.normalize_states().then(|| transitions.state_stats());
     let data = Data::new(&transitions, norm.as_ref(), req.device);
     let (mut learner, pretraining) = learner(req, &dataset_sha256, &data, &transitions)?;
-    let names = learner.stat_names();
 
     let mut rng = TrainRng::new(req.seed);
     let (mut step, mut wall_before, mut eval_before, mut scores) = (0usize, 0.0, 0.0, Vec::new());
@@ -423,12 +421,7 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         (step, wall_before, eval_before, scores) = (st.step, st.wall_seconds, st.eval_seconds, st.eval_scores);
         eprintln!("resuming {} at step {step}", req.out.display());
     }
-    let metrics_path = dir.file(run_dir::METRICS);
-    let header = format!("step,{},steps_per_s,eval_return,eval_score\n", names.join(","));
-    // Rows a killed run logged after its last checkpoint are logged again by the resume.
-    let kept = std::fs::read_to_string(&metrics_path).map(|text| run_dir::metrics_lines_up_to(&text, step)).unwrap_or_default();
-    crate::atomic::write(&metrics_path, (header + &kept).as_bytes())?;
-    let mut metrics = std::fs::OpenOptions::new().append(true).open(&metrics_path)?;
+    let mut metrics = run_dir::MetricsLog::open(&dir.file(run_dir::METRICS), step)?;
     let policy_prefix = req.out.join("policy");
     let meta = |step: usize| {
         vec![
@@ -472,8 +465,10 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
             let (score, _) = mean_std(&report.scores());
             scores.push(score);
             let sps = (step - interval.1) as f64 / interval.0.elapsed().as_secs_f64().max(1e-9);
-            let values: Vec<String> = stats.iter().map(|t| format!("{:.5}", t.double_value(&[]))).collect();
-            writeln!(metrics, "{step},{},{sps:.1},{ret:.3},{score:.3}", values.join(","))?;
+            let mut row = vec![("step", step.to_string())];
+            row.extend(stats.iter().map(|(name, t)| (*name, format!("{:.5}", t.double_value(&[])))));
+            row.extend([("steps_per_s", format!("{sps:.1}")), ("eval_return", format!("{ret:.3}")), ("eval_score", format!("{score:.3}"))]);
+            metrics.append(&row)?;
             crate::run::plots::plot_run(&req.out, &title)?;
             eval_seconds += eval_start.elapsed().as_secs_f64();
             save(step, &rng, &scores, eval_seconds, learner.as_ref())?;

@@ -20,12 +20,13 @@ struct Args {
     /// `random` (uniform actions in [-1, 1]) or `zero`.
     #[arg(long)]
     policy: String,
-    /// Who runs an exported policy: `runtime` (ilq-core) or `onnx` (ONNX Runtime).
-    #[arg(long, default_value = "runtime")]
-    backend: String,
-    /// hopper, halfcheetah or walker2d (a D4RL task name such as hopper-medium-v2 also works).
+    /// Who runs an exported policy.
+    #[arg(long, value_enum, default_value_t = Backend::Runtime)]
+    backend: Backend,
+    /// hopper, halfcheetah or walker2d (a D4RL task name such as hopper-medium-v2 also works),
+    /// or a Maze2D task (maze2d-umaze, ...).
     #[arg(long)]
-    env: String,
+    env: EnvKind,
     #[arg(long, default_value_t = 10, allow_hyphen_values = true, value_parser = at_least_one)]
     episodes: usize,
     /// Seeds the initial states (and the random policy): episode i starts from the i-th reset
@@ -45,6 +46,30 @@ struct Args {
     trace: Option<PathBuf>,
 }
 
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Backend {
+    /// ilq-core, on PREFIX.safetensors.
+    Runtime,
+    /// ONNX Runtime, on PREFIX.onnx.
+    Onnx,
+}
+
+impl Backend {
+    fn extension(self) -> &'static str {
+        match self {
+            Backend::Runtime => "safetensors",
+            Backend::Onnx => "onnx",
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Backend::Runtime => "runtime",
+            Backend::Onnx => "onnx",
+        }
+    }
+}
+
 /// Parsed as a signed number first, so that `--episodes -1` gets this message rather than clap's
 /// "unexpected argument".
 fn at_least_one(s: &str) -> Result<usize, String> {
@@ -62,13 +87,8 @@ struct Loaded {
     metadata: Option<BTreeMap<String, String>>,
 }
 
-fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow::Result<Loaded> {
-    // Checked first: a built-in policy ignores the backend, but a misspelt one is still a mistake.
-    let ext = match backend {
-        "runtime" => "safetensors",
-        "onnx" => "onnx",
-        other => bail!("--backend `{other}`: expected `runtime` or `onnx`"),
-    };
+fn policy_from_arg(spec: &str, backend: Backend, env: EnvKind, seed: u64) -> anyhow::Result<Loaded> {
+    let ext = backend.extension();
     let builtin = |policy: Box<dyn Policy>| Ok(Loaded { policy, backend: "builtin", metadata: None });
     match spec {
         "random" => return builtin(Box::new(UniformRandom::new(seed ^ 0x9e37_79b9_7f4a_7c15))),
@@ -79,7 +99,8 @@ fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow
     // An explicit file of the other format is refused, not swapped silently for its sibling.
     if let Some(given) = named.extension().and_then(|e| e.to_str()).filter(|e| ["safetensors", "onnx"].contains(e) && *e != ext) {
         bail!(
-            "--policy {spec} is a .{given} file, and --backend {backend} runs .{ext} files: pass --backend {}, or the prefix without an extension",
+            "--policy {spec} is a .{given} file, and --backend {} runs .{ext} files: pass --backend {}, or the prefix without an extension",
+            backend.name(),
             if given == "onnx" { "onnx" } else { "runtime" }
         );
     }
@@ -90,8 +111,10 @@ fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow
             file.display()
         );
     }
-    let (policy, backend): (Box<dyn Policy>, _) =
-        if backend == "onnx" { (Box::new(OnnxPolicy::load(&file, env)?), "onnx") } else { (Box::new(RuntimePolicy::load(&file, env)?), "runtime") };
+    let policy: Box<dyn Policy> = match backend {
+        Backend::Onnx => Box::new(OnnxPolicy::load(&file, env)?),
+        Backend::Runtime => Box::new(RuntimePolicy::load(&file, env)?),
+    };
     let weights = backends::sibling(&file, "safetensors");
     let metadata = weights.exists().then(|| backends::exported_metadata(&weights)).transpose()?;
     // Envs of the same sizes (halfcheetah and walker2d) could run each other's policies.
@@ -101,13 +124,13 @@ fn policy_from_arg(spec: &str, backend: &str, env: EnvKind, seed: u64) -> anyhow
             _ => bail!("--policy {spec} was exported for `{exported}` (the `env` of its metadata), not --env {env}"),
         }
     }
-    Ok(Loaded { policy, backend, metadata })
+    Ok(Loaded { policy, backend: backend.name(), metadata })
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
-    let kind: EnvKind = args.env.parse()?;
+    let kind = args.env;
     let mjcf_dir = args.mjcf_dir.unwrap_or_else(ilq_sim::env::default_mjcf_dir);
-    let Loaded { mut policy, backend, metadata } = policy_from_arg(&args.policy, &args.backend, kind, args.seed)?;
+    let Loaded { mut policy, backend, metadata } = policy_from_arg(&args.policy, args.backend, kind, args.seed)?;
     let mut env = seeded_env(kind, &mjcf_dir, args.seed)?;
     let mut trace = args.trace.as_ref().map(|_| TraceCsv::new(kind));
     let report = evaluate_traced(&mut env, policy.as_mut(), args.episodes, &mut |r| {
