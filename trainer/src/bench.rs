@@ -214,7 +214,7 @@ pub struct UpdateRow {
 /// multiplies, the machine's reference throughput.
 pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: usize) -> Vec<UpdateRow> {
     use crate::algos::bc::{Bc, BcConfig};
-    use crate::algos::ilq::{Ilq, IlqConfig, IlqRun};
+    use crate::algos::ilq::{Ilq, IlqConfig, IlqLearner};
     use crate::algos::iql::{Iql, IqlConfig};
     use crate::algos::learner::Learner;
     use crate::algos::sac::{Batch, Sac, SacConfig};
@@ -236,7 +236,7 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
     let cfg = IlqConfig { m_samples, frozen_precision: FrozenPrecision::F32, ..IlqConfig::default() };
     let bf16 = |c: &IlqConfig| IlqConfig { frozen_precision: FrozenPrecision::Bf16, ..c.clone() };
     let stored = |rng: &mut TrainRng| Behavior::Stored(rng.uniform(&[n, m_samples as i64, a], -1.0, 1.0, device));
-    let ilq = |cfg: IlqConfig, behavior: Behavior| IlqRun {
+    let ilq = |cfg: IlqConfig, behavior: Behavior| IlqLearner {
         ilq: Ilq::new(cfg, o, a, device),
         dynamics: Dynamics::new(DynamicsConfig::default(), o, a, device),
         behavior,

@@ -11,7 +11,7 @@ pub mod data;
 pub mod export;
 pub mod malloc;
 pub mod pretrain;
-pub mod progress;
+pub mod progress_bar;
 pub mod rng;
 pub mod run;
 pub mod stop;

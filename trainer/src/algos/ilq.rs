@@ -375,14 +375,14 @@ impl Ilq {
 
 /// ILQ with its frozen pre-trained parts, as `ilq train` runs it: the dynamics ensemble and the
 /// behavior actions; `healthy` is the env's.
-pub struct IlqRun {
+pub struct IlqLearner {
     pub ilq: Ilq,
     pub dynamics: Dynamics,
     pub behavior: Behavior,
     pub healthy: Option<Healthy>,
 }
 
-impl Learner for IlqRun {
+impl Learner for IlqLearner {
     fn update(&mut self, step: usize, b: &Batch, idx: &Tensor, rng: &mut TrainRng) -> Stats {
         self.ilq.update(step, b, idx, &self.behavior, &self.dynamics, self.healthy, rng)
     }

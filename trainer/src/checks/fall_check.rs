@@ -11,7 +11,7 @@ use crate::algos::ilq::imagined_terminal;
 use crate::data::dataset::Transitions;
 use crate::pretrain::dynamics::Dynamics;
 use crate::rng::TrainRng;
-use crate::run::train::Data;
+use crate::run::train::DeviceData;
 use ilq_sim::Healthy;
 
 /// At most this many non-terminal rows, evenly spaced, are checked for false falls.
@@ -55,7 +55,7 @@ pub fn check(dynamics: &Dynamics, t: &Transitions, healthy: Option<Healthy>, see
     let stride = others.len().div_ceil(OTHER_ROWS).max(1);
     let others: Vec<usize> = others.into_iter().step_by(stride).collect();
     let fails = |x: &Tensor| imagined_terminal(Some(healthy), x);
-    let data = Data::new(t, None, dev);
+    let data = DeviceData::new(t, None, dev);
     let rows = |idx: &[usize]| {
         let b = data.batch(&Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(dev));
         (b.obs, b.act, b.next_obs)

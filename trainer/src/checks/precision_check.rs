@@ -12,7 +12,7 @@ use crate::algos::ilq::{Behavior, Targets, img_binds};
 use crate::algos::ilq_run::IlqRunDir;
 use crate::algos::nets::{Precision, frozen};
 use crate::rng::TrainRng;
-use crate::run::train::Data;
+use crate::run::train::DeviceData;
 
 /// One target's f32 and bf16 values over all rows checked.
 #[derive(Clone, Debug, Serialize)]
@@ -59,7 +59,7 @@ pub fn check(run_dir: &Path, batches: usize, device: Device) -> anyhow::Result<P
     let cfg = &run.cfg;
     let (ilq, dynamics) = (run.learner(device)?, run.dynamics(device)?);
     let fresh = Behavior::Fresh(Box::new(run.diffusion(device)?));
-    let data = Data::new(&run.transitions()?, None, device);
+    let data = DeviceData::new(&run.transitions()?, None, device);
     let healthy = run.origin.env.healthy();
 
     let mut rng = TrainRng::stream(run.origin.seed, crate::rng::Stream::PrecisionCheck);

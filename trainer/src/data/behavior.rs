@@ -59,7 +59,7 @@ impl BehaviorConfig {
 
 /// Where the run is: saved with its checkpoint, in `state.safetensors`'s metadata.
 #[derive(Serialize, Deserialize)]
-struct RunState {
+struct BehaviorState {
     step: usize,
     rng: RngState,
     optimizer_steps: [i64; 3],
@@ -137,7 +137,7 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
     std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
     let _lock = crate::run::run_lock::lock(dir)?;
     let state_path = dir.join("state.safetensors");
-    let saved_state: Option<RunState> = crate::checkpoint::read_state(&state_path)?;
+    let saved_state: Option<BehaviorState> = crate::checkpoint::read_state(&state_path)?;
     let resuming = saved_state.is_some();
     if resuming {
         let saved = read_config(dir)?;
@@ -173,7 +173,7 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
     let mut env = Env::new(cfg.env, mjcf_dir, cfg.seed ^ step as u64)?;
     let mut obs = to_f32(env.obs());
     let (mut ep_return, mut recent_returns) = (0.0f64, Vec::<f64>::new());
-    let bar = crate::progress::bar(cfg.total_steps as u64, progress);
+    let bar = crate::progress_bar::bar(cfg.total_steps as u64, progress);
     bar.set_position(step as u64);
     let t0 = Instant::now();
     let mut log = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("progress.csv"))?;
@@ -207,7 +207,7 @@ pub fn train(dir: &Path, cfg: &BehaviorConfig, mjcf_dir: &Path, device: Device, 
             };
             crate::atomic::write_json(&info_path(dir, step), &info)?;
             replay.save(&dir.join("replay.safetensors"), step)?;
-            let state = RunState { step, rng: rng.state(), optimizer_steps: sac.ac.optimizer_steps(), train_episodes, wall_seconds: wall };
+            let state = BehaviorState { step, rng: rng.state(), optimizer_steps: sac.ac.optimizer_steps(), train_episodes, wall_seconds: wall };
             crate::checkpoint::save_with_state(&state_path, &sac.ac.state_tensors(), &state)?;
             let sps = (step - interval_start.1) as f64 / interval_start.0.elapsed().as_secs_f64().max(1e-9);
             let recent = if recent_returns.is_empty() { f64::NAN } else { mean_std(&recent_returns).0 };

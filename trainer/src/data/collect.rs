@@ -167,7 +167,7 @@ pub fn collect(req: &CollectRequest) -> anyhow::Result<D4rlData> {
     ]);
     let mut b = Builder::new(req.env);
     let bar_total = req.transitions.or(req.level.default_transitions()).unwrap_or(0) as u64;
-    let bar = crate::progress::bar(bar_total, req.progress);
+    let bar = crate::progress_bar::bar(bar_total, req.progress);
     let run = |b: &mut Builder, actor_step: Option<usize>, n: usize, seed: u64| -> anyhow::Result<()> {
         let mut env = Env::new(req.env, &req.mjcf_dir, seed)?;
         let mut rng = TrainRng::new(seed);

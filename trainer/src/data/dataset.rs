@@ -481,7 +481,7 @@ impl D4rlData {
 
 /// What `ilq dataset info` reports.
 #[derive(Clone, Debug, serde::Serialize)]
-pub struct Summary {
+pub struct DatasetSummary {
     pub file: String,
     pub env: String,
     pub rows: usize,
@@ -504,7 +504,7 @@ pub struct Summary {
 
 impl D4rlData {
     /// Return statistics over complete episodes (all rows if none is complete).
-    pub fn summary(&self, path: &Path, env: EnvKind) -> Summary {
+    pub fn summary(&self, path: &Path, env: EnvKind) -> DatasetSummary {
         let episodes = self.episodes();
         let complete: Vec<&Range<usize>> = episodes.iter().filter(|(_, done)| *done).map(|(r, _)| r).collect();
         let ranges: Vec<&Range<usize>> = if complete.is_empty() { episodes.iter().map(|(r, _)| r).collect() } else { complete };
@@ -513,7 +513,7 @@ impl D4rlData {
         let scores: Vec<f64> = returns.iter().map(|&r| refs.normalize(r)).collect();
         let (return_mean, return_std) = ilq_sim::eval::mean_std(&returns);
         let (score_mean, score_std) = ilq_sim::eval::mean_std(&scores);
-        Summary {
+        DatasetSummary {
             file: path.display().to_string(),
             env: env.name().into(),
             rows: self.len(),

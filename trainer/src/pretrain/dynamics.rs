@@ -299,7 +299,7 @@ impl Dynamics {
             (epochs, stale, best, wall_before) = (st.epochs, st.stale, st.best, st.wall_seconds);
             eprintln!("resuming the dynamics ensemble after epoch {epochs}");
         }
-        let bar = crate::progress::bar(self.cfg.max_epochs as u64, progress);
+        let bar = crate::progress_bar::bar(self.cfg.max_epochs as u64, progress);
         bar.set_position(epochs as u64);
         let (t0, first_epoch) = (std::time::Instant::now(), epochs);
         while stale < self.cfg.patience && epochs < self.cfg.max_epochs {

@@ -14,7 +14,7 @@ use crate::run::run_dir::{self, RunDir};
 
 /// What the report shows of a run: from its `summary.json`, or for a run in progress from its
 /// checkpoint's state.
-struct Summary {
+struct Outcome {
     algorithm: Algo,
     steps: usize,
     seed: u64,
@@ -26,7 +26,7 @@ struct Summary {
 /// One finished run.
 struct Run {
     dir: PathBuf,
-    summary: Summary,
+    outcome: Outcome,
     /// The planned steps of a run still in progress.
     unfinished: Option<usize>,
     /// (step, eval score) per evaluation.
@@ -45,8 +45,8 @@ pub fn read_paper_scores(path: &Path) -> anyhow::Result<PaperScores> {
 /// `-seed<S>`) and planned steps (`config.toml`'s `run.steps`).
 fn read_run(dir: &Path) -> anyhow::Result<Run> {
     let run = RunDir::new(dir);
-    let (summary, unfinished) = if let Some(s) = run.summary()? {
-        (Summary { algorithm: s.algorithm, steps: s.steps, seed: s.seed, final_score: s.final_score, wall_seconds: s.wall_seconds, commit: s.commit }, None)
+    let (outcome, unfinished) = if let Some(s) = run.summary()? {
+        (Outcome { algorithm: s.algorithm, steps: s.steps, seed: s.seed, final_score: s.final_score, wall_seconds: s.wall_seconds, commit: s.commit }, None)
     } else {
         let p = run.state()?.with_context(|| format!("{}: missing", run.file(run_dir::STATE).display()))?;
         let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or_default();
@@ -64,7 +64,7 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
         let planned =
             config.get("run").and_then(|r| r.get("steps")).and_then(|s| s.as_integer()).with_context(|| format!("{}: no run.steps", config_path.display()))?
                 as usize;
-        let summary = Summary {
+        let outcome = Outcome {
             algorithm: p.algorithm,
             steps: p.step,
             seed,
@@ -72,14 +72,14 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
             wall_seconds: p.wall_seconds,
             commit: "(in progress)".into(),
         };
-        (summary, Some(planned))
+        (outcome, Some(planned))
     };
     let metrics = run.metrics()?;
     for column in ["step", "eval_score"] {
         metrics.column(column).with_context(|| format!("{}", run.file(run_dir::METRICS).display()))?;
     }
     let curve = metrics.series("eval_score");
-    Ok(Run { dir: dir.to_path_buf(), summary, unfinished, curve })
+    Ok(Run { dir: dir.to_path_buf(), outcome, unfinished, curve })
 }
 
 /// Every finished run under `root`, by task.
@@ -110,7 +110,7 @@ fn cell(runs: &[&Run]) -> String {
     if runs.is_empty() {
         return "–".into();
     }
-    let scores: Vec<f64> = runs.iter().map(|r| r.summary.final_score).collect();
+    let scores: Vec<f64> = runs.iter().map(|r| r.outcome.final_score).collect();
     let (m, s) = mean_std(&scores);
     let mark = if runs.iter().any(|r| r.unfinished.is_some()) { " †" } else { "" };
     if runs.len() == 1 { format!("{m:.1}{mark}") } else { format!("{m:.1} ± {s:.1} ({}){mark}", runs.len()) }
@@ -132,14 +132,14 @@ pub fn report(root: &Path, paper: &PaperScores, plots_dir: &Path) -> anyhow::Res
     let mut runs_md = String::new();
     let mut per_step: BTreeMap<Algo, Vec<f64>> = BTreeMap::new();
     for (task, runs) in &by_task {
-        let of = |a: Algo| -> Vec<&Run> { runs.iter().filter(|r| r.summary.algorithm == a).collect() };
+        let of = |a: Algo| -> Vec<&Run> { runs.iter().filter(|r| r.outcome.algorithm == a).collect() };
         let here: Vec<String> = Algo::ALL.iter().map(|&a| cell(&of(a))).collect();
         let theirs: Vec<String> = Algo::ALL.iter().map(|a| paper.get(task).and_then(|t| t.get(a.label())).map_or("–".into(), |s| format!("{s:.1}"))).collect();
         md.push_str(&format!("| {task} | {} | {} |\n", here.join(" | "), theirs.join(" | ")));
         let mut lines = Vec::new();
         for &a in &Algo::ALL {
             for r in of(a) {
-                let s = &r.summary;
+                let s = &r.outcome;
                 let steps = match r.unfinished {
                     Some(planned) => format!("{} of {planned} †", s.steps),
                     None => s.steps.to_string(),
@@ -265,7 +265,7 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
                 loops.push_str(&match crate::checks::value_check::closed_loop(&d, CLOSED_LOOP_EPISODES, &ilq_sim::env::default_mjcf_dir()) {
                     Ok(v) => format!(
                         "| {row} | {task} | {} | {:.1} ({:.1}) | {} ({}) | {:+.1} | {} / {} |\n",
-                        run.summary.steps,
+                        run.outcome.steps,
                         v.q_start,
                         v.return_start,
                         opt(v.q_last, 1),
@@ -274,7 +274,7 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
                         opt(v.dynamics_trace_mse, 4),
                         opt(v.dynamics_holdout_mse, 4)
                     ),
-                    Err(e) => format!("| {row} | {task} | {} | not checked: {} | | | |\n", run.summary.steps, format!("{e:#}").replace('|', "/")),
+                    Err(e) => format!("| {row} | {task} | {} | not checked: {} | | | |\n", run.outcome.steps, format!("{e:#}").replace('|', "/")),
                 });
             }
             curves.entry(task.as_str()).or_default().push((row.clone(), curve));

@@ -15,7 +15,7 @@ use tch::{Device, Tensor};
 
 use crate::algos::algo::AlgoConfig;
 use crate::algos::bc::Bc;
-use crate::algos::ilq::{Behavior, BehaviorSamples, Ilq, IlqConfig, IlqRun};
+use crate::algos::ilq::{Behavior, BehaviorSamples, Ilq, IlqConfig, IlqLearner};
 use crate::algos::iql::Iql;
 use crate::algos::learner::{Learner, RunConfig};
 use crate::algos::sac::Batch;
@@ -88,7 +88,7 @@ const DIFFUSION_CHECKPOINTS: DiffusionCheckpoints = DiffusionCheckpoints { every
 
 /// The dataset on the device, as Q-learning transitions (states normalised if the algorithm
 /// does).
-pub(crate) struct Data {
+pub(crate) struct DeviceData {
     pub(crate) n: usize,
     obs: Tensor,
     act: Tensor,
@@ -97,15 +97,22 @@ pub(crate) struct Data {
     done: Tensor,
 }
 
-impl Data {
-    pub(crate) fn new(t: &Transitions, norm: Option<&(Vec<f32>, Vec<f32>)>, device: Device) -> Data {
+impl DeviceData {
+    pub(crate) fn new(t: &Transitions, norm: Option<&(Vec<f32>, Vec<f32>)>, device: Device) -> DeviceData {
         let (n, o, a) = (t.len() as i64, t.obs_dim as i64, t.act_dim as i64);
         let m = |v: &[f32], w: i64| Tensor::from_slice(v).reshape([n, w]).to_device(device);
         let states = |v: &[f32]| match norm {
             Some((mean, std)) => (m(v, o) - Tensor::from_slice(mean).to_device(device)) / Tensor::from_slice(std).to_device(device),
             None => m(v, o),
         };
-        Data { n: t.len(), obs: states(&t.obs), act: m(&t.act, a), rew: m(&t.rew, 1).view([-1]), next_obs: states(&t.next_obs), done: m(&t.done, 1).view([-1]) }
+        DeviceData {
+            n: t.len(),
+            obs: states(&t.obs),
+            act: m(&t.act, a),
+            rew: m(&t.rew, 1).view([-1]),
+            next_obs: states(&t.next_obs),
+            done: m(&t.done, 1).view([-1]),
+        }
     }
 
     pub(crate) fn batch(&self, idx: &Tensor) -> Batch {
@@ -124,12 +131,12 @@ impl Data {
 /// trained into the run's folder and shared; the diffusion model also checkpoints during
 /// training. Every stage seeds its own weights and random stream, so a reused stage changes
 /// nothing downstream.
-fn pretrained(
+fn pretrain_stages(
     stages: &Stages,
     dataset_sha256: &str,
     cfg: &IlqConfig,
     req: &TrainRequest,
-    data: &Data,
+    data: &DeviceData,
     transitions: &Transitions,
 ) -> anyhow::Result<(Dynamics, Behavior, PretrainSeconds)> {
     let dir = stages.run.as_path();
@@ -218,7 +225,7 @@ fn train_diffusion(
     dir: &Path,
     key: StageKey,
     diffusion: &mut DiffusionBehavior,
-    data: &Data,
+    data: &DeviceData,
     (seed, device, progress): (u64, Device, bool),
     checkpoints: DiffusionCheckpoints,
 ) -> anyhow::Result<()> {
@@ -233,7 +240,7 @@ fn train_diffusion(
         eprintln!("resuming the behavior diffusion model at step {step}");
     }
     eprintln!("pre-training the behavior diffusion model ({} steps) ...", cfg.train_steps);
-    let bar = crate::progress::bar(cfg.train_steps as u64, progress);
+    let bar = crate::progress_bar::bar(cfg.train_steps as u64, progress);
     bar.set_position(step as u64);
     let mut last_loss = f64::NAN;
     let (t0, first_step) = (std::time::Instant::now(), step);
@@ -272,7 +279,12 @@ fn train_diffusion(
 
 /// The learner `req.config` names, its frozen pre-trained parts built first for ILQ. Each
 /// network initialisation starts from libtorch's generator seeded with `--seed`.
-fn learner(req: &TrainRequest, dataset_sha256: &str, data: &Data, transitions: &Transitions) -> anyhow::Result<(Box<dyn Learner>, Option<PretrainSeconds>)> {
+fn learner(
+    req: &TrainRequest,
+    dataset_sha256: &str,
+    data: &DeviceData,
+    transitions: &Transitions,
+) -> anyhow::Result<(Box<dyn Learner>, Option<PretrainSeconds>)> {
     let (o, a, dev) = (req.env.obs_dim() as i64, req.env.act_dim() as i64, req.device);
     let seeded = || tch::manual_seed(req.seed as i64);
     Ok(match &req.config {
@@ -290,9 +302,9 @@ fn learner(req: &TrainRequest, dataset_sha256: &str, data: &Data, transitions: &
         }
         AlgoConfig::Ilq(c) => {
             let stages = Stages { run: req.out.join("pretrained"), shared: req.pretrained_cache.clone() };
-            let (dynamics, behavior, seconds) = pretrained(&stages, dataset_sha256, c, req, data, transitions)?;
+            let (dynamics, behavior, seconds) = pretrain_stages(&stages, dataset_sha256, c, req, data, transitions)?;
             seeded();
-            (Box::new(IlqRun { ilq: Ilq::new(c.clone(), o, a, dev), dynamics, behavior, healthy: req.env.healthy() }), Some(seconds))
+            (Box::new(IlqLearner { ilq: Ilq::new(c.clone(), o, a, dev), dynamics, behavior, healthy: req.env.healthy() }), Some(seconds))
         }
     })
 }
@@ -406,7 +418,7 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         transitions.rew.iter_mut().for_each(|r| *r *= scale);
     }
     let norm = cfg.normalize_states().then(|| transitions.state_stats());
-    let data = Data::new(&transitions, norm.as_ref(), req.device);
+    let data = DeviceData::new(&transitions, norm.as_ref(), req.device);
     let (mut learner, pretraining) = learner(req, &dataset_sha256, &data, &transitions)?;
 
     let mut rng = TrainRng::new(req.seed);
@@ -431,7 +443,7 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         ]
     };
     let title = format!("{} {}", algo.label(), req.dataset.file_stem().and_then(|s| s.to_str()).unwrap_or(""));
-    let bar = crate::progress::bar(run.steps as u64, req.progress);
+    let bar = crate::progress_bar::bar(run.steps as u64, req.progress);
     bar.set_position(step as u64);
     let t0 = Instant::now();
     let mut interval = (Instant::now(), step);
@@ -523,7 +535,7 @@ fn duration(s: f64) -> String {
 /// Where a run folder is (`ilq progress`), read from its checkpoints' states.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 #[serde(tag = "stage", rename_all = "kebab-case")]
-pub enum Progress {
+pub enum RunProgress {
     /// No checkpoint yet.
     Starting,
     /// ILQ pre-training: epochs done of the dynamics ensemble, and those in a row without
@@ -540,11 +552,11 @@ pub enum Progress {
     Finished { steps: usize, final_score: f64, stage_seconds: Option<StageSeconds> },
 }
 
-impl std::fmt::Display for Progress {
+impl std::fmt::Display for RunProgress {
     fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
         match self {
-            Progress::Starting => write!(f, "starting"),
-            Progress::Dynamics { epochs, max_epochs, stale, patience, seconds_per_epoch } => {
+            RunProgress::Starting => write!(f, "starting"),
+            RunProgress::Dynamics { epochs, max_epochs, stale, patience, seconds_per_epoch } => {
                 write!(f, "dynamics ensemble, epoch {epochs} of at most {max_epochs}, {stale} in a row without improvement ({patience} stop it)")?;
                 match seconds_per_epoch {
                     Some(s) if *s > 0.0 => {
@@ -553,16 +565,16 @@ impl std::fmt::Display for Progress {
                     _ => Ok(()),
                 }
             }
-            Progress::Diffusion { step, steps, steps_per_s } => {
+            RunProgress::Diffusion { step, steps, steps_per_s } => {
                 write!(f, "behavior diffusion model, step {step} of {steps}")?;
                 time_left(f, "pre-training", steps - step, *steps_per_s)
             }
-            Progress::Samples => write!(f, "drawing the behavior samples"),
-            Progress::Training { step, steps, steps_per_s } => {
+            RunProgress::Samples => write!(f, "drawing the behavior samples"),
+            RunProgress::Training { step, steps, steps_per_s } => {
                 write!(f, "step {step} of {steps}")?;
                 time_left(f, "training", steps - step, *steps_per_s)
             }
-            Progress::Finished { steps, final_score, stage_seconds } => {
+            RunProgress::Finished { steps, final_score, stage_seconds } => {
                 write!(f, "finished {steps} steps, final score {final_score:.1}")?;
                 let Some(t) = stage_seconds else { return Ok(()) };
                 let mut parts = Vec::new();
@@ -592,7 +604,7 @@ fn time_left(f: &mut std::fmt::Formatter, stage: &str, steps_left: usize, steps_
 }
 
 /// Reads where the run in `dir` is.
-pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
+pub fn progress(dir: &Path) -> anyhow::Result<RunProgress> {
     if !dir.is_dir() {
         bail!("{}: no such folder (expected the --out folder of `ilq train`)", dir.display());
     }
@@ -602,21 +614,21 @@ pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
     // A summary of fewer steps than the config asks for is that of a run being extended
     // (`--resume --steps`): it is training again.
     if let Some(s) = run.summary()?.filter(|s| cfg.as_ref().is_none_or(|c| s.steps >= c.run().steps)) {
-        return Ok(Progress::Finished { steps: s.steps, final_score: s.final_score, stage_seconds: s.stage_seconds });
+        return Ok(RunProgress::Finished { steps: s.steps, final_score: s.final_score, stage_seconds: s.stage_seconds });
     }
-    let Some(cfg) = cfg else { return Ok(Progress::Starting) };
+    let Some(cfg) = cfg else { return Ok(RunProgress::Starting) };
     if let Some(st) = run.state()? {
         // The last logged interval's speed: the `steps_per_s` column of metrics.csv's last row.
         let steps_per_s = run.metrics().ok().and_then(|m| m.last("steps_per_s"));
-        return Ok(Progress::Training { step: st.step, steps: cfg.run().steps, steps_per_s });
+        return Ok(RunProgress::Training { step: st.step, steps: cfg.run().steps, steps_per_s });
     }
     let pre = dir.join("pretrained");
     if let AlgoConfig::Ilq(c) = &cfg {
         if let Some(p) = checkpoint::read_state::<DiffusionProgress>(&pre.join("diffusion-partial.safetensors"))? {
-            return Ok(Progress::Diffusion { step: p.step, steps: c.diffusion.train_steps, steps_per_s: p.steps_per_s });
+            return Ok(RunProgress::Diffusion { step: p.step, steps: c.diffusion.train_steps, steps_per_s: p.steps_per_s });
         }
         if let Some(p) = EpochCheckpoint::saved_progress(&pre)? {
-            return Ok(Progress::Dynamics {
+            return Ok(RunProgress::Dynamics {
                 epochs: p.epochs,
                 max_epochs: c.dynamics.max_epochs,
                 stale: p.stale,
@@ -627,16 +639,16 @@ pub fn progress(dir: &Path) -> anyhow::Result<Progress> {
         // Finished stages before the next one's first checkpoint. The samples' key is written
         // once they are drawn: from then on the run trains towards its first checkpoint.
         if pre.join("behavior_samples.key.json").is_file() && pre.join("behavior_samples.safetensors").is_file() {
-            return Ok(Progress::Training { step: 0, steps: cfg.run().steps, steps_per_s: None });
+            return Ok(RunProgress::Training { step: 0, steps: cfg.run().steps, steps_per_s: None });
         }
         if pre.join("diffusion.safetensors").is_file() {
-            return Ok(Progress::Samples);
+            return Ok(RunProgress::Samples);
         }
         if pre.join("dynamics.safetensors").is_file() {
-            return Ok(Progress::Diffusion { step: 0, steps: c.diffusion.train_steps, steps_per_s: None });
+            return Ok(RunProgress::Diffusion { step: 0, steps: c.diffusion.train_steps, steps_per_s: None });
         }
     }
-    Ok(Progress::Starting)
+    Ok(RunProgress::Starting)
 }
 
 /// Evaluation episodes use seed + this, so they never share initial states with anything the
@@ -666,7 +678,7 @@ mod tests {
             done: vec![0.0; n],
             terminal_successors: true,
         };
-        let data = Data::new(&t, None, Device::Cpu);
+        let data = DeviceData::new(&t, None, Device::Cpu);
         let cfg = DiffusionConfig { hidden: 16, batch_size: 8, train_steps: 50, ..DiffusionConfig::default() };
         let key = StageKey { dataset_sha256: "test".into(), seed: 3, config: serde_json::to_value(&cfg).unwrap() };
         let guard = tempfile::Builder::new().prefix("ilq-diffusion-resume-").tempdir().unwrap();

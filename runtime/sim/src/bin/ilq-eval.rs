@@ -87,11 +87,15 @@ struct Loaded {
     metadata: Option<BTreeMap<String, String>>,
 }
 
+/// The tag of the random policy's stream, XORed into `--seed`: the initial states draw from the
+/// seed itself, so the actions must draw from another stream.
+const RANDOM_POLICY_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
+
 fn policy_from_arg(spec: &str, backend: Backend, env: EnvKind, seed: u64) -> anyhow::Result<Loaded> {
     let ext = backend.extension();
     let builtin = |policy: Box<dyn Policy>| Ok(Loaded { policy, backend: "builtin", metadata: None });
     match spec {
-        "random" => return builtin(Box::new(UniformRandom::new(seed ^ 0x9e37_79b9_7f4a_7c15))),
+        "random" => return builtin(Box::new(UniformRandom::new(seed ^ RANDOM_POLICY_STREAM))),
         "zero" => return builtin(Box::new(Zero)),
         _ => {}
     }
