@@ -110,6 +110,11 @@ pub struct IlqConfig {
     /// Whether OOD actions are drawn at the batch's next states s' too (false; the paper does
     /// not say; MCQ does). Needs fresh behavior samples: none are stored for s'.
     pub ood_next_states: bool,
+    /// Steps of the imagined rollout behind y_img (1: Eq. 14, one step through the dynamics
+    /// model and then the target critics). More follows the policy through the model, with SAC's
+    /// soft backup and the healthy test at every step, before bootstrapping: a deviation from
+    /// the paper, which lets y_img see a fall that one step cannot.
+    pub imagination_steps: usize,
     /// Where the behavior actions of Eq. 15 come from (stored).
     pub behavior_samples: BehaviorSamples,
     /// The precision of the no-grad forward passes (auto: bf16 on CPUs with AVX512-BF16).
@@ -146,6 +151,7 @@ impl Default for IlqConfig {
             ood_target: OodTarget::ImaginationLimited,
             ood_actions: 1,
             ood_next_states: false,
+            imagination_steps: 1,
             behavior_samples: BehaviorSamples::Stored,
             frozen_precision: FrozenPrecision::Auto,
             cosine_schedule: false,
@@ -170,6 +176,7 @@ impl IlqConfig {
             (self.batch_size >= 1, "batch_size = 0: expected at least 1".into()),
             (self.reward_penalty >= 0.0, format!("reward_penalty = {}: expected a value >= 0", self.reward_penalty)),
             (self.ood_actions >= 1, "ood_actions = 0: expected at least 1 OOD action per state".into()),
+            (self.imagination_steps >= 1, "imagination_steps = 0: expected at least 1 imagined step".into()),
             (
                 !self.ood_next_states || self.behavior_samples == BehaviorSamples::Fresh,
                 "ood_next_states = true needs behavior_samples = \"fresh\": behavior actions are stored for the dataset states only".into(),
@@ -309,12 +316,20 @@ impl Ilq {
             let s_ood = if k > 1 { states.repeat_interleave_self_int(k, 0, None) } else { states.shallow_clone() };
             let rows = s_ood.size()[0];
             let (a_oos, _) = ac.actor.sample(&s_ood, &ac.noise(rows, rng));
-            // Eq. 14: one imagined step through the dynamics model, reward penalised as MOPO.
-            let img = dynamics.step(&s_ood, &a_oos, rng);
-            let r_hat = img.reward - img.uncertainty * cfg.reward_penalty;
-            let (a3, logp3) = ac.actor.sample(&img.next_obs, &ac.noise(rows, rng));
-            let q3 = q(&ac.target.net, &img.next_obs, &a3).amin(&[0i64][..], false);
-            let y_img = bellman_target(&r_hat, &imagined_terminal(healthy, &img.next_obs), &q3, &logp3, alpha_v, cfg.gamma);
+            // Eq. 14: imagined steps through the dynamics model, rewards penalised as MOPO,
+            // then backed up from the last one: y_h = r_h + gamma (1 - d_h) (y_{h+1} - alpha log pi).
+            let (mut state, mut action) = (s_ood.shallow_clone(), a_oos.shallow_clone());
+            let mut steps = Vec::with_capacity(cfg.imagination_steps);
+            for _ in 0..cfg.imagination_steps {
+                let img = dynamics.step(&state, &action, rng);
+                let r_hat = img.reward - img.uncertainty * cfg.reward_penalty;
+                let done = imagined_terminal(healthy, &img.next_obs);
+                let (a_next, logp_next) = ac.actor.sample(&img.next_obs, &ac.noise(rows, rng));
+                steps.push((r_hat, done, logp_next));
+                (state, action) = (img.next_obs, a_next);
+            }
+            let q_last = q(&ac.target.net, &state, &action).amin(&[0i64][..], false);
+            let y_img = steps.iter().rev().fold(q_last, |y, (r_hat, done, logp)| bellman_target(r_hat, done, &y, logp, alpha_v, cfg.gamma));
             // Eq. 15 over the M behavior samples of each state, shared by its OOD actions.
             let m = cfg.m_samples;
             let behavior = behavior.actions(&states, idx, m, rng);
@@ -576,6 +591,38 @@ mod tests {
         let (soft, hard, none) = (y_in(true, true), y_in(true, false), y_in(false, true));
         assert_eq!((&hard - &none).abs().max().double_value(&[]), 0.0);
         assert!((&soft - &hard).abs().max().double_value(&[]) > 1e-3, "alpha = 1 at the start: the soft backup differs");
+    }
+
+    /// With several imagined steps, a first step that falls keeps only its reward (the later
+    /// steps, taken from a fallen state, count for nothing); where nothing falls they count.
+    #[test]
+    fn a_fall_ends_the_imagined_rollout() {
+        use ilq_sim::EnvKind;
+        tch::manual_seed(0);
+        tch::set_num_threads(1);
+        let (o, a, n) = (11, 3, 16);
+        let mut rng = TrainRng::new(1);
+        // Torso height -10: every imagined successor fails hopper's healthy test (z > 0.7).
+        let obs = rng.normal(&[n, o], Device::Cpu).index_fill(1, &Tensor::from_slice(&[0i64]), -10.0);
+        let b = Batch {
+            obs: obs.shallow_clone(),
+            act: rng.uniform(&[n, a], -1.0, 1.0, Device::Cpu),
+            rew: rng.normal(&[n], Device::Cpu),
+            next_obs: obs,
+            done: Tensor::zeros([n], (Kind::Float, Device::Cpu)),
+        };
+        let behavior = Behavior::Stored(rng.uniform(&[n, 4, a], -1.0, 1.0, Device::Cpu));
+        let idx = Tensor::arange(n, (Kind::Int64, Device::Cpu));
+        let dynamics = Dynamics::new(DynamicsConfig { members: 3, elites: 2, hidden: 8, hidden_layers: 1, ..Default::default() }, o, a, Device::Cpu);
+        let y_img = |imagination_steps: usize, healthy: Option<Healthy>| {
+            tch::manual_seed(0);
+            let ilq = Ilq::new(IlqConfig { hidden: vec![16], m_samples: 4, imagination_steps, ..Default::default() }, o, a, Device::Cpu);
+            ilq.targets(&b, &idx, &behavior, &dynamics, healthy, Precision::F32, &mut TrainRng::new(7)).y_img
+        };
+        let hopper = EnvKind::Hopper.healthy();
+        assert_eq!((y_img(3, hopper) - y_img(1, hopper)).abs().max().double_value(&[]), 0.0);
+        assert!((y_img(3, None) - y_img(1, None)).abs().max().double_value(&[]) > 1e-3);
+        assert!(from_toml("imagination_steps = 0").unwrap_err().contains("imagination_steps = 0"));
     }
 
     /// MCQ's choices (10 OOD actions at s and s', fresh behavior samples) and the stored
