@@ -217,8 +217,9 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
     use crate::algos::ilq::{Ilq, IlqConfig, IlqLearner};
     use crate::algos::iql::{Iql, IqlConfig};
     use crate::algos::learner::Learner;
-    use crate::algos::sac::{Batch, Sac, SacConfig};
+    use crate::algos::sac::{Sac, SacConfig};
     use crate::algos::td3bc::{Td3Bc, Td3BcConfig};
+    use crate::data::batch::Batch;
     use crate::pretrain::diffusion::{DiffusionBehavior, DiffusionConfig};
     use crate::pretrain::dynamics::{Dynamics, DynamicsConfig};
     use crate::rng::TrainRng;

@@ -8,8 +8,8 @@ use tch::{Device, Kind, Tensor};
 use crate::algos::learner::{Learner, RunConfig, Stats, first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths};
 use crate::algos::nets::Mlp;
 use crate::algos::optim::Adam;
-use crate::algos::sac::Batch;
 use crate::checkpoint::{CheckpointError, Tensors};
+use crate::data::batch::Batch;
 use crate::rng::TrainRng;
 
 /// Every BC hyperparameter.

@@ -13,8 +13,8 @@ use crate::algos::actor_critic::{q, twin_mse};
 use crate::algos::learner::{Learner, RunConfig, Stats, cosine_factor, first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths};
 use crate::algos::nets::{Mlp, Target};
 use crate::algos::optim::Adam;
-use crate::algos::sac::Batch;
 use crate::checkpoint::{CheckpointError, Tensors};
+use crate::data::batch::Batch;
 use crate::rng::TrainRng;
 
 /// Every IQL hyperparameter, with its paper's MuJoCo values.

@@ -7,8 +7,8 @@ use tch::Tensor;
 use tch::nn::VarStore;
 
 use crate::algos::optim::Adam;
-use crate::algos::sac::Batch;
 use crate::checkpoint::{self, CheckpointError, Tensors};
+use crate::data::batch::Batch;
 use crate::rng::TrainRng;
 
 /// The schedule of a run, the same for every algorithm (the `[run]` table of a config file).

@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use crate::algos::actor_critic::{ActorCritic, q, twin_mse};
+use crate::data::batch::Batch;
 use crate::rng::TrainRng;
 
 /// Every SAC hyperparameter, with rlkit's defaults as D4RL used them.
@@ -33,15 +34,6 @@ impl Default for SacConfig {
     fn default() -> Self {
         SacConfig { hidden: vec![256, 256], actor_lr: 3e-4, critic_lr: 3e-4, alpha_lr: 3e-4, gamma: 0.99, tau: 5e-3, batch_size: 256, target_entropy: None }
     }
-}
-
-/// A minibatch of transitions; `done` is 1.0 for terminal (not timed-out) transitions.
-pub struct Batch {
-    pub obs: Tensor,
-    pub act: Tensor,
-    pub rew: Tensor,
-    pub next_obs: Tensor,
-    pub done: Tensor,
 }
 
 /// Scalars of one update, left on the device until they are logged.

@@ -10,8 +10,8 @@ use crate::algos::actor_critic::{q, twin_mse};
 use crate::algos::learner::{Learner, RunConfig, Stats, first_failure, learning_rates, load_optimizers, load_stores, save_parts, widths};
 use crate::algos::nets::{Mlp, Target, without_weight_grads};
 use crate::algos::optim::Adam;
-use crate::algos::sac::Batch;
 use crate::checkpoint::{CheckpointError, Tensors};
+use crate::data::batch::Batch;
 use crate::rng::TrainRng;
 
 /// Every TD3+BC hyperparameter, with its paper's values.

@@ -5,8 +5,8 @@ use std::path::Path;
 
 use tch::{Device, Tensor};
 
-use crate::algos::sac::Batch;
 use crate::checkpoint::{self, CheckpointError, Tensors};
+use crate::data::batch::Batch;
 use crate::rng::TrainRng;
 
 pub struct Replay {
