@@ -10,8 +10,9 @@ use ilq_trainer::algos::algo::{Algo, AlgoConfig};
 use ilq_trainer::checkpoint::Tensors;
 use ilq_trainer::checks::value_check;
 use ilq_trainer::data::collect::{self, CollectRequest, Level};
+use ilq_trainer::run::progress::{RunProgress, progress};
 use ilq_trainer::run::run_dir::{RunDir, RunOrigin};
-use ilq_trainer::run::train::{self, RunProgress, TrainRequest};
+use ilq_trainer::run::train::{self, TrainRequest};
 
 /// Tiny networks and budgets: what is tested is the pipeline, not the learning.
 const TINY: &str = r#"
@@ -111,7 +112,7 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let straight = dir().join(format!("{algo}-straight"));
     let score = train::train(&request(algo, &straight, 200)).unwrap();
     assert!(score.is_finite());
-    let RunProgress::Finished { steps: 200, final_score, stage_seconds: Some(t) } = train::progress(&straight).unwrap() else {
+    let RunProgress::Finished { steps: 200, final_score, stage_seconds: Some(t) } = progress(&straight).unwrap() else {
         panic!("{algo}: not finished at 200 steps with its times")
     };
     assert_eq!(final_score, score);
@@ -202,7 +203,7 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let resumed = dir().join(format!("{algo}-resumed"));
     let killed = TrainRequest { stop_after: Some(100), ..request(algo, &resumed, 200) };
     train::train(&killed).unwrap();
-    let p = train::progress(&resumed).unwrap();
+    let p = progress(&resumed).unwrap();
     assert!(matches!(p, RunProgress::Training { step: 100, steps: 200, steps_per_s: Some(s) } if s > 0.0), "{algo}: {p:?}");
     let metrics_path = resumed.join("metrics.csv");
     let logged = std::fs::read_to_string(&metrics_path).unwrap();
@@ -263,10 +264,10 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
         std::fs::copy(straight.join("pretrained").join(f), restaged.join("pretrained").join(f)).unwrap();
     }
     // Between finished stages and the next checkpoint, progress names the next stage.
-    assert_eq!(train::progress(&restaged).unwrap(), RunProgress::Starting, "no run.json yet");
+    assert_eq!(progress(&restaged).unwrap(), RunProgress::Starting, "no run.json yet");
     std::fs::copy(straight.join("run.json"), restaged.join("run.json")).unwrap();
     std::fs::copy(straight.join("config.toml"), restaged.join("config.toml")).unwrap();
-    assert_eq!(train::progress(&restaged).unwrap(), RunProgress::Samples);
+    assert_eq!(progress(&restaged).unwrap(), RunProgress::Samples);
     // Once the samples are drawn, the run trains towards its first checkpoint (progress used to
     // say "drawing the behavior samples" until then).
     let drawn = dir().join("ilq-drawn");
@@ -274,7 +275,7 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
     for f in ["run.json", "config.toml", "pretrained/behavior_samples.key.json", "pretrained/behavior_samples.safetensors"] {
         std::fs::copy(straight.join(f), drawn.join(f)).unwrap();
     }
-    assert_eq!(train::progress(&drawn).unwrap(), RunProgress::Training { step: 0, steps: 200, steps_per_s: None });
+    assert_eq!(progress(&drawn).unwrap(), RunProgress::Training { step: 0, steps: 200, steps_per_s: None });
     train::train(&request(Algo::Ilq, &restaged, 200)).unwrap();
     same_state(&straight, &restaged);
 }
@@ -416,7 +417,7 @@ fn a_resume_on_a_regenerated_dataset_is_refused() {
     // The file it started on resumes it.
     std::fs::copy(dataset(), &file).unwrap();
     train::train(&req()).unwrap();
-    assert!(matches!(train::progress(&out).unwrap(), RunProgress::Finished { steps: 200, .. }));
+    assert!(matches!(progress(&out).unwrap(), RunProgress::Finished { steps: 200, .. }));
 }
 
 /// Dynamics ensembles trained before 2026-12-16 learnt the reset after each terminal row as its
@@ -565,14 +566,14 @@ fn a_run_killed_between_evaluations_resumes_from_its_time_checkpoint() {
         if round < 4 {
             // Once the run has checkpointed past where it was, at a pseudo-random moment after.
             let before = seen_steps.last().copied().unwrap_or(0);
-            while child.try_wait().unwrap().is_none() && !matches!(train::progress(&killed), Ok(RunProgress::Training { step, .. }) if step > before) {
+            while child.try_wait().unwrap().is_none() && !matches!(progress(&killed), Ok(RunProgress::Training { step, .. }) if step > before) {
                 std::thread::sleep(std::time::Duration::from_millis(10));
             }
             std::thread::sleep(std::time::Duration::from_millis((round * 7919) % 300));
             let _ = child.kill();
         }
         let status = child.wait().unwrap();
-        if let Ok(RunProgress::Training { step, .. }) = train::progress(&killed) {
+        if let Ok(RunProgress::Training { step, .. }) = progress(&killed) {
             seen_steps.push(step);
         }
         if status.success() && killed.join("summary.json").is_file() {
@@ -633,7 +634,7 @@ fn sigterm_checkpoints_and_the_resumed_run_ends_bit_identical() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(143), "{stderr}");
     assert!(stderr.contains("stopped by SIGTERM at step") && stderr.contains("the same command resumes"), "{stderr}");
-    let Ok(RunProgress::Training { step, .. }) = train::progress(&stopped) else { panic!("no checkpoint after SIGTERM: {stderr}") };
+    let Ok(RunProgress::Training { step, .. }) = progress(&stopped) else { panic!("no checkpoint after SIGTERM: {stderr}") };
     assert!(step > 0 && step < 800 && stderr.contains(&format!("at step {step} of 800")), "checkpoint at {step}: {stderr}");
     eprintln!("SIGTERM checkpoint at step {step}");
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_ilq"))
@@ -652,10 +653,10 @@ fn an_extended_run_reports_training_not_its_old_summary() {
     tch::set_num_threads(1);
     let out = dir().join("bc-extended");
     train::train(&request(Algo::Bc, &out, 200)).unwrap();
-    assert!(matches!(train::progress(&out).unwrap(), RunProgress::Finished { steps: 200, .. }));
+    assert!(matches!(progress(&out).unwrap(), RunProgress::Finished { steps: 200, .. }));
     train::train(&TrainRequest { stop_after: Some(300), ..request(Algo::Bc, &out, 400) }).unwrap();
     assert!(out.join("summary.json").is_file(), "the 200-step summary is still there");
-    assert!(matches!(train::progress(&out).unwrap(), RunProgress::Training { step: 300, steps: 400, .. }), "{:?}", train::progress(&out));
+    assert!(matches!(progress(&out).unwrap(), RunProgress::Training { step: 300, steps: 400, .. }), "{:?}", progress(&out));
     train::train(&request(Algo::Bc, &out, 400)).unwrap();
-    assert!(matches!(train::progress(&out).unwrap(), RunProgress::Finished { steps: 400, .. }));
+    assert!(matches!(progress(&out).unwrap(), RunProgress::Finished { steps: 400, .. }));
 }

@@ -9,9 +9,9 @@ use tch::{Device, Kind, Tensor};
 
 use crate::algos::ilq::imagined_terminal;
 use crate::data::dataset::Transitions;
+use crate::data::device_data::DeviceData;
 use crate::pretrain::dynamics::Dynamics;
 use crate::rng::TrainRng;
-use crate::run::train::DeviceData;
 use ilq_sim::Healthy;
 
 /// At most this many non-terminal rows, evenly spaced, are checked for false falls.

@@ -11,8 +11,8 @@ use tch::{Device, Kind, Tensor};
 use crate::algos::ilq::{Behavior, Targets, img_binds};
 use crate::algos::ilq_run::IlqRunDir;
 use crate::algos::nets::{Precision, frozen};
+use crate::data::device_data::DeviceData;
 use crate::rng::TrainRng;
-use crate::run::train::DeviceData;
 
 /// One target's f32 and bf16 values over all rows checked.
 #[derive(Clone, Debug, Serialize)]

@@ -444,7 +444,7 @@ pub fn sweep_status_cmd(dir: &std::path::Path, json: bool) -> anyhow::Result<()>
 
 pub fn progress_cmd(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
     for run in runs {
-        let p = crate::run::train::progress(run)?;
+        let p = crate::run::progress::progress(run)?;
         if json {
             ilq_sim::say!("{}", serde_json::json!({ "run": run, "progress": p }));
         } else {

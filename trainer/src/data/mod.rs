@@ -6,6 +6,7 @@ pub mod behavior;
 pub mod collect;
 pub mod coverage;
 pub mod dataset;
+pub mod device_data;
 pub mod maze;
 pub mod replay;
 pub mod rollout;

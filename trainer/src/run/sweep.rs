@@ -232,8 +232,8 @@ pub fn read_cells(out: &Path) -> anyhow::Result<Vec<Cell>> {
 }
 
 /// Every cell with where its run is (`pending` before its folder exists).
-pub fn status(out: &Path) -> anyhow::Result<Vec<(Cell, Option<crate::run::train::RunProgress>)>> {
-    read_cells(out)?.into_iter().map(|c| Ok((c.clone(), if c.run.is_dir() { Some(crate::run::train::progress(&c.run)?) } else { None }))).collect()
+pub fn status(out: &Path) -> anyhow::Result<Vec<(Cell, Option<crate::run::progress::RunProgress>)>> {
+    read_cells(out)?.into_iter().map(|c| Ok((c.clone(), if c.run.is_dir() { Some(crate::run::progress::progress(&c.run)?) } else { None }))).collect()
 }
 
 #[cfg(test)]
