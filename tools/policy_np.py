@@ -1,0 +1,30 @@
+"""Exported policies (`ilq-policy/1` f32 files) read and run in numpy, for the analysis tools
+(tools/quantization-error, tools/policy-distance); the runtime is ilq-core, this is a reference."""
+import json
+
+import numpy as np
+
+
+def load(path):
+    """(tensors, metadata) of an f32 policy file."""
+    raw = open(path, "rb").read()
+    n = int.from_bytes(raw[:8], "little")
+    header = json.loads(raw[8:8 + n])
+    meta = header.pop("__metadata__")
+    if any(v["dtype"] != "F32" for v in header.values()):
+        raise ValueError(f"{path}: expected an f32 policy (ilq-policy/1)")
+    tensors = {k: np.frombuffer(raw[8 + n + v["data_offsets"][0]:8 + n + v["data_offsets"][1]], np.float32).reshape(v["shape"])
+               for k, v in header.items()}
+    return tensors, meta
+
+
+def actions(tensors, meta, obs, kernel=None):
+    """The deterministic actions at `obs` [N, obs_dim]; `kernel` rewrites every kernel after the
+    first (how a weight format rounds it)."""
+    x = (obs - tensors["obs_mean"]) / tensors["obs_std"] if "obs_mean" in tensors else obs
+    n = int(meta["layers"])
+    for i in range(n):
+        k = tensors[f"layers.{i}.kernel"]
+        x = x @ (kernel(k) if kernel and i > 0 else k) + tensors[f"layers.{i}.bias"]
+        x = np.maximum(x, 0) if i < n - 1 else x
+    return np.tanh(x[:, :int(meta["act_dim"])])
