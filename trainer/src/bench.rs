@@ -12,8 +12,6 @@ use ilq_sim::latency::percentile_sorted;
 use serde::Serialize;
 use tch::Tensor;
 
-use crate::alloc_count;
-
 /// One line of the report.
 #[derive(Clone, Debug, Serialize)]
 pub struct Row {
@@ -162,9 +160,10 @@ pub fn run(prefix: &Path, env: EnvKind, rounds: usize, per_round: usize, warmup:
         for (i, &(backend, batch)) in cases.iter().enumerate() {
             for _ in 0..(per_round / batch).max(10) {
                 let t0 = Instant::now();
-                let (r, k) = alloc_count::counted(|| b.call(backend, batch));
+                let mut r = Ok(());
+                let info = allocation_counter::measure(|| r = b.call(backend, batch));
                 samples[i].push(t0.elapsed().as_nanos() as u64);
-                allocs[i] += k;
+                allocs[i] += info.count_total as usize;
                 r?;
             }
         }

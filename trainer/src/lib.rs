@@ -1,7 +1,6 @@
 //! The trainer: everything that needs libtorch.
 
 pub mod algos;
-pub mod alloc_count;
 pub use ilq_sim::atomic;
 pub mod bench;
 pub mod checkpoint;

@@ -8,9 +8,6 @@ use ilq_trainer::cli::commands::*;
 use ilq_trainer::data::collect;
 use ilq_trainer::{malloc, system};
 
-#[global_allocator]
-static ALLOC: ilq_trainer::alloc_count::Counting = ilq_trainer::alloc_count::Counting;
-
 fn main() -> ExitCode {
     ilq_sim::signals::restore_default_sigpipe();
     ilq_sim::signals::ignore_sigxfsz();
