@@ -83,8 +83,9 @@ fn a_closed_output_pipe_ends_the_process_quietly() {
     assert_eq!(out.status.signal(), Some(13), "killed by SIGPIPE (13 on Linux), as Unix tools are");
 }
 
-/// Every policy published under models/ilq/ scores, through ilq-eval, what its run logged at
-/// its last evaluation (same initial states), run from its `.safetensors` by the runtime and
+/// Every policy published under models/ilq/ scores, through ilq-eval, what its run (named by
+/// `models/ilq/<task>.json`) logged at its last evaluation (same initial states), run from its
+/// `.safetensors` by the runtime and
 /// from its `.onnx` by ONNX Runtime, and stays on its feet for more than a few steps (a score
 /// floor of 1: a policy that falls at once scores below it). Within 1 point, not exactly: the
 /// 1000-step closed loop amplifies the last-bit differences between kernels (the run logged its
@@ -100,8 +101,12 @@ fn published_ilq_policies_score_what_their_runs_logged_in_both_formats() {
             continue;
         }
         let task = path.file_stem().unwrap().to_str().unwrap().to_string();
-        let summary: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(root.join(format!("results/runs/{task}/ilq-seed0/summary.json"))).unwrap()).unwrap();
+        let read_json = |p: &std::path::Path| -> serde_json::Value {
+            serde_json::from_str(&std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))).unwrap()
+        };
+        let provenance = read_json(&path.with_extension("json"));
+        let summary = read_json(&root.join(provenance["run"].as_str().unwrap()).join("summary.json"));
+        assert_eq!(provenance["last_score"], summary["eval_scores"].as_array().unwrap().last().unwrap().clone(), "{task}: models/ilq/{task}.json and its run");
         let logged = summary["eval_scores"].as_array().unwrap().last().unwrap().as_f64().unwrap();
         let seed = summary["eval_seed"].to_string();
         for (file, backend) in [(path.clone(), "runtime"), (path.with_extension("onnx"), "onnx")] {

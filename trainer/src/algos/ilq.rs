@@ -554,6 +554,28 @@ mod tests {
                 assert_eq!(cfg.eta, eta, "{}: the row's value replaces the task's", path.display());
             }
         }
+        // The experiment grid's layers (trainer/configs/grid/README.md): f32 targets everywhere,
+        // and its one deviation, eta capped at 0.5 on the locomotion tasks; nothing else.
+        let mut grid = 0;
+        for entry in std::fs::read_dir(dir.join("grid")).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_none_or(|e| e != "toml") {
+                continue;
+            }
+            let task = path.file_stem().unwrap().to_str().unwrap();
+            let read = |layers: &[std::path::PathBuf]| match crate::algos::algo::AlgoConfig::read_layers(crate::algos::algo::Algo::Ilq, layers)
+                .unwrap_or_else(|e| panic!("{e:#}"))
+            {
+                crate::algos::algo::AlgoConfig::Ilq(c) => c,
+                other => panic!("{other:?}"),
+            };
+            let paper = read(&[dir.join(format!("{task}.toml"))]);
+            let layered = read(&[dir.join(format!("{task}.toml")), path.clone()]);
+            let eta = if task.starts_with("maze2d-") { paper.eta } else { paper.eta.min(0.5) };
+            assert_eq!(IlqConfig { eta, frozen_precision: FrozenPrecision::F32, ..paper }, layered, "{}", path.display());
+            grid += 1;
+        }
+        assert!(grid >= 4, "a layer for each task of the grid");
     }
 
     #[test]
