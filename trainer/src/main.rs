@@ -31,6 +31,7 @@ fn main() -> ExitCode {
         Command::Export { checkpoint, policy, out, weights } => export_cmd(checkpoint.as_deref(), policy.as_deref(), &out, weights),
         Command::Report { runs, paper, out, plots, diagnosis, steps } => report_cmd(&runs, &paper, &out, &plots, &diagnosis, steps),
         Command::Train(args) => train_cmd(args),
+        Command::Publish(args) => publish_cmd(args),
         Command::Sweep { command: Some(SweepCommand::Status { dir, json }), .. } => sweep_status_cmd(&dir, json),
         Command::Sweep { command: None, grid, out } => sweep_cmd(grid, out),
         Command::Bench { updates: true, rounds, calls, json, .. } => updates_cmd(rounds, calls, json),

@@ -682,3 +682,90 @@ fn a_maze_dataset_is_collected_trained_on_and_drawn() {
     assert_eq!(text.matches("<polyline").count(), 2 + 1, "two episodes and the legend's line");
     assert_refused(&["maze-plot", "--env", "hopper", "--out", svg.to_str().unwrap()], "maze-plot draws a Maze2D task");
 }
+
+/// `ilq publish`: a finished run's exported files are copied byte for byte, `<task>.json` names
+/// the run and its last logged score, the table has its row; an unfinished run or one of
+/// another algorithm is refused before anything is written.
+#[test]
+fn publish_copies_a_finished_run_names_it_and_refuses_an_unfinished_one() {
+    let guard = fresh_dir("publish");
+    let dir = guard.path();
+    let data = dir.join("hopper-random-v2.hdf5");
+    let out = ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "3000", "--out", data.to_str().unwrap(), "--quiet"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let config = dir.join("bc.toml");
+    std::fs::write(&config, "hidden = [32, 32]\nbatch_size = 64\n[run]\neval_every = 200\neval_episodes = 2\n").unwrap();
+    let run = dir.join("bc");
+    let train = |steps: &str| {
+        let out = ilq(&[
+            "--threads",
+            "1",
+            "train",
+            "--algo",
+            "bc",
+            "--dataset",
+            data.to_str().unwrap(),
+            "--env",
+            "hopper",
+            "--steps",
+            steps,
+            "--config",
+            config.to_str().unwrap(),
+            "--out",
+            run.to_str().unwrap(),
+            "--quiet",
+        ]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    };
+    let (models, table) = (dir.join("models"), dir.join("bc.md"));
+    let paper = concat!(env!("CARGO_MANIFEST_DIR"), "/../results/paper-scores.toml");
+    let publish = |algo: &str| {
+        let source = format!("hopper-random={}", run.display());
+        ilq(&["publish", "--algo", algo, &source, "--models", models.to_str().unwrap(), "--table", table.to_str().unwrap(), "--paper", paper])
+    };
+    // Stopped before its end: no summary.json yet.
+    let out = ilq(&[
+        "--threads",
+        "1",
+        "train",
+        "--algo",
+        "bc",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--env",
+        "hopper",
+        "--steps",
+        "400",
+        "--stop-after",
+        "200",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = publish("bc");
+    assert_eq!(out.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("has not finished") && stderr.contains("summary.json"), "{stderr}");
+    assert!(!models.exists() && !table.exists(), "nothing written for a refused run");
+    train("400");
+    let out = publish("ilq");
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("a bc run, not ilq"), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = publish("bc");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for ext in ["safetensors", "onnx"] {
+        assert_eq!(std::fs::read(models.join(format!("hopper-random.{ext}"))).unwrap(), std::fs::read(run.join(format!("policy.{ext}"))).unwrap(), "{ext}");
+    }
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
+    let provenance: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(models.join("hopper-random.json")).unwrap()).unwrap();
+    assert_eq!(provenance["run"].as_str(), run.to_str());
+    assert_eq!(provenance["last_score"], *summary["eval_scores"].as_array().unwrap().last().unwrap());
+    assert_eq!((provenance["steps"].as_u64(), provenance["eval_seed"].clone()), (Some(400), summary["eval_seed"].clone()));
+    let md = std::fs::read_to_string(&table).unwrap();
+    let row = md.lines().find(|l| l.starts_with("| hopper-random |")).unwrap_or_else(|| panic!("{md}"));
+    // Paper's BC on hopper-random, from results/paper-scores.toml.
+    assert!(row.contains(&format!("`{}`", run.display())) && row.contains("| 400 |") && row.contains("| 3.7 |"), "{row}");
+}

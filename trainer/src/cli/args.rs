@@ -51,6 +51,11 @@ pub enum Command {
         #[arg(long, default_value_t = 30_000)]
         steps: usize,
     },
+    /// Publish finished runs' exported actors as MODELS/<task>.{safetensors,onnx} with
+    /// MODELS/<task>.json naming the run, after re-running each from the run's evaluation
+    /// states through the runtime (which must score what the run logged) and ONNX Runtime, and
+    /// write the table of them.
+    Publish(PublishArgs),
     /// Export an actor checkpoint, or re-export an exported policy, as PREFIX.safetensors
     /// (ilq-core) and PREFIX.onnx, with f32, bf16 or int8 weights.
     Export {
@@ -372,4 +377,24 @@ pub struct TrainArgs {
 
 pub fn weight_format(s: &str) -> Result<WeightFormat, String> {
     s.parse().map_err(|_| format!("expected one of {}", WeightFormat::ALL.map(|w| w.name()).join(", ")))
+}
+
+#[derive(clap::Args)]
+pub struct PublishArgs {
+    /// TASK (its run RUNS/TASK/<algo>-seed0) or TASK=RUN_DIR.
+    #[arg(required = true)]
+    pub tasks: Vec<String>,
+    #[arg(long, default_value = "ilq")]
+    pub algo: Algo,
+    #[arg(long, default_value = "results/runs")]
+    pub runs: PathBuf,
+    /// The published policies' folder (default: models/<algo>).
+    #[arg(long)]
+    pub models: Option<PathBuf>,
+    /// The table of them (default: results/<algo>.md).
+    #[arg(long)]
+    pub table: Option<PathBuf>,
+    /// Scores the ILQ paper reports, [task] tables of `algorithm = score`.
+    #[arg(long, default_value = "results/paper-scores.toml")]
+    pub paper: PathBuf,
 }

@@ -10,7 +10,7 @@ use tch::{Kind, Tensor};
 
 use clap::ValueEnum;
 
-use super::args::{BehaviorCommand, CollectArgs, CollectLevel, DatasetCommand, TrainArgs};
+use super::args::{BehaviorCommand, CollectArgs, CollectLevel, DatasetCommand, PublishArgs, TrainArgs};
 use crate::algos::algo::AlgoConfig;
 use crate::data::behavior::{self, BehaviorConfig};
 use crate::data::collect::{self, CollectRequest, Level};
@@ -133,6 +133,19 @@ pub fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
     };
     let score = crate::run::train::train(&req).with_context(|| format!("training in {}", req.out.display()))?;
     ilq_sim::say!("{}: final D4RL score (mean of the last 10 evaluations) {score:.1}", req.out.display());
+    Ok(())
+}
+
+pub fn publish_cmd(args: PublishArgs) -> anyhow::Result<()> {
+    use crate::run::publish::{self, Source};
+    let PublishArgs { tasks, algo, runs, models, table, paper } = args;
+    let sources: Vec<Source> = tasks.iter().map(|t| Source::parse(t, algo, &runs)).collect();
+    let models = models.unwrap_or_else(|| PathBuf::from("models").join(algo.name()));
+    let table = table.unwrap_or_else(|| PathBuf::from("results").join(format!("{}.md", algo.name())));
+    let command = std::iter::once("ilq".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ");
+    let md = publish::publish(algo, &sources, &models, &table, &crate::run::report::read_paper_scores(&paper)?, &command)?;
+    ilq_sim::say!("{}", md.trim_end());
+    ilq_sim::say!("{}: {} policies published into {}", table.display(), sources.len(), models.display());
     Ok(())
 }
 

@@ -3,6 +3,7 @@
 pub mod maze_plot;
 pub mod plots;
 pub mod progress;
+pub mod publish;
 pub mod report;
 pub mod run_dir;
 pub mod run_lock;
