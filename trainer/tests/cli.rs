@@ -696,25 +696,12 @@ fn publish_copies_a_finished_run_names_it_and_refuses_an_unfinished_one() {
     let config = dir.join("bc.toml");
     std::fs::write(&config, "hidden = [32, 32]\nbatch_size = 64\n[run]\neval_every = 200\neval_episodes = 2\n").unwrap();
     let run = dir.join("bc");
-    let train = |steps: &str| {
-        let out = ilq(&[
-            "--threads",
-            "1",
-            "train",
-            "--algo",
-            "bc",
-            "--dataset",
-            data.to_str().unwrap(),
-            "--env",
-            "hopper",
-            "--steps",
-            steps,
-            "--config",
-            config.to_str().unwrap(),
-            "--out",
-            run.to_str().unwrap(),
-            "--quiet",
-        ]);
+    let (data_arg, config_arg, run_arg) = (data.to_str().unwrap(), config.to_str().unwrap(), run.to_str().unwrap());
+    let train = |budget: &[&str]| {
+        let mut args =
+            vec!["--threads", "1", "train", "--algo", "bc", "--dataset", data_arg, "--env", "hopper", "--config", config_arg, "--out", run_arg, "--quiet"];
+        args.extend(budget);
+        let out = ilq(&args);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     };
     let (models, table) = (dir.join("models"), dir.join("bc.md"));
@@ -724,33 +711,13 @@ fn publish_copies_a_finished_run_names_it_and_refuses_an_unfinished_one() {
         ilq(&["publish", "--algo", algo, &source, "--models", models.to_str().unwrap(), "--table", table.to_str().unwrap(), "--paper", paper])
     };
     // Stopped before its end: no summary.json yet.
-    let out = ilq(&[
-        "--threads",
-        "1",
-        "train",
-        "--algo",
-        "bc",
-        "--dataset",
-        data.to_str().unwrap(),
-        "--env",
-        "hopper",
-        "--steps",
-        "400",
-        "--stop-after",
-        "200",
-        "--config",
-        config.to_str().unwrap(),
-        "--out",
-        run.to_str().unwrap(),
-        "--quiet",
-    ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    train(&["--steps", "400", "--stop-after", "200"]);
     let out = publish("bc");
     assert_eq!(out.status.code(), Some(1));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("has not finished") && stderr.contains("summary.json"), "{stderr}");
     assert!(!models.exists() && !table.exists(), "nothing written for a refused run");
-    train("400");
+    train(&["--steps", "400"]);
     let out = publish("ilq");
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("a bc run, not ilq"), "{}", String::from_utf8_lossy(&out.stderr));
