@@ -539,15 +539,17 @@ mod tests {
             n += 1;
         }
         assert_eq!(n, 18, "the paper's 12 MuJoCo and 6 Maze2D tasks");
+        let layered = |layers: &[std::path::PathBuf]| match crate::algos::algo::AlgoConfig::read_layers(crate::algos::algo::Algo::Ilq, layers)
+            .unwrap_or_else(|e| panic!("{e:#}"))
+        {
+            crate::algos::algo::AlgoConfig::Ilq(c) => c,
+            other => panic!("{other:?}"),
+        };
         // tools/ilq-diagnosis layers a row on a task's config (`--config TASK --config ROW`).
         for entry in std::fs::read_dir(dir.join("diagnosis")).unwrap() {
             let path = entry.unwrap().path();
             let row: toml::Table = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-            let layers = [dir.join("hopper-medium.toml"), path.clone()];
-            let cfg = match crate::algos::algo::AlgoConfig::read_layers(crate::algos::algo::Algo::Ilq, &layers).unwrap_or_else(|e| panic!("{e:#}")) {
-                crate::algos::algo::AlgoConfig::Ilq(c) => c,
-                other => panic!("{other:?}"),
-            };
+            let cfg = layered(&[dir.join("hopper-medium.toml"), path.clone()]);
             let delta = row.get("delta").and_then(|v| v.as_float()).unwrap_or(-2.0);
             assert_eq!(cfg.delta, delta, "{}: the task's values stay unless the row sets them", path.display());
             if let Some(eta) = row.get("eta").and_then(|v| v.as_float()) {
@@ -563,16 +565,10 @@ mod tests {
                 continue;
             }
             let task = path.file_stem().unwrap().to_str().unwrap();
-            let read = |layers: &[std::path::PathBuf]| match crate::algos::algo::AlgoConfig::read_layers(crate::algos::algo::Algo::Ilq, layers)
-                .unwrap_or_else(|e| panic!("{e:#}"))
-            {
-                crate::algos::algo::AlgoConfig::Ilq(c) => c,
-                other => panic!("{other:?}"),
-            };
-            let paper = read(&[dir.join(format!("{task}.toml"))]);
-            let layered = read(&[dir.join(format!("{task}.toml")), path.clone()]);
+            let paper = layered(&[dir.join(format!("{task}.toml"))]);
+            let with_grid = layered(&[dir.join(format!("{task}.toml")), path.clone()]);
             let eta = if task.starts_with("maze2d-") { paper.eta } else { paper.eta.min(0.5) };
-            assert_eq!(IlqConfig { eta, frozen_precision: FrozenPrecision::F32, ..paper }, layered, "{}", path.display());
+            assert_eq!(IlqConfig { eta, frozen_precision: FrozenPrecision::F32, ..paper }, with_grid, "{}", path.display());
             grid += 1;
         }
         assert!(grid >= 4, "a layer for each task of the grid");
@@ -587,29 +583,46 @@ mod tests {
         assert!(from_toml("ood_actions = 0").unwrap_err().contains("ood_actions = 0"));
     }
 
+    /// What `Ilq::targets` reads: a batch of random transitions from these observations (the
+    /// successors drawn at random unless given), 4 stored behavior samples per row and a tiny
+    /// dynamics ensemble.
+    struct TargetInputs {
+        b: Batch,
+        idx: Tensor,
+        behavior: Behavior,
+        dynamics: Dynamics,
+    }
+
+    impl TargetInputs {
+        fn new(obs: Tensor, next_obs: Option<Tensor>, a: i64, rng: &mut TrainRng) -> TargetInputs {
+            let (n, o) = (obs.size()[0], obs.size()[1]);
+            let act = rng.uniform(&[n, a], -1.0, 1.0, Device::Cpu);
+            let rew = rng.normal(&[n], Device::Cpu);
+            let next_obs = next_obs.unwrap_or_else(|| rng.normal(&[n, o], Device::Cpu));
+            let b = Batch { obs, act, rew, next_obs, done: Tensor::zeros([n], (Kind::Float, Device::Cpu)) };
+            let behavior = Behavior::Stored(rng.uniform(&[n, 4, a], -1.0, 1.0, Device::Cpu));
+            let dynamics = Dynamics::new(DynamicsConfig { members: 3, elites: 2, hidden: 8, hidden_layers: 1, ..Default::default() }, o, a, Device::Cpu);
+            TargetInputs { b, idx: Tensor::arange(n, (Kind::Int64, Device::Cpu)), behavior, dynamics }
+        }
+
+        /// The targets of a fresh 16-unit ILQ with `cfg`'s other fields, the same draws each call.
+        fn targets(&self, cfg: IlqConfig, healthy: Option<Healthy>) -> Targets {
+            let (o, a) = (self.b.obs.size()[1], self.b.act.size()[1]);
+            tch::manual_seed(0);
+            let ilq = Ilq::new(IlqConfig { hidden: vec![16], m_samples: 4, ..cfg }, o, a, Device::Cpu);
+            ilq.targets(&self.b, &self.idx, &self.behavior, &self.dynamics, healthy, Precision::F32, &mut TrainRng::new(7))
+        }
+    }
+
     /// Without the entropy backup the targets are those of a run without entropy (alpha 0 in
     /// Eqs. 12 and 14), while the actor keeps its entropy term.
     #[test]
     fn without_the_entropy_backup_the_targets_drop_alpha_log_pi() {
         tch::manual_seed(0);
         tch::set_num_threads(1);
-        let (o, a, n) = (3, 2, 16);
         let mut rng = TrainRng::new(1);
-        let b = Batch {
-            obs: rng.normal(&[n, o], Device::Cpu),
-            act: rng.uniform(&[n, a], -1.0, 1.0, Device::Cpu),
-            rew: rng.normal(&[n], Device::Cpu),
-            next_obs: rng.normal(&[n, o], Device::Cpu),
-            done: Tensor::zeros([n], (Kind::Float, Device::Cpu)),
-        };
-        let behavior = Behavior::Stored(rng.uniform(&[n, 4, a], -1.0, 1.0, Device::Cpu));
-        let idx = Tensor::arange(n, (Kind::Int64, Device::Cpu));
-        let dynamics = Dynamics::new(DynamicsConfig { members: 3, elites: 2, hidden: 8, hidden_layers: 1, ..Default::default() }, o, a, Device::Cpu);
-        let y_in = |entropy: bool, entropy_backup: bool| {
-            tch::manual_seed(0);
-            let ilq = Ilq::new(IlqConfig { hidden: vec![16], m_samples: 4, entropy, entropy_backup, ..Default::default() }, o, a, Device::Cpu);
-            ilq.targets(&b, &idx, &behavior, &dynamics, None, Precision::F32, &mut TrainRng::new(7)).y_in
-        };
+        let inputs = TargetInputs::new(rng.normal(&[16, 3], Device::Cpu), None, 2, &mut rng);
+        let y_in = |entropy: bool, entropy_backup: bool| inputs.targets(IlqConfig { entropy, entropy_backup, ..Default::default() }, None).y_in;
         let (soft, hard, none) = (y_in(true, true), y_in(true, false), y_in(false, true));
         assert_eq!((&hard - &none).abs().max().double_value(&[]), 0.0);
         assert!((&soft - &hard).abs().max().double_value(&[]) > 1e-3, "alpha = 1 at the start: the soft backup differs");
@@ -622,25 +635,11 @@ mod tests {
         use ilq_sim::EnvKind;
         tch::manual_seed(0);
         tch::set_num_threads(1);
-        let (o, a, n) = (11, 3, 16);
         let mut rng = TrainRng::new(1);
         // Torso height -10: every imagined successor fails hopper's healthy test (z > 0.7).
-        let obs = rng.normal(&[n, o], Device::Cpu).index_fill(1, &Tensor::from_slice(&[0i64]), -10.0);
-        let b = Batch {
-            obs: obs.shallow_clone(),
-            act: rng.uniform(&[n, a], -1.0, 1.0, Device::Cpu),
-            rew: rng.normal(&[n], Device::Cpu),
-            next_obs: obs,
-            done: Tensor::zeros([n], (Kind::Float, Device::Cpu)),
-        };
-        let behavior = Behavior::Stored(rng.uniform(&[n, 4, a], -1.0, 1.0, Device::Cpu));
-        let idx = Tensor::arange(n, (Kind::Int64, Device::Cpu));
-        let dynamics = Dynamics::new(DynamicsConfig { members: 3, elites: 2, hidden: 8, hidden_layers: 1, ..Default::default() }, o, a, Device::Cpu);
-        let y_img = |imagination_steps: usize, healthy: Option<Healthy>| {
-            tch::manual_seed(0);
-            let ilq = Ilq::new(IlqConfig { hidden: vec![16], m_samples: 4, imagination_steps, ..Default::default() }, o, a, Device::Cpu);
-            ilq.targets(&b, &idx, &behavior, &dynamics, healthy, Precision::F32, &mut TrainRng::new(7)).y_img
-        };
+        let obs = rng.normal(&[16, 11], Device::Cpu).index_fill(1, &Tensor::from_slice(&[0i64]), -10.0);
+        let inputs = TargetInputs::new(obs.shallow_clone(), Some(obs), 3, &mut rng);
+        let y_img = |imagination_steps: usize, healthy: Option<Healthy>| inputs.targets(IlqConfig { imagination_steps, ..Default::default() }, healthy).y_img;
         let hopper = EnvKind::Hopper.healthy();
         assert_eq!((y_img(3, hopper) - y_img(1, hopper)).abs().max().double_value(&[]), 0.0);
         assert!((y_img(3, None) - y_img(1, None)).abs().max().double_value(&[]) > 1e-3);
