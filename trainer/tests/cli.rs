@@ -217,6 +217,23 @@ fn bench_policy_times_every_backend_and_batch_and_the_runtime_allocates_nothing(
     }
 }
 
+/// `ilq bench --policy` on a quantized export: it read the env through the f32 checkpoint
+/// reader, which refuses BF16 and I8 kernels, so every bf16 and int8 file failed to load.
+#[test]
+fn bench_policy_times_a_quantized_export() {
+    let dir = fresh_dir("bench-quantized");
+    let policy = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/hopper-medium.safetensors");
+    for weights in ["bf16", "int8"] {
+        let prefix = dir.path().join(weights);
+        let out = ilq(&["export", "--policy", policy.to_str().unwrap(), "--out", prefix.to_str().unwrap(), "--weights", weights]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let out = ilq(&["--threads", "1", "bench", "--policy", prefix.to_str().unwrap(), "--rounds", "1", "--calls", "10", "--json"]);
+        assert!(out.status.success(), "{weights}: {}", String::from_utf8_lossy(&out.stderr));
+        let rows: Vec<serde_json::Value> = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
+        assert!(rows.iter().any(|r| r["backend"] == "runtime" && r["batch"] == 256 && r["p50_us"].as_f64().unwrap() > 0.0), "{weights}: {rows:?}");
+    }
+}
+
 /// A regenerated dataset is the same file whichever kernels the CPU would give MKL and ATen.
 /// It used to depend on them: the next session's machine regenerated hopper-medium-expert with
 /// another sha256, and the ILQ run's dynamics checkpoint (keyed by it) started over at epoch 0.

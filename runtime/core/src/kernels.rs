@@ -72,36 +72,40 @@ impl Kernel {
     }
 
     /// For each `r < rows`: `y[r*out..][..out] = x[r*inp..][..inp] K + b`, then ReLU if `relu`,
-    /// with `out = bias.len()` and `inp = kernel.len() / out`. The caller checks the shapes;
-    /// they are asserted here because the SIMD kernels index through raw pointers.
+    /// with `out = bias.len()` and `inp = kernel.len() / out`. With `rows > 1`, `panel` holds
+    /// at least `inp * PANEL_COLUMNS` values, where the batched path packs each column tile's
+    /// weights; at batch 1 it may be empty. The caller checks the shapes; they are asserted here
+    /// because the SIMD kernels index through raw pointers.
+    #[allow(clippy::too_many_arguments)]
     #[inline]
-    pub(crate) fn dense(self, weights: Weights<'_>, bias: &[f32], x: &[f32], y: &mut [f32], rows: usize, relu: bool) {
+    pub(crate) fn dense(self, weights: Weights<'_>, bias: &[f32], x: &[f32], y: &mut [f32], rows: usize, relu: bool, panel: &mut [f32]) {
         match weights {
-            Weights::F32(k) => self.dense_typed(k, &[], bias, x, y, rows, relu),
-            Weights::Bf16(k) => self.dense_typed(k, &[], bias, x, y, rows, relu),
-            Weights::Int8 { codes, scale } => self.dense_typed(codes, scale, bias, x, y, rows, relu),
+            Weights::F32(k) => self.dense_typed(k, &[], bias, x, y, rows, relu, panel),
+            Weights::Bf16(k) => self.dense_typed(k, &[], bias, x, y, rows, relu, panel),
+            Weights::Int8 { codes, scale } => self.dense_typed(codes, scale, bias, x, y, rows, relu, panel),
         }
     }
 
     /// `dense` for one weight format; `scale` has `out` values when `E::SCALED`, else none.
     #[allow(clippy::too_many_arguments)]
     #[inline]
-    fn dense_typed<E: Format>(self, kernel: &[E], scale: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], rows: usize, relu: bool) {
+    fn dense_typed<E: Format>(self, kernel: &[E], scale: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], rows: usize, relu: bool, panel: &mut [f32]) {
         let out = bias.len();
         let inp = kernel.len() / out.max(1);
         assert!(out > 0 && kernel.len() == inp * out && x.len() >= rows * inp && y.len() >= rows * out);
         assert!(scale.len() == if E::SCALED { out } else { 0 });
+        assert!(rows <= 1 || panel.len() >= inp * PANEL_COLUMNS);
         match self {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: Avx2 is only chosen (detect, or Policy::with_kernel's check) where the CPU has
             // AVX2 and FMA; the shapes are asserted above.
-            Kernel::Avx2 => unsafe { avx2::dense(kernel, scale, bias, x, y, rows, relu) },
+            Kernel::Avx2 => unsafe { avx2::dense(kernel, scale, bias, x, y, rows, relu, panel) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as for Avx2, with AVX-512F.
-            Kernel::Avx512 => unsafe { avx512::dense(kernel, scale, bias, x, y, rows, relu) },
+            Kernel::Avx512 => unsafe { avx512::dense(kernel, scale, bias, x, y, rows, relu, panel) },
             #[cfg(target_arch = "aarch64")]
             // SAFETY: NEON is part of AArch64; the shapes are asserted above.
-            Kernel::Neon => unsafe { neon::dense(kernel, scale, bias, x, y, rows, relu) },
+            Kernel::Neon => unsafe { neon::dense(kernel, scale, bias, x, y, rows, relu, panel) },
             _ => {
                 for (xr, yr) in x.chunks_exact(inp).zip(y.chunks_exact_mut(out)).take(rows) {
                     scalar(kernel, scale, bias, xr, yr, relu);
@@ -136,6 +140,10 @@ fn scalar<E: Format>(kernel: &[E], scale: &[f32], bias: &[f32], x: &[f32], y: &m
     }
 }
 
+/// The widest column tile of any kernel's batched path: a packed panel holds up to `inp` rows
+/// of this many f32s.
+pub(crate) const PANEL_COLUMNS: usize = 32;
+
 /// FMA chains for a tile of `accumulators` vectors: enough independent chains that two FMA
 /// units with a 4-cycle latency stay busy (8 in flight).
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
@@ -143,8 +151,8 @@ const fn chains(accumulators: usize) -> usize {
     8usize.div_ceil(accumulators)
 }
 
-/// A layer's kernel (`[inp, out]`), scales (int8; dangling otherwise) and bias as raw
-/// pointers, offset to a tile's first column.
+/// A layer's kernel (`inp` rows `stride` apart), scales (int8; dangling otherwise) and bias
+/// as raw pointers, offset to a tile's first column.
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 struct Raw<E> {
     kernel: *const E,
@@ -152,6 +160,11 @@ struct Raw<E> {
     bias: *const f32,
     inp: usize,
     out: usize,
+    /// Elements from one kernel row to the next: `out` in the file's layout, the tile's width
+    /// in a packed panel.
+    stride: usize,
+    /// `y = scale * (x q) + bias` (int8 codes, also once packed as f32).
+    scaled: bool,
 }
 
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
@@ -185,7 +198,7 @@ impl<E> Raw<E> {
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 macro_rules! tiled_dense {
     ($feature:literal, single $single:literal [$($sn:literal)*], block $rows:literal x $block:literal [$($bn:literal)*] rest [$($rn:literal)*]) => {
-        use super::{chains, Format, Raw};
+        use super::{Format, Raw, chains};
         use crate::safetensors::{Bf16, Dtype};
 
         /// The last vector of a tile: its mask and how many lanes it has.
@@ -230,23 +243,31 @@ macro_rules! tiled_dense {
             }
         }
 
-        /// One tile: `R` rows by `V` vectors of outputs from `w`'s first column on, the last
-        /// vector cut to `last`, accumulated in `C` FMA chains.
+        /// One tile: `R` rows by `V` vectors of outputs from `w`'s first column on, accumulated
+        /// in `C` FMA chains. With `CUT` the last vector is cut to `last` (masked loads and
+        /// stores), except in the kernel's rows when they are a `PACKED` panel's (whole vectors).
         ///
-        /// SAFETY: the CPU has `FEATURE`; `w` has `V` vectors (the last cut to `last`) inside
-        /// each kernel row, bias and (int8) scale; `x` holds `R` rows of `w.inp`, `y` `R` rows
-        /// of `w.out`.
+        /// SAFETY: the CPU has `FEATURE`; `w` has `V` vectors (the last cut to `last` if `CUT`)
+        /// inside each kernel row, bias and (int8) scale; `x` holds `R` rows of `w.inp`, `y` `R`
+        /// rows of `w.out`.
         #[target_feature(enable = $feature)]
         #[inline]
-        unsafe fn tile<E: Format, const R: usize, const V: usize, const C: usize>(w: Raw<E>, x: *const f32, y: *mut f32, last: Tail, relu_out: bool) {
+        unsafe fn tile<E: Format, const R: usize, const V: usize, const C: usize, const CUT: bool, const PACKED: bool>(
+            w: Raw<E>,
+            x: *const f32,
+            y: *mut f32,
+            last: Tail,
+            relu_out: bool,
+        ) {
             let (inp, out) = (w.inp, w.out);
-            // SAFETY (both): vector v < V - 1 of a row is whole, v = V - 1 is cut to `last`.
-            let vector = |p: *const f32, v: usize| unsafe { if v + 1 < V { load(p.add(v * LANES)) } else { load_masked(p.add(v * LANES), last.mask) } };
-            let weights = |p: *const E, v: usize| unsafe { widen(p.add(v * LANES), v + 1 < V, last) };
+            let whole = |v: usize| !CUT || v + 1 < V;
+            // SAFETY (both): as the function's contract.
+            let vector = |p: *const f32, v: usize| unsafe { if whole(v) { load(p.add(v * LANES)) } else { load_masked(p.add(v * LANES), last.mask) } };
+            let weights = |p: *const E, v: usize| unsafe { widen(p.add(v * LANES), PACKED || whole(v), last) };
             // SAFETY (every pointer offset): as the function's contract.
             unsafe {
                 let mut acc = [[[zero(); V]; R]; C];
-                if !E::SCALED {
+                if !w.scaled {
                     for v in 0..V {
                         let b = vector(w.bias, v);
                         for row in acc[0].iter_mut() {
@@ -259,7 +280,7 @@ macro_rules! tiled_dense {
                     // Input i feeds chain i % C: C independent FMA chains hide the FMA latency
                     // when R x V alone are too few (a narrow output layer).
                     for chain in acc.iter_mut().take(inp - i) {
-                        let krow = w.kernel.add(i * out);
+                        let krow = w.kernel.add(i * w.stride);
                         if R == 1 {
                             // Each weight vector consumed as it is widened: with 16 accumulators
                             // a quantized row has no registers left to hold its loaded vectors.
@@ -290,7 +311,7 @@ macro_rules! tiled_dense {
                         }
                     }
                 }
-                if E::SCALED {
+                if w.scaled {
                     for v in 0..V {
                         let (s, b) = (vector(w.scale, v), vector(w.bias, v));
                         for row in acc[0].iter_mut() {
@@ -302,7 +323,7 @@ macro_rules! tiled_dense {
                     for (v, &a) in row.iter().enumerate() {
                         let a = if relu_out { relu(a) } else { a };
                         let p = y.add(r * out + v * LANES);
-                        if v + 1 < V { store(p, a) } else { store_masked(p, last.mask, a) }
+                        if whole(v) { store(p, a) } else { store_masked(p, last.mask, a) }
                     }
                 }
             }
@@ -319,7 +340,7 @@ macro_rules! tiled_dense {
             // SAFETY: every tile starts at column o and ends by `out`.
             unsafe {
                 while o + width <= w.out {
-                    tile::<E, 1, $single, { chains($single) }>(w.columns_from(o), x, y.add(o), WHOLE, relu_out);
+                    tile::<E, 1, $single, { chains($single) }, false, false>(w.columns_from(o), x, y.add(o), WHOLE, relu_out);
                     o += width;
                 }
                 let rest = w.out - o;
@@ -330,30 +351,57 @@ macro_rules! tiled_dense {
                 let last = tail(rest - (vectors - 1) * LANES);
                 let (w, y) = (w.columns_from(o), y.add(o));
                 match vectors {
-                    $($sn => tile::<E, 1, $sn, { chains($sn) }>(w, x, y, last, relu_out),)*
+                    $($sn => tile::<E, 1, $sn, { chains($sn) }, true, false>(w, x, y, last, relu_out),)*
                     _ => unreachable!("the rest is narrower than a whole tile"),
                 }
             }
         }
 
-        /// Rows 2 and up, one column tile of `V` vectors (the last cut to `last`): the tile's
-        /// weights (`inp` x `V` vectors) stay in L1 while every row block passes over them.
+        /// Rows 2 and up, one column tile of `V` vectors (the last cut to `last`). With more
+        /// rows than two blocks, the tile's weights are first widened into `panel`, one row of
+        /// `V` whole vectors after another, so that they stay in L1 while every row block
+        /// passes over them: in the file's layout the tile's rows lie `out` elements apart, a
+        /// power of two that maps them onto a few L1 sets, which evict each other. (With two
+        /// passes or fewer the copy costs about what it saves.)
+        ///
+        /// SAFETY: as `tile`, for `rows` rows; `panel` holds `w.inp * V * LANES` values.
+        #[target_feature(enable = $feature)]
+        #[inline]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn column<E: Format, const V: usize, const CUT: bool>(w: Raw<E>, x: *const f32, y: *mut f32, rows: usize, last: Tail, relu_out: bool, panel: *mut f32) {
+            if rows <= 2 * $rows {
+                // SAFETY: as the function's contract.
+                return unsafe { blocks::<E, V, CUT, false>(w, x, y, rows, last, relu_out) };
+            }
+            // SAFETY: row i's vectors are read as `tile` reads them and written inside the panel.
+            unsafe {
+                for i in 0..w.inp {
+                    for v in 0..V {
+                        store(panel.add((i * V + v) * LANES), widen(w.kernel.add(i * w.stride + v * LANES), !CUT || v + 1 < V, last));
+                    }
+                }
+                let packed = Raw { kernel: panel.cast_const(), scale: w.scale, bias: w.bias, inp: w.inp, out: w.out, stride: V * LANES, scaled: w.scaled };
+                blocks::<f32, V, CUT, true>(packed, x, y, rows, last, relu_out)
+            }
+        }
+
+        /// Every block of rows of one column tile.
         ///
         /// SAFETY: as `tile`, for `rows` rows.
         #[target_feature(enable = $feature)]
         #[inline]
-        unsafe fn column<E: Format, const V: usize>(w: Raw<E>, x: *const f32, y: *mut f32, rows: usize, last: Tail, relu_out: bool) {
+        unsafe fn blocks<E: Format, const V: usize, const CUT: bool, const PACKED: bool>(w: Raw<E>, x: *const f32, y: *mut f32, rows: usize, last: Tail, relu_out: bool) {
             let mut r = 0;
             // SAFETY: every block of rows ends by `rows`.
             unsafe {
                 while r + $rows <= rows {
-                    tile::<E, $rows, V, 1>(w, x.add(r * w.inp), y.add(r * w.out), last, relu_out);
+                    tile::<E, $rows, V, 1, CUT, PACKED>(w, x.add(r * w.inp), y.add(r * w.out), last, relu_out);
                     r += $rows;
                 }
                 let (x, y) = (x.add(r * w.inp), y.add(r * w.out));
                 match rows - r {
                     0 => {}
-                    $($rn => tile::<E, $rn, V, 1>(w, x, y, last, relu_out),)*
+                    $($rn => tile::<E, $rn, V, 1, CUT, PACKED>(w, x, y, last, relu_out),)*
                     _ => unreachable!("fewer rows than a block are left"),
                 }
             }
@@ -361,10 +409,14 @@ macro_rules! tiled_dense {
 
         /// SAFETY: the CPU has `FEATURE`; `kernel.len() == inp * bias.len()`, `scale` has
         /// `bias.len()` values for int8 (none otherwise), `x` holds `rows` rows of `inp`, `y`
-        /// `rows` rows of `bias.len()` (checked by `Kernel::dense_typed`).
+        /// `rows` rows of `bias.len()`, and with `rows > 1` `panel` at least
+        /// `inp * PANEL_COLUMNS` values (checked by `Kernel::dense_typed`).
+        #[allow(clippy::too_many_arguments)]
         #[target_feature(enable = $feature)]
-        pub unsafe fn dense<E: Format>(kernel: &[E], scale: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], rows: usize, relu_out: bool) {
-            let w = Raw { kernel: kernel.as_ptr(), scale: scale.as_ptr(), bias: bias.as_ptr(), inp: kernel.len() / bias.len(), out: bias.len() };
+        pub unsafe fn dense<E: Format>(kernel: &[E], scale: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], rows: usize, relu_out: bool, panel: &mut [f32]) {
+            const { assert!($block * LANES <= super::PANEL_COLUMNS) };
+            let out = bias.len();
+            let w = Raw { kernel: kernel.as_ptr(), scale: scale.as_ptr(), bias: bias.as_ptr(), inp: kernel.len() / out, out, stride: out, scaled: E::SCALED };
             let (x, y) = (x.as_ptr(), y.as_mut_ptr());
             // SAFETY: each column tile starts at o < out and ends by `out`; rows as checked.
             unsafe {
@@ -373,14 +425,19 @@ macro_rules! tiled_dense {
                 }
                 let width = $block * LANES;
                 let mut o = 0;
+                let panel = panel.as_mut_ptr();
                 while o < w.out {
                     let rest = width.min(w.out - o);
-                    let vectors = rest.div_ceil(LANES);
-                    let last = if rest == width { WHOLE } else { tail(rest - (vectors - 1) * LANES) };
                     let (w, y) = (w.columns_from(o), y.add(o));
-                    match vectors {
-                        $($bn => column::<E, $bn>(w, x, y, rows, last, relu_out),)*
-                        _ => unreachable!("a column tile is at most the block's width"),
+                    if rest == width {
+                        column::<E, $block, false>(w, x, y, rows, WHOLE, relu_out, panel);
+                    } else {
+                        let vectors = rest.div_ceil(LANES);
+                        let last = tail(rest - (vectors - 1) * LANES);
+                        match vectors {
+                            $($bn => column::<E, $bn, true>(w, x, y, rows, last, relu_out, panel),)*
+                            _ => unreachable!("a column tile is at most the block's width"),
+                        }
                     }
                     o += width;
                 }
@@ -676,15 +733,24 @@ mod tests {
                     let x: heapless::Vec<f32, 8000> = (0..rows * inp).map(|i| (i as f32 * 0.11).cos()).collect();
                     for (relu, w) in [false, true].into_iter().flat_map(|r| formats.map(|w| (r, w))) {
                         let (mut a, mut b) = ([0.0f32; 8000], [0.0f32; 8000]);
-                        Kernel::Scalar.dense(w, &bias, &x, &mut a, rows, relu);
+                        let mut panel = [f32::NAN; 300 * PANEL_COLUMNS];
+                        Kernel::Scalar.dense(w, &bias, &x, &mut a, rows, relu, &mut panel);
                         // Past the last row: the kernel must not write there.
                         b[rows * out] = 12345.0;
-                        kernel.dense(w, &bias, &x, &mut b, rows, relu);
+                        kernel.dense(w, &bias, &x, &mut b, rows, relu, &mut panel);
                         let case = || std::format!("{kernel:?} {:?} {rows}x{inp}x{out}", core::mem::discriminant(&w));
                         for j in 0..rows * out {
                             assert!((a[j] - b[j]).abs() <= 1e-4 * (1.0 + a[j].abs()), "{} output {j}: {} vs {}", case(), a[j], b[j]);
                         }
                         assert_eq!(b[rows * out], 12345.0, "{} wrote past its rows", case());
+                        if let Weights::Bf16(k) = w {
+                            // Widening is exact and the sums keep their order: the same bits
+                            // as the f32 layer.
+                            let widened: heapless::Vec<f32, 70000> = k.iter().map(|v| v.to_f32()).collect();
+                            let mut c = [0.0f32; 8000];
+                            kernel.dense(Weights::F32(&widened), &bias, &x, &mut c, rows, relu, &mut panel);
+                            assert!(b[..rows * out] == c[..rows * out], "{}: bf16 differs from its widened f32 layer", case());
+                        }
                         compared += 1;
                     }
                 }

@@ -20,7 +20,7 @@
 use core::str::FromStr;
 
 use crate::error::{Error, name};
-use crate::kernels::{Kernel, Weights};
+use crate::kernels::{Kernel, PANEL_COLUMNS, Weights};
 use crate::safetensors::SafeTensors;
 
 /// The format of f32 policies.
@@ -240,9 +240,10 @@ impl<'a, const W: usize> Policy<'a, W> {
         self.layers.iter().map(|l| l.bias.len()).fold(self.obs_dim(), usize::max)
     }
 
-    /// The scratch `f32`s [`Policy::forward_batch`] needs for `batch` observations.
+    /// The scratch `f32`s [`Policy::forward_batch`] needs for `batch` observations: two
+    /// activation buffers, and from batch 2 on the panel the kernels pack weights into.
     pub fn scratch_len(&self, batch: usize) -> usize {
-        2 * batch * self.max_width()
+        2 * batch * self.max_width() + if batch > 1 { self.max_width() * PANEL_COLUMNS } else { 0 }
     }
 
     /// The deterministic action for `obs`, written into `action` (left unchanged on an error).
@@ -251,7 +252,7 @@ impl<'a, const W: usize> Policy<'a, W> {
             return Err(Error::ObsLength { expected: self.obs_dim(), got: obs.len() });
         }
         let (mut a, mut b) = ([0.0f32; W], [0.0f32; W]);
-        self.run(obs, 1, action, &mut a, &mut b)
+        self.run(obs, 1, action, &mut a, &mut b, &mut [])
     }
 
     /// The actions for `obs.len() / obs_dim` observations stored one after another (many
@@ -267,13 +268,15 @@ impl<'a, const W: usize> Policy<'a, W> {
         if scratch.len() < need {
             return Err(Error::ScratchTooSmall { needed: need, got: scratch.len() });
         }
-        let (a, b) = scratch[..need].split_at_mut(need / 2);
-        self.run(obs, batch, action, a, b).map(|()| batch)
+        let (act, panel) = scratch[..need].split_at_mut(2 * batch * self.max_width());
+        let (a, b) = act.split_at_mut(batch * self.max_width());
+        self.run(obs, batch, action, a, b, panel).map(|()| batch)
     }
 
     /// The forward pass of `rows` observations through the ping-pong buffers `a` and `b`, each
-    /// at least `rows * max_width` long (the length of `obs` is checked by the caller).
-    fn run(&self, obs: &[f32], rows: usize, action: &mut [f32], a: &mut [f32], b: &mut [f32]) -> Result<(), Error> {
+    /// at least `rows * max_width` long, and (`rows > 1`) the kernels' `panel` of
+    /// `max_width * PANEL_COLUMNS` (the length of `obs` is checked by the caller).
+    fn run(&self, obs: &[f32], rows: usize, action: &mut [f32], a: &mut [f32], b: &mut [f32], panel: &mut [f32]) -> Result<(), Error> {
         let (n_obs, n_act) = (self.obs_dim(), self.act_dim());
         if action.len() != rows * n_act {
             return Err(Error::ActionLength { expected: rows * n_act, got: action.len() });
@@ -290,7 +293,7 @@ impl<'a, const W: usize> Policy<'a, W> {
         let mut width = n_obs;
         let last = self.layers.len() - 1;
         for (i, l) in self.layers.iter().enumerate() {
-            self.kernel.dense(l.kernel, l.bias, &a[..rows * width], b, rows, i < last);
+            self.kernel.dense(l.kernel, l.bias, &a[..rows * width], b, rows, i < last, panel);
             width = l.bias.len();
             core::mem::swap(&mut a, &mut b);
         }

@@ -143,12 +143,14 @@ fn bad_calls() {
 #[test]
 fn bad_batched_calls() {
     let p = load(&small(|_, _| {})).unwrap();
-    assert_eq!(p.scratch_len(3), 2 * 3 * 8);
-    let (mut a, mut scratch) = ([7.0f32; 6], [0.0f32; 48]);
+    // Two activation buffers of 3 rows of the widest layer (8), and the kernels' panel.
+    assert_eq!(p.scratch_len(3), 2 * 3 * 8 + 8 * 32);
+    assert_eq!(p.scratch_len(1), 2 * 8);
+    let (mut a, mut scratch) = ([7.0f32; 6], [0.0f32; 304]);
     assert_eq!(p.forward_batch(&[0.0; 14], &mut a, &mut scratch).unwrap_err(), Error::ObsLength { expected: 10, got: 14 });
     assert_eq!(p.forward_batch(&[], &mut a, &mut scratch).unwrap_err(), Error::ObsLength { expected: 5, got: 0 });
     assert_eq!(p.forward_batch(&[0.0; 15], &mut a[..5], &mut scratch).unwrap_err(), Error::ActionLength { expected: 6, got: 5 });
-    assert_eq!(p.forward_batch(&[0.0; 15], &mut a, &mut scratch[..47]).unwrap_err(), Error::ScratchTooSmall { needed: 48, got: 47 });
+    assert_eq!(p.forward_batch(&[0.0; 15], &mut a, &mut scratch[..303]).unwrap_err(), Error::ScratchTooSmall { needed: 304, got: 303 });
     let mut obs = [0.0f32; 15];
     obs[12] = f32::NAN;
     assert_eq!(p.forward_batch(&obs, &mut a, &mut scratch).unwrap_err(), Error::ObsNotFinite { index: 12 });

@@ -214,7 +214,8 @@ pub fn bench_cmd(prefix: &std::path::Path, env: Option<EnvKind>, rounds: usize, 
     let st = ilq_sim::backends::sibling(prefix, "safetensors");
     let env: EnvKind = match env {
         Some(e) => e,
-        None => crate::checkpoint::Tensors::load(&st)?.meta("env")?.parse()?,
+        // Read as an export (any weight format), not as an f32 checkpoint.
+        None => crate::export::ExportedPolicy::read(&st)?.env,
     };
     tch::set_num_threads(1);
     let rows = crate::bench::run(prefix, env, rounds.max(1), calls.max(1), 200)?;
