@@ -24,6 +24,7 @@ fn main() -> ExitCode {
         Command::Dataset { command } => dataset_cmd(command),
         Command::Progress { runs, json } => progress_cmd(&runs, json),
         Command::ValueCheck { run, trace, json } => value_check_cmd(&run, &trace, json),
+        Command::Coverage { tasks, runs, data, models, out } => coverage_cmd(tasks, &runs, &data, &models, &out),
         Command::MazePlot { env, dataset, policy, episodes, out } => maze_plot_cmd(env, dataset.as_deref(), &policy, episodes, &out),
         Command::FallCheck { run, json } => fall_check_cmd(&run, json),
         Command::PrecisionCheck { run, batches, json } => precision_check_cmd(&run, batches, json),

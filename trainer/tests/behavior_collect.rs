@@ -144,3 +144,22 @@ fn every_level_has_the_d4rl_layout() {
         assert_eq!(D4rlData::read(&path, Some(EnvKind::Hopper)).unwrap(), d);
     }
 }
+
+/// `ilq behavior publish` on a run: both levels' actors exported where the table says, each
+/// row naming the checkpoint and the score the run logged for it.
+#[test]
+fn publishing_a_run_exports_both_levels_and_tables_their_scores() {
+    let dir = run();
+    let (models, table) = (tmp("published"), tmp("published/behavior-policies.md"));
+    let md = ilq_trainer::run::publish::publish_behavior(&[dir.to_path_buf()], &models, &table, "ilq behavior publish RUN").unwrap();
+    assert_eq!(std::fs::read_to_string(&table).unwrap(), md);
+    let levels = collect::levels(dir).unwrap();
+    for (level, c) in [("medium", &levels.medium), ("expert", &levels.expert)] {
+        for ext in ["safetensors", "onnx"] {
+            assert!(models.join(format!("hopper-{level}.{ext}")).is_file(), "hopper-{level}.{ext}");
+        }
+        let row = format!("| hopper-{level} | {} | {:.1} | ", c.step, c.eval_score_mean);
+        assert!(md.lines().any(|l| l.starts_with(&row)), "no row {row} in\n{md}");
+    }
+    assert!(md.contains("Command: `ilq behavior publish RUN`"), "{md}");
+}

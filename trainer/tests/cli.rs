@@ -97,6 +97,25 @@ fn collect_random_then_dataset_info() {
         }
     }
     assert!(v["episodes"].as_u64().unwrap() > 10);
+    // The same file as a row of results/datasets.md's table.
+    let out = ilq(&["dataset", "table", file.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = String::from_utf8_lossy(&out.stdout);
+    let row = table.lines().nth(2).unwrap_or_default();
+    let transitions = v["transitions"].as_u64().unwrap();
+    let cells = format!(
+        "| walker2d-random-v2 | {},{:03} | {} ({} / {}) | {:.1} ± {:.1} | {:.1} ± {:.1} |",
+        transitions / 1000,
+        transitions % 1000,
+        v["episodes"],
+        v["terminals"],
+        v["timeouts"],
+        v["return_mean"].as_f64().unwrap(),
+        v["return_std"].as_f64().unwrap(),
+        v["score_mean"].as_f64().unwrap(),
+        v["score_std"].as_f64().unwrap()
+    );
+    assert!(table.starts_with("| dataset |") && row.starts_with(&cells), "{table}");
     // Uniform actions make Walker2d fall at once: D4RL's random level scores about 0.
     assert!(v["score_mean"].as_f64().unwrap().abs() < 5.0);
     // Asking for the wrong env is refused with both dimensions named.

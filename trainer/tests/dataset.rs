@@ -7,7 +7,7 @@ use std::process::Command;
 
 use hdf5_metno as hdf5;
 use ilq_sim::EnvKind;
-use ilq_trainer::data::dataset::{D4rlData, DatasetError, Infos};
+use ilq_trainer::data::dataset::{D4rlData, DatasetError, DatasetSummary, Infos};
 
 /// Debian's HDF5 is the serial (not thread-safe) build: opening a file that another test thread
 /// has just written can fail on HDF5's file lock, so the tests here take turns.
@@ -350,4 +350,46 @@ print(json.dumps({k: np.asarray(v, np.float64).ravel().tolist() for k, v in dict
         let got: Vec<f64> = got.iter().map(|&v| v as f64).collect();
         assert_eq!(got, want[key], "{key}");
     }
+}
+
+/// results/datasets.md's rows: sizes with thousands separators, the roles of a mixed file's
+/// behavior checkpoints with their own scores, and a file without checkpoints by its algorithm.
+#[test]
+fn a_table_row_names_each_behavior_checkpoint_and_its_score() {
+    let meta = |pairs: &[(&str, &str)]| pairs.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect::<BTreeMap<_, _>>();
+    let summary = |file: &str, metadata| DatasetSummary {
+        file: file.into(),
+        env: "hopper".into(),
+        rows: 2_000_000,
+        transitions: 1_999_268,
+        episodes: 4513,
+        terminals: 3916,
+        timeouts: 597,
+        return_mean: 1368.44,
+        return_std: 869.26,
+        return_min: 0.0,
+        return_max: 3000.0,
+        score_mean: 42.71,
+        score_std: 26.66,
+        has_next_observations: true,
+        next_observations_mismatches: Some(0),
+        metadata,
+    };
+    let mixed = summary(
+        "data/hopper-medium-expert-v2.hdf5",
+        meta(&[
+            ("metadata/policy_expert/step", "200000"),
+            ("metadata/policy_expert/eval_score_mean", "96.903"),
+            ("metadata/policy_medium/step", "100000"),
+            ("metadata/policy_medium/eval_score_mean", "36.2"),
+            ("metadata/algorithm", "SAC"),
+        ]),
+    );
+    assert_eq!(
+        mixed.table_row(),
+        "| hopper-medium-expert-v2 | 1,999,268 | 4,513 (3,916 / 597) | 1368.4 ± 869.3 | 42.7 ± 26.7 | expert step 200000 (96.9), medium step 100000 (36.2) |"
+    );
+    let random = summary("hopper-random-v2.hdf5", meta(&[("metadata/algorithm", "uniform random actions")]));
+    assert!(random.table_row().ends_with("| uniform random actions |"), "{}", random.table_row());
+    assert_eq!(DatasetSummary::TABLE_HEAD.lines().next().unwrap().matches('|').count(), mixed.table_row().matches('|').count());
 }

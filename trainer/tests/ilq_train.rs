@@ -660,3 +660,28 @@ fn an_extended_run_reports_training_not_its_old_summary() {
     train::train(&request(Algo::Bc, &out, 400)).unwrap();
     assert!(matches!(progress(&out).unwrap(), RunProgress::Finished { steps: 400, .. }));
 }
+
+/// `ilq coverage` (results/coverage.md): one row per seed-0 run of the task, the policy's own
+/// episodes against the task's data, and for a learner with critics the Q-values `ilq
+/// value-check` gives on the same episodes; BC's row has none.
+#[test]
+fn the_coverage_report_has_a_row_per_run_and_the_value_check_of_its_critics() {
+    let _serial = LIBTORCH.lock().unwrap_or_else(|e| e.into_inner());
+    let root = dir().join("coverage");
+    let (runs, data) = (root.join("runs"), root.join("data"));
+    std::fs::create_dir_all(&data).unwrap();
+    std::fs::copy(dataset(), data.join("hopper-random-v2.hdf5")).unwrap();
+    for algo in [Algo::Bc, Algo::Td3bc] {
+        let out = runs.join("hopper-random").join(format!("{algo}-seed0"));
+        train::train(&TrainRequest { seed: 0, dataset: data.join("hopper-random-v2.hdf5"), ..request(algo, &out, 100) }).unwrap();
+    }
+    let md = ilq_trainer::checks::coverage_report::report(&["hopper-random".into(), "missing-task".into()], &runs, &data, &root, "ilq coverage").unwrap();
+    let rows: Vec<&str> = md.lines().filter(|l| l.starts_with("| bc |") || l.starts_with("| td3bc |")).collect();
+    assert_eq!(rows.len(), 2, "{md}");
+    assert!(md.contains("\n## hopper-random\n") && !md.contains("missing-task"), "{md}");
+    assert!(rows[0].starts_with("| bc | 100 |") && rows[0].ends_with("| – | – |"), "{}", rows[0]);
+    let v = value_check::closed_loop(&runs.join("hopper-random/td3bc-seed0"), 10, &ilq_sim::env::default_mjcf_dir()).unwrap();
+    assert!(rows[1].ends_with(&format!("| {:.1} | {:.1} |", v.q_start, v.return_start)), "{} against {v:?}", rows[1]);
+    let no_data = ilq_trainer::checks::coverage_report::report(&["missing-task".into()], &runs, &data, &root, "ilq coverage").unwrap_err();
+    assert!(format!("{no_data:#}").contains("no task with data among: missing-task"), "{no_data:#}");
+}

@@ -1,5 +1,6 @@
-//! Diagnostics of a finished run: does it see falls, how stored behavior samples differ from fresh ones, what bf16 does to the targets, what its critics predict against returns.
+//! Diagnostics of a finished run: where its policy goes against its data, does it see falls, how stored behavior samples differ from fresh ones, what bf16 does to the targets, what its critics predict against returns.
 
+pub mod coverage_report;
 pub mod fall_check;
 pub mod limitation_check;
 pub mod precision_check;

@@ -74,6 +74,11 @@ pub fn check(run_dir: &Path, trace_path: &Path) -> anyhow::Result<ValueCheck> {
     check_trace(run_dir, &origin, &trace)
 }
 
+/// [`check`] on a trace in memory.
+pub fn check_on(run_dir: &Path, trace: &Trace) -> anyhow::Result<ValueCheck> {
+    check_trace(run_dir, &origin(run_dir)?, trace)
+}
+
 /// max_t |pi(s_t) - a_t| with pi the run's exported policy.
 fn trace_action_gap(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Result<f64> {
     use ilq_sim::policy::Policy as _;

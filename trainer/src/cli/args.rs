@@ -117,6 +117,23 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Where each run's policy takes the closed loop against its task's data: for every
+    /// RUNS/<task>/<algo>-seed0 (and MODELS/<env>-medium on a medium task), 10 episodes traced,
+    /// the share of steps outside the data's range, and the critics' Q against the returns;
+    /// written as markdown to --out (results/coverage.md).
+    Coverage {
+        /// Tasks (default: every folder under --runs).
+        tasks: Vec<String>,
+        #[arg(long, default_value = "results/runs")]
+        runs: PathBuf,
+        /// Where <task>-v2.hdf5 are.
+        #[arg(long, default_value = "data")]
+        data: PathBuf,
+        #[arg(long, default_value = "models")]
+        models: PathBuf,
+        #[arg(long, default_value = "results/coverage.md")]
+        out: PathBuf,
+    },
     /// Compare a run's Q-values with returns: min_j Q_j(s_t, a_t) of its latest critics along a
     /// trace of its policy (`ilq-eval --policy RUN/policy --trace T`) against the discounted
     /// return that followed in the trace.
@@ -208,6 +225,13 @@ pub enum DatasetCommand {
         #[arg(long)]
         json: bool,
     },
+    /// A markdown table of D4RL files, one row each: transitions, episodes, the return and
+    /// normalized score of the data, and the behavior checkpoint its metadata names
+    /// (results/datasets.md).
+    Table {
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+    },
     /// Whether each run was trained on FILE's bytes: the sha256 the run recorded, or for older
     /// runs that normalise states the statistics their policy exports, bit for bit. One JSON
     /// line per run ({run, check: "sha256" | "state_stats" | null, same}); exit code 1 when a
@@ -270,6 +294,17 @@ pub enum BehaviorCommand {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+    },
+    /// Export the medium and expert actors of each run (the checkpoints `levels` picks) to
+    /// MODELS/<env>-<level>.{safetensors,onnx}, re-run each from the run's evaluation states
+    /// through the runtime and ONNX Runtime, and write the table of them.
+    Publish {
+        /// Run folders (default: models/behavior/hopper, halfcheetah and walker2d).
+        dirs: Vec<PathBuf>,
+        #[arg(long, default_value = "models")]
+        models: PathBuf,
+        #[arg(long, default_value = "results/behavior-policies.md")]
+        table: PathBuf,
     },
     /// Which checkpoints of a run stand for D4RL's medium and expert levels, and their scores.
     Levels {

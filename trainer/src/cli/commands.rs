@@ -15,7 +15,7 @@ use crate::algos::algo::AlgoConfig;
 use crate::data::behavior::{self, BehaviorConfig};
 use crate::data::collect::{self, CollectRequest, Level};
 use crate::data::coverage;
-use crate::data::dataset::D4rlData;
+use crate::data::dataset::{D4rlData, DatasetSummary};
 use crate::export::ExportedPolicy;
 use crate::pretrain::stage_cache;
 use crate::run::train::TrainRequest;
@@ -30,6 +30,12 @@ pub fn behavior_cmd(cmd: BehaviorCommand) -> anyhow::Result<()> {
             let cfg = BehaviorConfig { total_steps: steps, checkpoint_every, learning_starts, ..BehaviorConfig::new(kind, seed) };
             let mjcf = ilq_sim::env::default_mjcf_dir();
             behavior::train(&out, &cfg, &mjcf, system::default_device(), !quiet).with_context(|| format!("behavior training in {}", out.display()))
+        }
+        BehaviorCommand::Publish { dirs, models, table } => {
+            let dirs = if dirs.is_empty() { ["hopper", "halfcheetah", "walker2d"].map(|e| PathBuf::from("models/behavior").join(e)).to_vec() } else { dirs };
+            let command = std::iter::once("ilq".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ");
+            ilq_sim::say!("{}", crate::run::publish::publish_behavior(&dirs, &models, &table, &command)?);
+            Ok(())
         }
         BehaviorCommand::Levels { dir, json } => {
             let lv = collect::levels(&dir)?;
@@ -277,6 +283,14 @@ pub fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        DatasetCommand::Table { files } => {
+            ilq_sim::say!("{}", DatasetSummary::TABLE_HEAD);
+            for file in files {
+                let (data, kind) = read_dataset(&file, None)?;
+                ilq_sim::say!("{}", data.summary(&file, kind).table_row());
+            }
+            Ok(())
+        }
         DatasetCommand::Info { file, env, json } => {
             let (data, kind) = read_dataset(&file, env)?;
             let s = data.summary(&file, kind);
@@ -313,6 +327,16 @@ pub fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+pub fn coverage_cmd(tasks: Vec<String>, runs: &std::path::Path, data: &std::path::Path, models: &std::path::Path, out: &std::path::Path) -> anyhow::Result<()> {
+    use crate::checks::coverage_report;
+    let tasks = if tasks.is_empty() { crate::run::report::task_folders(runs)? } else { tasks };
+    let command = std::iter::once("ilq".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ");
+    let md = coverage_report::report(&tasks, runs, data, models, &command)?;
+    ilq_sim::atomic::write(out, md.as_bytes()).with_context(|| format!("{}", out.display()))?;
+    ilq_sim::say!("{md}");
+    Ok(())
 }
 
 pub fn value_check_cmd(run: &std::path::Path, trace: &std::path::Path, json: bool) -> anyhow::Result<()> {

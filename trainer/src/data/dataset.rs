@@ -502,6 +502,58 @@ pub struct DatasetSummary {
     pub metadata: BTreeMap<String, String>,
 }
 
+impl DatasetSummary {
+    /// The head of the table [`DatasetSummary::table_row`] makes rows of (results/datasets.md).
+    pub const TABLE_HEAD: &str =
+        "| dataset | transitions | episodes (terminal / timeout) | return | score | behavior checkpoint (its score) |\n|---|---|---|---|---|---|";
+
+    /// One markdown row: the file's name, its size, the return and normalized score of its
+    /// episodes, and the behavior checkpoints its metadata names (`metadata/<role>/step`, with
+    /// their own evaluation score), else `metadata/algorithm`.
+    pub fn table_row(&self) -> String {
+        let name = Path::new(&self.file).file_name().map_or(self.file.as_str(), |n| n.to_str().unwrap_or(&self.file));
+        let name = name.strip_suffix(".hdf5").unwrap_or(name);
+        let checkpoints: Vec<String> = self
+            .metadata
+            .iter()
+            .filter_map(|(key, step)| {
+                let role = key.strip_suffix("/step")?.strip_prefix("metadata/")?;
+                let score = self.metadata.get(&format!("metadata/{role}/eval_score_mean")).and_then(|v| v.parse::<f64>().ok());
+                let role = role.strip_prefix("policy_").unwrap_or(role);
+                Some(match score {
+                    Some(score) => format!("{role} step {step} ({score:.1})"),
+                    None => format!("{role} step {step}"),
+                })
+            })
+            .collect();
+        let behavior = if checkpoints.is_empty() { self.metadata.get("metadata/algorithm").cloned().unwrap_or_default() } else { checkpoints.join(", ") };
+        format!(
+            "| {name} | {} | {} ({} / {}) | {:.1} ± {:.1} | {:.1} ± {:.1} | {behavior} |",
+            thousands(self.transitions),
+            thousands(self.episodes),
+            thousands(self.terminals),
+            thousands(self.timeouts),
+            self.return_mean,
+            self.return_std,
+            self.score_mean,
+            self.score_std
+        )
+    }
+}
+
+/// `1234567` as `1,234,567`.
+fn thousands(n: usize) -> String {
+    let digits = n.to_string();
+    let mut out = String::new();
+    for (i, c) in digits.chars().enumerate() {
+        if i > 0 && (digits.len() - i).is_multiple_of(3) {
+            out.push(',');
+        }
+        out.push(c);
+    }
+    out
+}
+
 impl D4rlData {
     /// Return statistics over complete episodes (all rows if none is complete).
     pub fn summary(&self, path: &Path, env: EnvKind) -> DatasetSummary {

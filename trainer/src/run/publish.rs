@@ -111,8 +111,73 @@ pub fn publish(algo: Algo, sources: &[Source], models: &Path, table: &Path, pape
 }
 
 fn rerun(env: EnvKind, seed: u64, episodes: usize, policy: &mut dyn Policy) -> anyhow::Result<f64> {
-    let report = ilq_sim::eval::evaluate_seeded(env, &ilq_sim::env::default_mjcf_dir(), seed, policy, episodes)?;
-    Ok(ilq_sim::eval::mean_std(&report.scores()).0)
+    Ok(ilq_sim::eval::mean_std(&rerun_report(env, seed, episodes, policy)?.scores()).0)
+}
+
+fn rerun_report(env: EnvKind, seed: u64, episodes: usize, policy: &mut dyn Policy) -> anyhow::Result<ilq_sim::eval::EvalReport> {
+    Ok(ilq_sim::eval::evaluate_seeded(env, &ilq_sim::env::default_mjcf_dir(), seed, policy, episodes)?)
+}
+
+/// `ilq behavior publish`: the medium and expert actors of each behavior run (the checkpoints
+/// `ilq behavior levels` picks) become `MODELS/<env>-<level>.{safetensors,onnx}`, each re-run
+/// from the run's online evaluation states through the runtime and ONNX Runtime (10 episodes)
+/// and through the runtime over 100; the table of them is written to `table`.
+pub fn publish_behavior(dirs: &[PathBuf], models: &Path, table: &Path, command: &str) -> anyhow::Result<String> {
+    let mut rows = String::new();
+    for dir in dirs {
+        let cfg = crate::data::behavior::read_config(dir)?;
+        let (env, seed) = (cfg.env, crate::data::behavior::eval_seed(&cfg));
+        let levels = crate::data::collect::levels(dir)?;
+        for (level, c) in [("medium", &levels.medium), ("expert", &levels.expert)] {
+            let actor = crate::algos::actor::load(&crate::data::behavior::actor_path(dir, c.step), tch::Device::Cpu)?;
+            let (st, onnx) = crate::export::ExportedPolicy::from_actor(&actor).write(&models.join(format!("{env}-{level}")))?;
+            let cell = |r: &ilq_sim::eval::EvalReport| {
+                let ((score, std), (ret, _)) = (ilq_sim::eval::mean_std(&r.scores()), ilq_sim::eval::mean_std(&r.returns));
+                format!("{score:.1} ± {std:.1} ({ret:.1})")
+            };
+            let runtime = rerun_report(env, seed, 10, &mut RuntimePolicy::load(&st, env).with_context(|| format!("{}", st.display()))?)?;
+            let onnx = rerun_report(env, seed, 10, &mut OnnxPolicy::load(&onnx, env).with_context(|| format!("{}", onnx.display()))?)?;
+            // A wider sample: where episodes end in a fall, float-level differences between
+            // backends decide which of 10 episodes fall, so their 10-episode means can differ
+            // by more than the kernels do.
+            let wide = rerun_report(env, seed, 100, &mut RuntimePolicy::load(&st, env).with_context(|| format!("{}", st.display()))?)?;
+            let (mean, std) = ilq_sim::eval::mean_std(&wide.scores());
+            let _ = writeln!(
+                rows,
+                "| {env}-{level} | {} | {:.1} | {} | {} | {mean:.1} ± {:.1} |",
+                c.step,
+                c.eval_score_mean,
+                cell(&runtime),
+                cell(&onnx),
+                std / (wide.returns.len() as f64).sqrt()
+            );
+        }
+    }
+    let date = time::OffsetDateTime::now_utc().date();
+    let md = format!(
+        "# The behavior policies: D4RL normalized scores of the exported medium and expert actors
+
+Command: `{command}`, commit `{commit}`, {date}. Each policy is the deterministic actor
+tanh(mean) of the SAC checkpoint `ilq behavior levels` picks (medium: the first checkpoint whose
+evaluation reached a third of the best; expert: the best), exported to
+`{models}/<env>-<level>.{{safetensors,onnx}}` and run for 10 episodes from the initial states of
+the online evaluation (seed + 1000003). \"online\" is what the SAC run logged (libtorch); the
+runtime (ilq-core) and ONNX Runtime columns are score ± std (mean return); the last column is the
+runtime over 100 episodes, score ± standard error of the mean.
+
+The backends agree to 1e-5 per action (tests/export_parity), yet a policy whose episodes
+sometimes end in a fall can fall in different episodes when the actions differ in the last float
+bits, so its 10-episode means differ by a few points; the 100-episode column is the estimate to
+compare them with.
+
+| policy | SAC step | online | runtime | ONNX Runtime | runtime, 100 episodes |
+|---|---|---|---|---|---|
+{rows}",
+        commit = crate::export::COMMIT,
+        models = models.display()
+    );
+    ilq_sim::atomic::write(table, md.as_bytes()).with_context(|| format!("{}", table.display()))?;
+    Ok(md)
 }
 
 /// A path as a link from the table's folder (both relative to the working folder).

@@ -202,6 +202,18 @@ fn fitted_to(dir: &Path) -> String {
 /// Episodes of the diagnosis' closed-loop value check per finished run.
 pub const CLOSED_LOOP_EPISODES: usize = 10;
 
+/// The task folders of a runs folder (`RUNS/<task>/`), sorted.
+pub fn task_folders(root: &Path) -> anyhow::Result<Vec<String>> {
+    let mut tasks: Vec<String> = std::fs::read_dir(root)
+        .with_context(|| format!("{}", root.display()))?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().is_dir())
+        .filter_map(|e| e.file_name().to_str().map(String::from))
+        .collect();
+    tasks.sort();
+    Ok(tasks)
+}
+
 /// A named score curve: (step, score) points.
 type Curve = (String, Vec<(f64, f64)>);
 
@@ -209,16 +221,7 @@ type Curve = (String, Vec<(f64, f64)>);
 /// of `rows`, with what its config changes against the first row and its final score per task
 /// (the mean of its last 10 evaluations up to `steps`); `<task>.svg` curves into `plots_dir`.
 pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -> anyhow::Result<String> {
-    let tasks: Vec<String> = {
-        let mut v: Vec<String> = std::fs::read_dir(root)
-            .with_context(|| format!("{}", root.display()))?
-            .filter_map(|e| e.ok())
-            .filter(|e| e.path().is_dir())
-            .filter_map(|e| e.file_name().to_str().map(String::from))
-            .collect();
-        v.sort();
-        v
-    };
+    let tasks = task_folders(root)?;
     std::fs::create_dir_all(plots_dir).with_context(|| format!("{}", plots_dir.display()))?;
     let dir = |task: &str, row: &str| root.join(task).join(row);
     let base =
