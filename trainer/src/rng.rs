@@ -40,12 +40,20 @@ pub enum Stream {
     LimitationCheck = 0x11a1,
     /// `ilq precision-check`'s batches.
     PrecisionCheck = 0x0bf1,
+    /// The medium-replay level's replay of a behavior run's training interaction: one stream
+    /// per interval between checkpoints (its env and its exploration), see [`Stream::seed_at`].
+    BehaviorReplay = 0x5eed_0000,
 }
 
 impl Stream {
     /// The seed of this stream for a run seeded `seed`.
     pub fn seed(self, seed: u64) -> u64 {
         seed ^ self as u64
+    }
+
+    /// The seed of the `index`-th of a family of streams (the tag plus the index).
+    pub fn seed_at(self, seed: u64, index: u64) -> u64 {
+        seed ^ (self as u64 + index)
     }
 }
 

@@ -18,7 +18,7 @@ use crate::algos::sac::{Sac, SacConfig};
 use crate::checkpoint::Tensors;
 use crate::data::replay::Replay;
 use crate::data::rollout::{self, Sample, to_f32};
-use crate::rng::{RngState, TrainRng};
+use crate::rng::{RngState, Stream, TrainRng};
 
 /// The online run that produces one env's behavior checkpoints.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -121,7 +121,7 @@ pub fn regenerate_training_samples(dir: &Path, upto: usize, mjcf_dir: &Path, mut
     let cfg = read_config(dir)?;
     let mut start = 0;
     while start < upto {
-        let seed = cfg.seed ^ (0x5eed_0000 + (start / cfg.checkpoint_every) as u64);
+        let seed = Stream::BehaviorReplay.seed_at(cfg.seed, (start / cfg.checkpoint_every) as u64);
         let end = (start + cfg.checkpoint_every).min(upto);
         let policy = actor::load(&actor_path(dir, start), Device::Cpu)?;
         let mut env = Env::new(cfg.env, mjcf_dir, seed)?;
