@@ -10,10 +10,11 @@ use ilq_trainer::data::collect::{self, CollectRequest, Level};
 use ilq_trainer::data::dataset::D4rlData;
 
 /// A path in this test process's folder: new and uniquely named (a reused PID never finds an
-/// old checkpoint).
+/// old checkpoint), under cargo's target/tmp (a static is never dropped: `cargo clean` removes
+/// what /tmp would keep).
 fn tmp(name: &str) -> PathBuf {
     static DIR: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
-    DIR.get_or_init(|| tempfile::Builder::new().prefix("ilq-behavior-test-").tempdir().unwrap()).path().join(name)
+    DIR.get_or_init(|| tempfile::Builder::new().prefix("ilq-behavior-test-").tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap()).path().join(name)
 }
 
 fn mjcf() -> PathBuf {

@@ -17,10 +17,11 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
     HDF5.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// A path in this test process's folder: new and uniquely named.
+/// A path in this test process's folder: new and uniquely named, under cargo's target/tmp (a
+/// static is never dropped: `cargo clean` removes what /tmp would keep).
 fn tmp(name: &str) -> PathBuf {
     static DIR: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
-    DIR.get_or_init(|| tempfile::Builder::new().prefix("ilq-dataset-test-").tempdir().unwrap()).path().join(name)
+    DIR.get_or_init(|| tempfile::Builder::new().prefix("ilq-dataset-test-").tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap()).path().join(name)
 }
 
 /// Hopper-shaped data: episode A ends by termination at row 2, episode B by timeout at row 5,

@@ -37,10 +37,12 @@ eval_every = 100
 eval_episodes = 2
 "#;
 
-/// This test process's folder: new and uniquely named (a reused PID never finds an old run).
+/// This test process's folder: new and uniquely named (a reused PID never finds an old run), under
+/// cargo's target/tmp: a static is never dropped, so the folder outlives the process, and
+/// `cargo clean` removes it where /tmp would keep every run's.
 fn dir() -> PathBuf {
     static DIR: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
-    DIR.get_or_init(|| tempfile::Builder::new().prefix("ilq-train-test-").tempdir().unwrap()).path().to_path_buf()
+    DIR.get_or_init(|| tempfile::Builder::new().prefix("ilq-train-test-").tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap()).path().to_path_buf()
 }
 
 fn dataset() -> PathBuf {
