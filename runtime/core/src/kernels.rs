@@ -275,32 +275,46 @@ macro_rules! tiled_dense {
                         }
                     }
                 }
+                // Input i into one chain's R x V accumulators.
+                let step = |chain: &mut [[F; V]; R], i: usize| {
+                    let krow = w.kernel.add(i * w.stride);
+                    if R == 1 {
+                        // Each weight vector consumed as it is widened: with 16 accumulators
+                        // a quantized row has no registers left to hold its loaded vectors.
+                        let xb = splat(*x.add(i));
+                        for v in 0..V {
+                            chain[0][v] = fma(xb, weights(krow, v), chain[0][v]);
+                        }
+                    } else {
+                        // Every row of the block reuses each loaded vector.
+                        let mut wv = [zero(); V];
+                        for (v, wv) in wv.iter_mut().enumerate() {
+                            *wv = weights(krow, v);
+                        }
+                        for (r, row) in chain.iter_mut().enumerate() {
+                            let xb = splat(*x.add(r * inp + i));
+                            for (a, &wv) in row.iter_mut().zip(&wv) {
+                                *a = fma(xb, wv, *a);
+                            }
+                        }
+                    }
+                };
                 let mut i = 0;
+                if C == 1 {
+                    // Four inputs per iteration: the loop's own instructions are a third of
+                    // a row block's otherwise.
+                    while i + 4 <= inp {
+                        for u in 0..4 {
+                            step(&mut acc[0], i + u);
+                        }
+                        i += 4;
+                    }
+                }
                 while i < inp {
                     // Input i feeds chain i % C: C independent FMA chains hide the FMA latency
                     // when R x V alone are too few (a narrow output layer).
                     for chain in acc.iter_mut().take(inp - i) {
-                        let krow = w.kernel.add(i * w.stride);
-                        if R == 1 {
-                            // Each weight vector consumed as it is widened: with 16 accumulators
-                            // a quantized row has no registers left to hold its loaded vectors.
-                            let xb = splat(*x.add(i));
-                            for v in 0..V {
-                                chain[0][v] = fma(xb, weights(krow, v), chain[0][v]);
-                            }
-                        } else {
-                            // Every row of the block reuses each loaded vector.
-                            let mut wv = [zero(); V];
-                            for (v, wv) in wv.iter_mut().enumerate() {
-                                *wv = weights(krow, v);
-                            }
-                            for (r, row) in chain.iter_mut().enumerate() {
-                                let xb = splat(*x.add(r * inp + i));
-                                for (a, &wv) in row.iter_mut().zip(&wv) {
-                                    *a = fma(xb, wv, *a);
-                                }
-                            }
-                        }
+                        step(chain, i);
                         i += 1;
                     }
                 }
