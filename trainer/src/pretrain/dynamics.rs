@@ -502,7 +502,7 @@ mod tests {
             ..Default::default()
         };
         // The initial weights are copied, not re-drawn from libtorch's global generator: tests
-        // in parallel draw from it too (this test failed now and then for it).
+        // running in parallel draw from it too, so a re-draw would differ from run to run.
         let init = Dynamics::new(cfg(4), 3, 2, Device::Cpu);
         let train = |max_epochs, dir: &std::path::Path, same_init: bool| {
             let mut model = Dynamics::new(cfg(max_epochs), 3, 2, Device::Cpu);
