@@ -28,6 +28,7 @@ fn main() -> ExitCode {
         Command::MazePlot { env, dataset, policy, episodes, out } => maze_plot_cmd(env, dataset.as_deref(), &policy, episodes, &out),
         Command::FallCheck { run, json } => fall_check_cmd(&run, json),
         Command::PrecisionCheck { run, batches, json } => precision_check_cmd(&run, batches, json),
+        Command::TargetCheck { run, json } => target_check_cmd(&run, json),
         Command::LimitationCheck { run, states, draws, json } => limitation_check_cmd(&run, states, draws, json),
         Command::Export { checkpoint, policy, out, weights } => export_cmd(checkpoint.as_deref(), policy.as_deref(), &out, weights),
         Command::Report { runs, paper, out, plots, diagnosis, steps } => report_cmd(&runs, &paper, &out, &plots, &diagnosis, steps),

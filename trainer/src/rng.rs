@@ -40,6 +40,8 @@ pub enum Stream {
     LimitationCheck = 0x11a1,
     /// `ilq precision-check`'s batches.
     PrecisionCheck = 0x0bf1,
+    /// `ilq target-check`'s behavior samples and draws.
+    TargetCheck = 0x7a67,
     /// The medium-replay level's replay of a behavior run's training interaction: one stream
     /// per interval between checkpoints (its env and its exploration), see [`Stream::seed_at`].
     BehaviorReplay = 0x5eed_0000,

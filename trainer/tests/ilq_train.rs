@@ -687,3 +687,22 @@ fn the_coverage_report_has_a_row_per_run_and_the_value_check_of_its_critics() {
     let no_data = ilq_trainer::checks::coverage_report::report(&["missing-task".into()], &runs, &data, &root, "ilq coverage").unwrap_err();
     assert!(format!("{no_data:#}").contains("no task with data among: missing-task"), "{no_data:#}");
 }
+
+/// `ilq target-check`: Eqs. 12-15 of a run's latest networks on the rows that start an episode
+/// (one per episode of the file) and on as many other rows.
+#[test]
+fn the_target_check_compares_the_episode_starts_with_other_rows() {
+    let _serial = LIBTORCH.lock().unwrap_or_else(|e| e.into_inner());
+    let out = dir().join("ilq-target-check");
+    train::train(&request(Algo::Ilq, &out, 100)).unwrap();
+    let c = ilq_trainer::checks::target_check::check(&out, tch::Device::Cpu).unwrap();
+    let episodes = ilq_trainer::data::dataset::D4rlData::read(&dataset(), None).unwrap().episodes().len();
+    assert_eq!(c.starts.rows, episodes, "{c:?}");
+    assert!(c.others.rows > 0 && c.others.rows <= c.starts.rows, "{c:?}");
+    for m in [&c.starts, &c.others] {
+        let values = [m.q_data, m.q_policy, m.y_in, m.y_img, m.y_lmt, m.y_ood, m.logp_next];
+        assert!(values.iter().all(|v| v.is_finite()) && (0.0..=1.0).contains(&m.img_binds), "{c:?}");
+    }
+    let e = ilq_trainer::checks::target_check::check(&dir().join("bc-straight-missing"), tch::Device::Cpu).unwrap_err();
+    assert!(format!("{e:#}").contains("bc-straight-missing"), "{e:#}");
+}

@@ -4,4 +4,5 @@ pub mod coverage_report;
 pub mod fall_check;
 pub mod limitation_check;
 pub mod precision_check;
+pub mod target_check;
 pub mod value_check;

@@ -189,6 +189,15 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Where an ILQ run's targets put Q at the states that start an episode: Eqs. 12-15 with
+    /// its latest networks on the dataset rows that begin an episode and on as many others.
+    TargetCheck {
+        /// The run folder (`ilq train --out`) of an ILQ run with a checkpoint.
+        run: PathBuf,
+        /// One JSON object on the last line of stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// What bf16 forward passes change in an ILQ run's targets: Eqs. 12-15 on dataset
     /// minibatches in f32 and in bf16, with the run's latest networks and the same draws.
     PrecisionCheck {

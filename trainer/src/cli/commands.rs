@@ -422,6 +422,42 @@ pub fn limitation_check_cmd(run: &std::path::Path, states: usize, draws: usize, 
     Ok(())
 }
 
+pub fn target_check_cmd(run: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    let c = crate::checks::target_check::check(run, system::default_device())?;
+    ilq_sim::say!("{}: ILQ's targets (delta {}, alpha {:.4}), means over the rows", run.display(), c.delta, c.alpha);
+    ilq_sim::say!(
+        "  {:<22} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
+        "rows",
+        "n",
+        "Q(data)",
+        "Q(policy)",
+        "y_in",
+        "y_img",
+        "y_lmt",
+        "y_ood",
+        "img_binds",
+        "logpi(s')"
+    );
+    for (name, m) in [("episode starts", &c.starts), ("others, evenly spaced", &c.others)] {
+        ilq_sim::say!(
+            "  {name:<22} {:>6} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.3} {:>9.1}",
+            m.rows,
+            m.q_data,
+            m.q_policy,
+            m.y_in,
+            m.y_img,
+            m.y_lmt,
+            m.y_ood,
+            m.img_binds,
+            m.logp_next
+        );
+    }
+    if json {
+        ilq_sim::say!("{}", serde_json::to_string(&c)?);
+    }
+    Ok(())
+}
+
 pub fn precision_check_cmd(run: &std::path::Path, batches: usize, json: bool) -> anyhow::Result<()> {
     let c = crate::checks::precision_check::check(run, batches, system::default_device())?;
     ilq_sim::say!("{}: ILQ targets on {} rows, bf16 against f32 (delta {})", run.display(), c.rows, c.delta);

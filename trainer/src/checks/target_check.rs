@@ -1,0 +1,105 @@
+//! Where ILQ's targets put Q at the states that start an episode (`ilq target-check`): Eqs.
+//! 12-15 with a run's latest networks on the dataset rows that begin an episode (the env's
+//! reset states, one row per episode) and on as many other rows, evenly spaced: Q at the data's
+//! and at the policy's actions, the in-sample, imagined, limitation and OOD targets, and on how
+//! many rows the imagined side of Eq. 13's min binds.
+
+use std::path::Path;
+
+use serde::Serialize;
+use tch::{Device, Kind, Tensor};
+
+use crate::algos::actor_critic::q;
+use crate::algos::ilq::{Behavior, img_binds};
+use crate::algos::ilq_run::IlqRunDir;
+use crate::algos::nets::Precision;
+use crate::data::device_data::DeviceData;
+use crate::rng::{Stream, TrainRng};
+
+/// Means over a set of rows.
+#[derive(Clone, Debug, Serialize)]
+pub struct RowMeans {
+    pub rows: usize,
+    /// min_j Q_j(s, a) at the data's action, and at a sampled policy action.
+    pub q_data: f64,
+    pub q_policy: f64,
+    pub y_in: f64,
+    pub y_img: f64,
+    pub y_lmt: f64,
+    pub y_ood: f64,
+    /// The fraction of rows where y_img < y_lmt (the imagined side binds).
+    pub img_binds: f64,
+    /// log pi(a'|s') of a sampled policy action at the successor: the in-sample target (Eq.
+    /// 12) subtracts gamma alpha log pi per step, with the run's temperature `alpha`.
+    pub logp_next: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct TargetCheck {
+    pub delta: f64,
+    pub alpha: f64,
+    pub starts: RowMeans,
+    pub others: RowMeans,
+}
+
+/// The rows of `obs` (row-major, `o` wide) that start an episode: the first, and every row whose
+/// observation is not its predecessor's successor.
+pub fn episode_starts(obs: &[f32], next_obs: &[f32], o: usize) -> Vec<usize> {
+    let n = obs.len() / o;
+    (0..n).filter(|&i| i == 0 || next_obs[(i - 1) * o..i * o] != obs[i * o..(i + 1) * o]).collect()
+}
+
+/// Measures the run in `run_dir` (its latest checkpoint, fresh behavior samples from its
+/// diffusion model as the run stored them).
+pub fn check(run_dir: &Path, device: Device) -> anyhow::Result<TargetCheck> {
+    let run = IlqRunDir::open(run_dir, "targets")?;
+    let cfg = run.cfg.clone();
+    let (ilq, dynamics) = (run.learner(device)?, run.dynamics(device)?);
+    let diffusion = Behavior::Fresh(Box::new(run.diffusion(device)?));
+    let t = run.transitions()?;
+    let starts = episode_starts(&t.obs, &t.next_obs, t.obs_dim);
+    // Half a stride in: fixed-length episodes (halfcheetah's) would put every multiple of the
+    // stride on a start.
+    let stride = (t.len() / starts.len().max(1)).max(1);
+    let others: Vec<usize> = (stride / 2..t.len()).step_by(stride).filter(|i| starts.binary_search(i).is_err()).take(starts.len()).collect();
+    anyhow::ensure!(!starts.is_empty() && !others.is_empty(), "{}: the dataset has too few rows to compare", run.origin.dataset.display());
+    let data = DeviceData::new(&t, None, device);
+    let healthy = run.origin.env.healthy();
+    let mut rng = TrainRng::stream(run.origin.seed, Stream::TargetCheck);
+    let mut means = |rows: &[usize]| -> RowMeans {
+        let idx = Tensor::from_slice(&rows.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(device);
+        let b = data.batch(&idx);
+        let states = if cfg.ood_next_states { Tensor::cat(&[&b.obs, &b.next_obs], 0) } else { b.obs.shallow_clone() };
+        let all = Tensor::arange(states.size()[0], (Kind::Int64, device));
+        let stored = Behavior::Stored(tch::no_grad(|| diffusion.actions(&states, &all, cfg.m_samples, &mut rng)));
+        let tg = ilq.targets(&b, &all, &stored, &dynamics, healthy, Precision::F32, &mut rng);
+        let mean = |x: &Tensor| x.to_kind(Kind::Double).mean(Kind::Double).double_value(&[]);
+        let q_min = |s: &Tensor, a: &Tensor| tch::no_grad(|| q(&ilq.ac.critic, s, a).amin(&[0i64][..], false));
+        RowMeans {
+            rows: rows.len(),
+            q_data: mean(&q_min(&b.obs, &b.act)),
+            q_policy: mean(&q_min(&tg.s_ood, &tg.a_oos)),
+            y_in: mean(&tg.y_in),
+            y_img: mean(&tg.y_img),
+            y_lmt: mean(&tg.y_lmt),
+            y_ood: mean(&tg.y_ood),
+            img_binds: mean(&img_binds(&tg.y_img, &tg.y_lmt)),
+            logp_next: mean(&tch::no_grad(|| ilq.ac.actor.sample(&b.next_obs, &ilq.ac.noise(rows.len() as i64, &mut rng)).1)),
+        }
+    };
+    let (starts, others) = (means(&starts), means(&others));
+    Ok(TargetCheck { delta: cfg.delta, alpha: ilq.ac.alpha().double_value(&[0]), starts, others })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_start_is_a_row_that_does_not_continue_its_predecessor() {
+        // Rows 0-2 one episode (each next_obs is the next row's obs), row 3 a reset, row 4 goes on.
+        let obs = [0.0, 1.0, 2.0, 9.0, 10.0];
+        let next = [1.0, 2.0, 3.0, 10.0, 11.0];
+        assert_eq!(episode_starts(&obs, &next, 1), [0, 3]);
+    }
+}
