@@ -285,8 +285,6 @@ impl Ilq {
         }
     }
 
-    /// One iteration of Algorithm 1 (lines 7-12) on the minibatch `b` of dataset rows `idx`.
-    /// `healthy` is the env's termination test for imagined states (`None`: never terminates).
     /// The targets of one iteration of Algorithm 1 (Eqs. 12-15) on the minibatch `b` of dataset
     /// rows `idx`, with the no-grad forward passes in `precision`.
     /// `healthy` is the env's termination test for imagined states (`None`: never terminates).
