@@ -117,6 +117,12 @@ pub struct IlqConfig {
     pub imagination_steps: usize,
     /// Where the behavior actions of Eq. 15 come from (stored).
     pub behavior_samples: BehaviorSamples,
+    /// `None` (the paper's practice, u = pi in Eq. 11): every policy action takes the OOD
+    /// target. Some(r): a policy action within r (the largest difference over the action's
+    /// dimensions) of one of its state's M behavior samples counts as in the behavior's support
+    /// and is left out of Eq. 11's OOD term, as the ILB operator (Eq. 8) gives the OOD target only
+    /// where beta(a|s) = 0. A deviation to test (results/ilq-diagnosis.md, session 18).
+    pub ood_support_radius: Option<f64>,
     /// The precision of the no-grad forward passes (auto: bf16 on CPUs with AVX512-BF16).
     pub frozen_precision: FrozenPrecision,
     /// Cosine learning-rate schedule (the paper: Adroit only).
@@ -153,6 +159,7 @@ impl Default for IlqConfig {
             ood_next_states: false,
             imagination_steps: 1,
             behavior_samples: BehaviorSamples::Stored,
+            ood_support_radius: None,
             frozen_precision: FrozenPrecision::Auto,
             cosine_schedule: false,
             critic_layer_norm: false,
@@ -177,6 +184,10 @@ impl IlqConfig {
             (self.reward_penalty >= 0.0, format!("reward_penalty = {}: expected a value >= 0", self.reward_penalty)),
             (self.ood_actions >= 1, "ood_actions = 0: expected at least 1 OOD action per state".into()),
             (self.imagination_steps >= 1, "imagination_steps = 0: expected at least 1 imagined step".into()),
+            (
+                self.ood_support_radius.is_none_or(|r| r > 0.0 && r.is_finite()),
+                format!("ood_support_radius = {}: expected a positive number", self.ood_support_radius.unwrap_or_default()),
+            ),
             (
                 !self.ood_next_states || self.behavior_samples == BehaviorSamples::Fresh,
                 "ood_next_states = true needs behavior_samples = \"fresh\": behavior actions are stored for the dataset states only".into(),
@@ -224,12 +235,26 @@ pub fn ood_target(y_img: &Tensor, y_lmt: &Tensor, delta: f64, which: OodTarget) 
 }
 
 /// Eq. 11 for each of the twin critics, summed: eta E[(Q(s,a) - y_in)^2] + (1 - eta) E[(Q(s,a_oos) - y_ood)^2].
-pub fn critic_loss(q_in: &Tensor, y_in: &Tensor, q_ood: &Tensor, y_ood: &Tensor, eta: f64) -> Tensor {
-    twin_mse(q_in, y_in) * eta + twin_mse(q_ood, y_ood) * (1.0 - eta)
+/// With `ood_rows` (1 where an OOD row takes its target, 0 where it is left out), the OOD mean
+/// still runs over every row: the term shrinks with the share of rows left out.
+pub fn critic_loss(q_in: &Tensor, y_in: &Tensor, q_ood: &Tensor, y_ood: &Tensor, ood_rows: Option<&Tensor>, eta: f64) -> Tensor {
+    let ood = match ood_rows {
+        None => twin_mse(q_ood, y_ood),
+        Some(rows) => ((q_ood - y_ood.unsqueeze(0)).square() * rows.unsqueeze(0)).mean_dim(1, false, Kind::Float).sum(Kind::Float),
+    };
+    twin_mse(q_in, y_in) * eta + ood * (1.0 - eta)
+}
+
+/// 1 for each policy action farther than `radius` (the largest difference over the action's
+/// dimensions) from every behavior sample of its state, else 0; `a_oos` `[R, act]`,
+/// `behavior` `[R, M, act]`.
+pub fn outside_support(a_oos: &Tensor, behavior: &Tensor, radius: f64) -> Tensor {
+    (a_oos.unsqueeze(1) - behavior).abs().amax(&[-1i64][..], false).amin(&[-1i64][..], false).gt(radius).to_kind(Kind::Float)
 }
 
 /// What Eqs. 12-15 give for a minibatch: the in-sample target per row, and per OOD row its
-/// state, action, imagined and limitation values and OOD target.
+/// state, action, imagined and limitation values and OOD target, and (with
+/// `ood_support_radius`) whether it lies outside the behavior's support.
 pub struct Targets {
     pub y_in: Tensor,
     pub s_ood: Tensor,
@@ -237,6 +262,7 @@ pub struct Targets {
     pub y_img: Tensor,
     pub y_lmt: Tensor,
     pub y_ood: Tensor,
+    pub outside: Option<Tensor>,
 }
 
 /// The behavior actions of Eq. 15, as a run holds them.
@@ -335,7 +361,11 @@ impl Ilq {
             let y_lmt = limitation_value(&q(&ac.target.net, &obs_m, &behavior));
             let y_lmt = if k > 1 { y_lmt.repeat_interleave_self_int(k, 0, None) } else { y_lmt };
             let y_ood = ood_target(&y_img, &y_lmt, cfg.delta, cfg.ood_target);
-            Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood }
+            let outside = cfg.ood_support_radius.map(|radius| {
+                let behavior = if k > 1 { behavior.repeat_interleave_self_int(k, 0, None) } else { behavior.shallow_clone() };
+                outside_support(&a_oos, &behavior, radius)
+            });
+            Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood, outside }
         })
     }
 
@@ -353,12 +383,12 @@ impl Ilq {
     ) -> Stats {
         self.schedule(step);
         let alpha = self.alpha();
-        let Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood } = self.targets(b, idx, behavior, dynamics, healthy, self.precision, rng);
+        let Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood, outside } = self.targets(b, idx, behavior, dynamics, healthy, self.precision, rng);
         let (cfg, ac) = (&self.cfg, &mut self.ac);
         // Eq. 11.
         let q_in = q(&ac.critic, &b.obs, &b.act);
         let q_ood = q(&ac.critic, &s_ood, &a_oos);
-        let critic_loss = critic_loss(&q_in, &y_in, &q_ood, &y_ood, cfg.eta);
+        let critic_loss = critic_loss(&q_in, &y_in, &q_ood, &y_ood, outside.as_ref(), cfg.eta);
         ac.critic_opt.backward_step(&critic_loss);
         // Eq. 16.
         let (actor_loss, logp) = ac.actor_step(&b.obs, &alpha, rng);
@@ -369,7 +399,7 @@ impl Ilq {
         let gap = &y_img - &y_lmt;
         // The targets' means and which side of Eq. 13's min binds (the paper's appendix figure
         // plots the gap y_img - y_lmt over the batch).
-        vec![
+        let mut stats = vec![
             ("critic_loss", critic_loss.detach()),
             ("actor_loss", actor_loss),
             ("q_in", q_in.detach().mean(Kind::Float)),
@@ -382,7 +412,13 @@ impl Ilq {
             ("gap_min", gap.min()),
             ("gap_max", gap.max()),
             ("alpha", alpha.view([])),
-        ]
+        ];
+        // Only runs that leave in-support actions out log the share left in (a run's columns
+        // stay the same across its resumes).
+        if let Some(outside) = outside {
+            stats.push(("ood_outside", outside.mean(Kind::Float)));
+        }
+        stats
     }
 }
 
@@ -493,9 +529,28 @@ mod tests {
         let q_ood = t(&[0.0, 1.0, 1.0, 0.0]).reshape([2, 2]);
         let y_ood = t(&[1.0, 1.0]);
         // critic 0: in (1 + 4) / 2 = 2.5, ood (1 + 0) / 2 = 0.5; critic 1: in (9 + 16) / 2 = 12.5, ood 0.5
-        let l = critic_loss(&q_in, &y_in, &q_ood, &y_ood, 0.8);
+        let l = critic_loss(&q_in, &y_in, &q_ood, &y_ood, None, 0.8);
         close(&l, &[0.8 * (2.5 + 12.5) + 0.2 * (0.5 + 0.5)]);
-        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, 1.0), &[15.0]);
+        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, None, 1.0), &[15.0]);
+        // Row 0 left out of the OOD term: critic 0's OOD error (1 + 0) / 2 becomes (0 + 0) / 2.
+        let rows = t(&[0.0, 1.0]);
+        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, Some(&rows), 0.8), &[0.8 * 15.0 + 0.2 * (0.0 + 0.5)]);
+        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, Some(&t(&[1.0, 1.0])), 0.8), &[l.double_value(&[]) as f32]);
+    }
+
+    /// A policy action is outside the support when every behavior sample of its state differs
+    /// from it by more than the radius in some dimension.
+    #[test]
+    fn outside_support_is_farther_than_the_radius_from_every_behavior_sample() {
+        // 2 rows, 2 samples each, 2 dimensions.
+        let a = t(&[0.0, 0.0, 0.5, 0.5]).reshape([2, 2]);
+        let behavior = t(&[0.05, -0.05, 0.9, 0.9, 0.0, 0.0, 0.5, 0.8]).reshape([2, 2, 2]);
+        // Row 0: nearest sample 0.05 away (in); row 1: nearest 0.3 away in its second dimension (out).
+        close(&outside_support(&a, &behavior, 0.1), &[0.0, 1.0]);
+        close(&outside_support(&a, &behavior, 0.3 + 1e-6), &[0.0, 0.0]);
+        assert!(from_toml("ood_support_radius = 0.0").unwrap_err().contains("ood_support_radius = 0"));
+        assert_eq!(from_toml("ood_support_radius = 0.1").unwrap().ood_support_radius, Some(0.1));
+        assert_eq!(from_toml("").unwrap().ood_support_radius, None, "the paper's practice by default");
     }
 
     fn from_toml(text: &str) -> Result<IlqConfig, String> {
