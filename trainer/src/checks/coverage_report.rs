@@ -90,18 +90,15 @@ fn row(env: ilq_sim::EnvKind, dataset: &D4rlData, prefix: &Path, run: Option<&Pa
     let st = prefix.with_extension("safetensors");
     let exported = crate::export::ExportedPolicy::read(&st)?;
     let meta = |key: &str| exported.metadata.iter().find(|(k, _)| k == key).map_or("?".to_string(), |(_, v)| v.clone());
-    let seed = match run {
-        Some(dir) => RunOrigin::read(dir)?.with_context(|| format!("{}: no run.json", dir.display()))?.seed.wrapping_add(EVAL_SEED_OFFSET),
-        None => EVAL_SEED_OFFSET,
-    };
+    let origin = run.map(|dir| RunOrigin::read(dir)?.with_context(|| format!("{}: no run.json", dir.display()))).transpose()?;
+    let seed = origin.as_ref().map_or(0, |o| o.seed).wrapping_add(EVAL_SEED_OFFSET);
     let mut policy = RuntimePolicy::load(&st, env).with_context(|| format!("{}", st.display()))?;
     let mut sim = ilq_sim::eval::seeded_env(env, mjcf, seed)?;
     let mut trace = Trace::new(env.obs_dim());
     let ev = ilq_sim::eval::evaluate_traced(&mut sim, &mut policy, EPISODES, &mut |r| trace.push(r))?;
     let cov = coverage::coverage(&dataset.observations, &trace, QUANTILE);
-    let critics = run.is_some() && meta("algorithm").parse::<Algo>().is_ok_and(|a| a != Algo::Bc);
-    let values = match run {
-        Some(dir) if critics => {
+    let values = match (run, &origin) {
+        (Some(dir), Some(o)) if o.algorithm != Algo::Bc => {
             let v = value_check::check_on(dir, &trace)?;
             format!("{:.1} | {:.1}", v.q_start, v.return_start)
         }

@@ -33,7 +33,7 @@ pub fn behavior_cmd(cmd: BehaviorCommand) -> anyhow::Result<()> {
         }
         BehaviorCommand::Publish { dirs, models, table } => {
             let dirs = if dirs.is_empty() { ["hopper", "halfcheetah", "walker2d"].map(|e| PathBuf::from("models/behavior").join(e)).to_vec() } else { dirs };
-            let command = std::iter::once("ilq".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ");
+            let command = invocation();
             ilq_sim::say!("{}", crate::run::publish::publish_behavior(&dirs, &models, &table, &command)?);
             Ok(())
         }
@@ -148,7 +148,7 @@ pub fn publish_cmd(args: PublishArgs) -> anyhow::Result<()> {
     let sources: Vec<Source> = tasks.iter().map(|t| Source::parse(t, algo, &runs)).collect();
     let models = models.unwrap_or_else(|| PathBuf::from("models").join(algo.name()));
     let table = table.unwrap_or_else(|| PathBuf::from("results").join(format!("{}.md", algo.name())));
-    let command = std::iter::once("ilq".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ");
+    let command = invocation();
     let md = publish::publish(algo, &sources, &models, &table, &crate::run::report::read_paper_scores(&paper)?, &command)?;
     ilq_sim::say!("{}", md.trim_end());
     ilq_sim::say!("{}: {} policies published into {}", table.display(), sources.len(), models.display());
@@ -329,10 +329,15 @@ pub fn dataset_cmd(cmd: DatasetCommand) -> anyhow::Result<()> {
     }
 }
 
+/// This process's command line as a table's "Command:" line quotes it (`ilq ARGS`).
+fn invocation() -> String {
+    std::iter::once("ilq".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ")
+}
+
 pub fn coverage_cmd(tasks: Vec<String>, runs: &std::path::Path, data: &std::path::Path, models: &std::path::Path, out: &std::path::Path) -> anyhow::Result<()> {
     use crate::checks::coverage_report;
     let tasks = if tasks.is_empty() { crate::run::report::task_folders(runs)? } else { tasks };
-    let command = std::iter::once("ilq".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ");
+    let command = invocation();
     let md = coverage_report::report(&tasks, runs, data, models, &command)?;
     ilq_sim::atomic::write(out, md.as_bytes()).with_context(|| format!("{}", out.display()))?;
     ilq_sim::say!("{md}");

@@ -131,24 +131,25 @@ pub fn publish_behavior(dirs: &[PathBuf], models: &Path, table: &Path, command: 
         for (level, c) in [("medium", &levels.medium), ("expert", &levels.expert)] {
             let actor = crate::algos::actor::load(&crate::data::behavior::actor_path(dir, c.step), tch::Device::Cpu)?;
             let (st, onnx) = crate::export::ExportedPolicy::from_actor(&actor).write(&models.join(format!("{env}-{level}")))?;
-            let cell = |r: &ilq_sim::eval::EvalReport| {
-                let ((score, std), (ret, _)) = (ilq_sim::eval::mean_std(&r.scores()), ilq_sim::eval::mean_std(&r.returns));
+            // Score ± std (mean return) of the first `n` episodes.
+            let cell = |r: &ilq_sim::eval::EvalReport, n: usize| {
+                let ((score, std), (ret, _)) = (ilq_sim::eval::mean_std(&r.scores()[..n]), ilq_sim::eval::mean_std(&r.returns[..n]));
                 format!("{score:.1} ± {std:.1} ({ret:.1})")
             };
-            let runtime = rerun_report(env, seed, 10, &mut RuntimePolicy::load(&st, env).with_context(|| format!("{}", st.display()))?)?;
-            let onnx = rerun_report(env, seed, 10, &mut OnnxPolicy::load(&onnx, env).with_context(|| format!("{}", onnx.display()))?)?;
-            // A wider sample: where episodes end in a fall, float-level differences between
-            // backends decide which of 10 episodes fall, so their 10-episode means can differ
-            // by more than the kernels do.
+            // A wider sample for the runtime: where episodes end in a fall, float-level
+            // differences between backends decide which of 10 episodes fall, so their 10-episode
+            // means can differ by more than the kernels do. Its first 10 episodes are the 10 the
+            // ONNX Runtime column plays (the same seed, a deterministic policy).
             let wide = rerun_report(env, seed, 100, &mut RuntimePolicy::load(&st, env).with_context(|| format!("{}", st.display()))?)?;
+            let onnx = rerun_report(env, seed, 10, &mut OnnxPolicy::load(&onnx, env).with_context(|| format!("{}", onnx.display()))?)?;
             let (mean, std) = ilq_sim::eval::mean_std(&wide.scores());
             let _ = writeln!(
                 rows,
                 "| {env}-{level} | {} | {:.1} | {} | {} | {mean:.1} ± {:.1} |",
                 c.step,
                 c.eval_score_mean,
-                cell(&runtime),
-                cell(&onnx),
+                cell(&wide, 10),
+                cell(&onnx, 10),
                 std / (wide.returns.len() as f64).sqrt()
             );
         }
