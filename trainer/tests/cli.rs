@@ -716,6 +716,9 @@ fn a_maze_dataset_is_collected_trained_on_and_drawn() {
     // umaze's 18 wall cells, the background, coverage squares; one line per episode.
     assert!(text.matches("<rect").count() > 18 + 1 + 50, "walls and coverage");
     assert_eq!(text.matches("<polyline").count(), 2 + 1, "two episodes and the legend's line");
+    // The legend names the run folder, not its export's file name, which every run shares.
+    assert!(text.contains("\nbc\n</text>"), "the legend names the run `bc`");
+    assert!(!text.contains("\npolicy\n</text>"), "the legend names the export's file");
     assert_refused(&["maze-plot", "--env", "hopper", "--out", svg.to_str().unwrap()], "maze-plot draws a Maze2D task");
 }
 

@@ -140,6 +140,10 @@ fn scalar<E: Format>(kernel: &[E], scale: &[f32], bias: &[f32], x: &[f32], y: &m
     }
 }
 
+/// How many kernel rows ahead batch 1 prefetches its weights.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+const PREFETCH_ROWS: usize = 8;
+
 /// The widest column tile of any kernel's batched path: a packed panel holds up to `inp` rows
 /// of this many f32s.
 pub(crate) const PANEL_COLUMNS: usize = 32;
@@ -190,7 +194,7 @@ impl<E> Raw<E> {
 /// The tiled kernel over one instruction set's vectors. The module that invokes it defines the
 /// vector type `F`, the tail-mask type `M`, `LANES`, `FULL` (the mask of a whole vector) and the
 /// primitives `zero, splat, load, load_bf16, load_i8, store, fma, add, relu, mask, load_masked,
-/// store_masked`, each an `unsafe fn` with `#[target_feature(enable = FEATURE)]`.
+/// store_masked, prefetch`, each an `unsafe fn` with `#[target_feature(enable = FEATURE)]`.
 /// `single N [1..=N]`: the widest tile at batch 1, in vectors; `block R x N [1..=N] rest
 /// [1..R]`: the tile of `R` rows by `N` vectors at batches 2 and up, and the row counts a last,
 /// smaller block can have (sized to the register file: the accumulators, one loaded row of
@@ -198,7 +202,7 @@ impl<E> Raw<E> {
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 macro_rules! tiled_dense {
     ($feature:literal, single $single:literal [$($sn:literal)*], block $rows:literal x $block:literal [$($bn:literal)*] rest [$($rn:literal)*]) => {
-        use super::{Format, Raw, chains};
+        use super::{Format, PREFETCH_ROWS, Raw, chains};
         use crate::safetensors::{Bf16, Dtype};
 
         /// The last vector of a tile: its mask and how many lanes it has.
@@ -279,6 +283,14 @@ macro_rules! tiled_dense {
                 let step = |chain: &mut [[F; V]; R], i: usize| {
                     let krow = w.kernel.add(i * w.stride);
                     if R == 1 {
+                        // The row `PREFETCH_ROWS` ahead, a cache line at a time: at batch 1 the
+                        // weights are read once per call, from beyond L2 when the net is larger.
+                        let ahead = krow.wrapping_add(PREFETCH_ROWS * w.stride).cast::<u8>();
+                        let mut line = 0;
+                        while line < V * LANES * core::mem::size_of::<E>() {
+                            prefetch(ahead.wrapping_add(line));
+                            line += 64;
+                        }
                         // Each weight vector consumed as it is widened: with 16 accumulators
                         // a quantized row has no registers left to hold its loaded vectors.
                         let xb = splat(*x.add(i));
@@ -536,6 +548,12 @@ mod avx2 {
         // SAFETY: as `load_masked`.
         unsafe { _mm256_maskstore_ps(p, m, v) }
     }
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn prefetch(p: *const u8) {
+        // A hint: it never faults, whatever the address.
+        _mm_prefetch::<_MM_HINT_T0>(p.cast())
+    }
 
     // 16 ymm registers: 8 accumulators + 8 weights at batch 1; 6 x 2 + 2 + 1 in a block.
     tiled_dense!("avx2,fma", single 8 [1 2 3 4 5 6 7 8], block 6 x 2 [1 2] rest [1 2 3 4 5]);
@@ -616,6 +634,12 @@ mod avx512 {
     unsafe fn store_masked(p: *mut f32, m: M, v: F) {
         // SAFETY: as `load_masked`.
         unsafe { _mm512_mask_storeu_ps(p, m, v) }
+    }
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn prefetch(p: *const u8) {
+        // A hint: it never faults, whatever the address.
+        _mm_prefetch::<_MM_HINT_T0>(p.cast())
     }
 
     // 32 zmm registers: 16 accumulators + 16 weights at batch 1 (a 256-wide layer in one
@@ -710,6 +734,12 @@ mod neon {
             vst1q_f32(buf.as_mut_ptr(), v);
             core::ptr::copy_nonoverlapping(buf.as_ptr(), p, m);
         }
+    }
+    #[target_feature(enable = "neon")]
+    #[inline]
+    unsafe fn prefetch(p: *const u8) {
+        // SAFETY: PRFM is a hint: it reads nothing and never faults, whatever the address.
+        unsafe { core::arch::asm!("prfm pldl1keep, [{0}]", in(reg) p, options(nostack, readonly, preserves_flags)) }
     }
 
     // 32 q registers: 16 accumulators + a widened weight and a broadcast at batch 1 (64 outputs

@@ -39,6 +39,17 @@ fn trajectories(task: MazeTask, policy: &Path, episodes: usize, seed: u64) -> an
     Ok(out)
 }
 
+/// A policy's name in the legend: its prefix's file name, or, for a run folder's `policy`
+/// (every run's export is called so), the run folder's name (`bc-seed0`).
+fn label(prefix: &Path) -> String {
+    let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned());
+    match name(prefix) {
+        Some(n) if n == "policy" => prefix.parent().and_then(name).unwrap_or(n),
+        Some(n) => n,
+        None => prefix.display().to_string(),
+    }
+}
+
 /// Draws `task`'s maze with `data`'s coverage (if given) and `episodes` episodes of each of
 /// `policies` (exported prefixes), into `out`.
 pub fn plot(task: MazeTask, data: Option<&D4rlData>, policies: &[PathBuf], episodes: usize, out: &Path) -> anyhow::Result<()> {
@@ -47,15 +58,8 @@ pub fn plot(task: MazeTask, data: Option<&D4rlData>, policies: &[PathBuf], episo
     // The state frame: cell (r, c) is centred at (r - 0.2, c - 0.2) (the ball's body offset
     // against the walls'); x is the column, y the row, row 0 at the top as in the maze string.
     let (x_range, y_range) = (-0.7..(w as f64 - 0.7), (h as f64 - 0.7)..-0.7);
-    let paths: Vec<Episodes> = policies
-        .iter()
-        .map(|p| {
-            Ok((
-                p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned()),
-                trajectories(task, p, episodes, crate::run::train::EVAL_SEED_OFFSET)?,
-            ))
-        })
-        .collect::<anyhow::Result<_>>()?;
+    let paths: Vec<Episodes> =
+        policies.iter().map(|p| Ok((label(p), trajectories(task, p, episodes, crate::run::train::EVAL_SEED_OFFSET)?))).collect::<anyhow::Result<_>>()?;
     let tmp = crate::atomic::temp_path(out)?;
     {
         let cell = 60u32;
