@@ -109,7 +109,8 @@ fn an_exported_policy_scores_what_the_trainer_measured() {
     let guard = tempfile::Builder::new().prefix("ilq-export-eval-test-").tempdir().unwrap();
     let dir = guard.path();
     let mjcf = ilq_sim::env::default_mjcf_dir();
-    for env in EnvKind::ALL {
+    // The locomotion envs and a maze (whose model is generated, not read from the MJCF folder).
+    for env in EnvKind::ALL.into_iter().chain(["maze2d-umaze".parse().unwrap()]) {
         let actor = random_actor(env, &[64, 64], 11);
         let (st, onnx) = ExportedPolicy::from_actor(&actor).write(&dir.join(env.name())).unwrap();
         let mut torch = ilq_trainer::algos::actor::TorchPolicy { actor: &actor.actor, device: Device::Cpu, name: "tch".into() };
