@@ -285,11 +285,14 @@ macro_rules! tiled_dense {
                     if R == 1 {
                         // The row `PREFETCH_ROWS` ahead, a cache line at a time: at batch 1 the
                         // weights are read once per call, from beyond L2 when the net is larger.
-                        let ahead = krow.wrapping_add(PREFETCH_ROWS * w.stride).cast::<u8>();
-                        let mut line = 0;
-                        while line < V * LANES * core::mem::size_of::<E>() {
-                            prefetch(ahead.wrapping_add(line));
-                            line += 64;
+                        // (A packed panel's last single row reads weights already in L1.)
+                        if !PACKED {
+                            let ahead = krow.wrapping_add(PREFETCH_ROWS * w.stride).cast::<u8>();
+                            let mut line = 0;
+                            while line < V * LANES * core::mem::size_of::<E>() {
+                                prefetch(ahead.wrapping_add(line));
+                                line += 64;
+                            }
                         }
                         // Each weight vector consumed as it is widened: with 16 accumulators
                         // a quantized row has no registers left to hold its loaded vectors.
