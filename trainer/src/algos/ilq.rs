@@ -609,8 +609,8 @@ mod tests {
                 assert_eq!(cfg.eta, eta, "{}: the row's value replaces the task's", path.display());
             }
         }
-        // The experiment grid's layers (trainer/configs/grid/README.md): f32 targets everywhere,
-        // and its one deviation, eta capped at 0.5 on the locomotion tasks; nothing else.
+        // The experiment grid's layers (trainer/configs/grid/README.md): f32 targets and the OOD
+        // support radius 0.3 everywhere, eta capped at 0.5 on the locomotion tasks; nothing else.
         let mut grid = 0;
         for entry in std::fs::read_dir(dir.join("grid")).unwrap() {
             let path = entry.unwrap().path();
@@ -621,7 +621,7 @@ mod tests {
             let paper = layered(&[dir.join(format!("{task}.toml"))]);
             let with_grid = layered(&[dir.join(format!("{task}.toml")), path.clone()]);
             let eta = if task.starts_with("maze2d-") { paper.eta } else { paper.eta.min(0.5) };
-            assert_eq!(IlqConfig { eta, frozen_precision: FrozenPrecision::F32, ..paper }, with_grid, "{}", path.display());
+            assert_eq!(IlqConfig { eta, frozen_precision: FrozenPrecision::F32, ood_support_radius: Some(0.3), ..paper }, with_grid, "{}", path.display());
             grid += 1;
         }
         assert!(grid >= 4, "a layer for each task of the grid");
