@@ -36,6 +36,10 @@ pub struct ValueCheck {
     /// `q_start`, whether the critics see the fall coming.
     pub q_last: Option<f64>,
     pub return_last: Option<f64>,
+    /// At each of `BEFORE_FALL` steps before a fall, over the episodes that fell and lasted that
+    /// long: how far ahead the critics see it coming, and whether they still prefer the policy's
+    /// action there to a random one.
+    pub before_fall: Vec<BeforeFall>,
     /// ILQ runs: the MSE of the dynamics elites' mean prediction of (reward, next state - state)
     /// on the trace's steps (those with a next step), and on the dataset's holdout rows
     /// (`pretrained/dynamics.json`, mean over the elites): whether the imagined step is right
@@ -45,6 +49,28 @@ pub struct ValueCheck {
     /// The largest |pi(s_t) - a_t| over the trace, pi the run's exported policy: 0 for a trace of
     /// that policy, above `SAME_POLICY_TOLERANCE` for another policy's (`ilq value-check` warns).
     pub trace_action_gap: f64,
+}
+
+/// Means at the step `steps` before the last step of every episode that ended in a fall and had
+/// that many steps before it (the last step itself: `q_last`).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct BeforeFall {
+    pub steps: usize,
+    pub episodes: usize,
+    pub q: f64,
+    pub discounted_return: f64,
+    /// Q at `RANDOM_ACTIONS` uniform random actions in the same states.
+    pub q_random: f64,
+}
+
+/// The distances from the fall of [`ValueCheck::before_fall`]: within gamma 0.99's horizon (100
+/// steps), and one beyond it.
+pub const BEFORE_FALL: [usize; 6] = [5, 10, 25, 50, 100, 200];
+
+/// Which steps lie `k` before a fall, for each k of [`BEFORE_FALL`] (an episode shorter than
+/// k + 1 steps is left out of that k).
+fn steps_before_falls(falls: &[usize], episode: &[usize]) -> Vec<(usize, Vec<usize>)> {
+    BEFORE_FALL.iter().map(|&k| (k, falls.iter().filter(|&&f| f >= k && episode[f - k] == episode[f]).map(|&f| f - k).collect())).collect()
 }
 
 /// The action gap below which a trace is taken as the run's own policy's (its CSV holds every
@@ -138,12 +164,18 @@ fn check_trace(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Res
         |obs: &Tensor, act: &Tensor| tch::no_grad(|| crate::algos::actor_critic::q(&net, obs, act).amin(&[0i64][..], false).to_kind(Kind::Double) / scale);
     let q = Vec::<f64>::try_from(min_q(&obs, &act))?;
     let random = TrainRng::new(0).uniform(&[RANDOM_ACTIONS, n, a as i64], -1.0, 1.0, Device::Cpu);
-    let q_random_mean = min_q(&obs.unsqueeze(0).expand([RANDOM_ACTIONS, n, o as i64], false), &random).mean(Kind::Double).double_value(&[]);
+    let q_random =
+        Vec::<f64>::try_from(min_q(&obs.unsqueeze(0).expand([RANDOM_ACTIONS, n, o as i64], false), &random).mean_dim(&[0i64][..], false, Kind::Double))?;
     let g = discounted_returns(&trace.reward, &trace.episode, gamma);
     let starts: Vec<usize> = (0..trace.steps()).filter(|&t| t == 0 || trace.episode[t - 1] != trace.episode[t]).collect();
     let falls: Vec<usize> = (0..trace.steps()).filter(|&t| trace.terminated[t]).collect();
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let at = |steps: &[usize], v: &[f64]| mean(&steps.iter().map(|&t| v[t]).collect::<Vec<_>>());
+    let before_fall = steps_before_falls(&falls, &trace.episode)
+        .into_iter()
+        .filter(|(_, steps)| !steps.is_empty())
+        .map(|(k, steps)| BeforeFall { steps: k, episodes: steps.len(), q: at(&steps, &q), discounted_return: at(&steps, &g), q_random: at(&steps, &q_random) })
+        .collect();
     let (dynamics_trace_mse, dynamics_holdout_mse) = match &cfg {
         AlgoConfig::Ilq(c) => {
             let run = crate::algos::ilq_run::IlqRunDir { dir: run_dir.to_path_buf(), origin: origin.clone(), cfg: c.clone() };
@@ -160,9 +192,10 @@ fn check_trace(run_dir: &Path, origin: &RunOrigin, trace: &Trace) -> anyhow::Res
         return_start: at(&starts, &g),
         q_mean: mean(&q),
         return_mean: mean(&g),
-        q_random_mean,
+        q_random_mean: mean(&q_random),
         q_last: (!falls.is_empty()).then(|| at(&falls, &q)),
         return_last: (!falls.is_empty()).then(|| at(&falls, &g)),
+        before_fall,
         dynamics_trace_mse,
         dynamics_holdout_mse,
         trace_action_gap: trace_action_gap(run_dir, origin, trace)?,
@@ -203,5 +236,18 @@ mod tests {
         // Episode 0: rewards 1, 2, 3 with gamma 0.5 -> [1 + 0.5 (2 + 0.5 * 3), 2 + 0.5 * 3, 3]; episode 1: [4].
         let g = discounted_returns(&[1.0, 2.0, 3.0, 4.0], &[0, 0, 0, 1], 0.5);
         assert_eq!(g, vec![2.75, 3.5, 3.0, 4.0]);
+    }
+
+    #[test]
+    fn steps_before_a_fall_stay_in_the_falling_episode() {
+        // Episode 0 falls at step 11 (12 steps), episode 1 at step 18 (7 steps), episode 2 does not fall.
+        let mut episode = vec![0; 12];
+        episode.extend([1; 7]);
+        episode.extend([2; 3]);
+        let got = steps_before_falls(&[11, 18], &episode);
+        let of = |k: usize| got.iter().find(|(s, _)| *s == k).unwrap().1.clone();
+        assert_eq!(of(5), vec![6, 13]);
+        assert_eq!(of(10), vec![1], "episode 1 has no step 10 before its fall");
+        assert!(of(25).is_empty());
     }
 }

@@ -352,6 +352,16 @@ pub fn value_check_cmd(run: &std::path::Path, trace: &std::path::Path, json: boo
     if let (Some(q), Some(g)) = (v.q_last, v.return_last) {
         ilq_sim::say!("  last steps before a fall: Q {q:.1}, discounted return {g:.1} (Q - return {:+.1})", q - g);
     }
+    for b in &v.before_fall {
+        ilq_sim::say!(
+            "  {:>3} steps before a fall ({} episodes): Q {:.1}, discounted return {:.1}, Q at random actions {:.1}",
+            b.steps,
+            b.episodes,
+            b.q,
+            b.discounted_return,
+            b.q_random
+        );
+    }
     ilq_sim::say!(
         "  Q at {} uniform random actions per step: {:.1} (the policy's {:+.1} above)",
         crate::checks::value_check::RANDOM_ACTIONS,
