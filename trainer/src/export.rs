@@ -50,6 +50,20 @@ pub struct ExportedPolicy {
     /// How the files store the kernels (`layers` holds the values they stand for only when
     /// read from a quantized file: [`ExportedPolicy::read`]).
     pub weights: WeightFormat,
+    /// The kernels in `weights`'s format when they are not what [`StoredKernel::quantize`] makes
+    /// of `layers`: a file read back (its codes kept as they are) or a calibrated int8 export
+    /// ([`ExportedPolicy::calibrate_int8`]). `None`: quantized from `layers` when written.
+    pub stored: Option<Vec<StoredKernel>>,
+}
+
+/// Int8's symmetric scale of each output column of `kernel` (`[in, out]` row-major):
+/// `max_r |k[r][c]| / 127`, 1 for an all-zero column.
+pub fn int8_scales(kernel: &[f32], out: usize) -> Vec<f32> {
+    let mut scale = vec![0.0f32; out];
+    for (i, v) in kernel.iter().enumerate() {
+        scale[i % out] = scale[i % out].max(v.abs());
+    }
+    scale.iter().map(|&s| if s > 0.0 { s / 127.0 } else { 1.0 }).collect()
 }
 
 /// A layer's kernel `[in, out]` as a file with some weight format stores it.
@@ -72,13 +86,7 @@ impl StoredKernel {
             WeightFormat::F32 => StoredKernel::F32(kernel.to_vec()),
             WeightFormat::Bf16 => StoredKernel::Bf16(kernel.iter().map(|&v| Bf16::from_f32(v)).collect()),
             WeightFormat::Int8 => {
-                let mut scale = vec![0.0f32; out];
-                for (i, v) in kernel.iter().enumerate() {
-                    scale[i % out] = scale[i % out].max(v.abs());
-                }
-                for s in &mut scale {
-                    *s = if *s > 0.0 { *s / 127.0 } else { 1.0 };
-                }
+                let scale = int8_scales(kernel, out);
                 let codes = kernel.iter().enumerate().map(|(i, v)| (v / scale[i % out]).round().clamp(-127.0, 127.0) as i8).collect();
                 StoredKernel::Int8 { codes, scale }
             }
@@ -155,6 +163,7 @@ impl ExportedPolicy {
             action_high: vec![1.0; act_dim],
             metadata,
             weights: WeightFormat::F32,
+            stored: None,
         }
     }
 
@@ -173,7 +182,7 @@ impl ExportedPolicy {
         let env: EnvKind = core.env().parse().with_context(|| format!("{}: metadata `env`", path.display()))?;
         let f32s = |name: &str| st.view::<f32>(name).map(|(v, _)| v.to_vec()).map_err(at);
         let n: usize = st.metadata("layers").and_then(|v| v.parse().ok()).expect("the runtime checked `layers`");
-        let mut layers = Vec::with_capacity(n);
+        let (mut layers, mut stored_kernels) = (Vec::with_capacity(n), Vec::with_capacity(n));
         for i in 0..n {
             let (kname, bias) = (format!("layers.{i}.kernel"), f32s(&format!("layers.{i}.bias"))?);
             let shape = &st.info(&kname).expect("the runtime checked every kernel").shape;
@@ -184,6 +193,7 @@ impl ExportedPolicy {
                 WeightFormat::Int8 => StoredKernel::Int8 { codes: st.view::<i8>(&kname).map_err(at)?.0.to_vec(), scale: f32s(&format!("{kname}_scale"))? },
             };
             layers.push((stored.dequantize(), bias, inp, out));
+            stored_kernels.push(stored);
         }
         let mut metadata: Vec<(String, String)> =
             st.metadata_entries().filter(|(k, _)| !WRITTEN_KEYS.contains(k)).map(|(k, v)| (k.to_string(), v.to_string())).collect();
@@ -197,16 +207,46 @@ impl ExportedPolicy {
             action_high: f32s("action_high")?,
             metadata,
             weights: core.weight_format(),
+            stored: Some(stored_kernels),
         })
     }
 
-    /// The same policy, written with `weights`.
+    /// The same policy, written with `weights` (a file's own codes are kept while the format
+    /// stays theirs).
     pub fn with_weights(self, weights: WeightFormat) -> ExportedPolicy {
-        ExportedPolicy { weights, ..self }
+        let stored = if weights == self.weights { self.stored } else { None };
+        ExportedPolicy { weights, stored, ..self }
+    }
+
+    /// The int8 policy with its int8 kernels rounded by GPTQ (`crate::gptq`) on `states`
+    /// (`[n, obs_dim]` row-major, unnormalised; n >= 1): each layer on the inputs that the
+    /// layers before it, as stored, give it.
+    pub fn calibrate_int8(self, states: &[f32]) -> anyhow::Result<ExportedPolicy> {
+        anyhow::ensure!(self.weights == WeightFormat::Int8, "calibration rounds int8 kernels; this policy is written with {} weights", self.weights.name());
+        let o = self.obs_dim();
+        anyhow::ensure!(!states.is_empty() && states.len().is_multiple_of(o), "{} calibration values: expected rows of obs_dim {o}", states.len());
+        let n = (states.len() / o) as i64;
+        let row = |v: &[f32]| Tensor::from_slice(v);
+        let mut x = (Tensor::from_slice(states).view([n, o as i64]) - row(&self.obs_mean)) / row(&self.obs_std);
+        let mut stored = Vec::with_capacity(self.layers.len());
+        for (i, (kernel, bias, inp, out)) in self.layers.iter().enumerate() {
+            let k = match self.weights.of_layer(i) {
+                WeightFormat::Int8 => crate::gptq::int8_kernel(kernel, *inp, *out, &values(&x)),
+                other => StoredKernel::quantize(kernel, *out, other),
+            };
+            if i + 1 < self.layers.len() {
+                x = (x.matmul(&row(&k.dequantize()).view([*inp as i64, *out as i64])) + row(bias)).relu();
+            }
+            stored.push(k);
+        }
+        Ok(ExportedPolicy { stored: Some(stored), ..self })
     }
 
     /// Each layer's kernel as the files store it.
     fn stored_kernels(&self) -> Vec<StoredKernel> {
+        if let Some(stored) = &self.stored {
+            return stored.clone();
+        }
         self.layers.iter().enumerate().map(|(i, (k, _, _, out))| StoredKernel::quantize(k, *out, self.weights.of_layer(i))).collect()
     }
 

@@ -8,6 +8,7 @@ pub mod checks;
 pub mod cli;
 pub mod data;
 pub mod export;
+pub mod gptq;
 pub mod malloc;
 pub mod pretrain;
 pub mod progress_bar;

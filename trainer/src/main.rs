@@ -30,7 +30,9 @@ fn main() -> ExitCode {
         Command::PrecisionCheck { run, batches, json } => precision_check_cmd(&run, batches, json),
         Command::TargetCheck { run, json } => target_check_cmd(&run, json),
         Command::LimitationCheck { run, states, draws, json } => limitation_check_cmd(&run, states, draws, json),
-        Command::Export { checkpoint, policy, out, weights } => export_cmd(checkpoint.as_deref(), policy.as_deref(), &out, weights),
+        Command::Export { checkpoint, policy, out, weights, calibration } => {
+            export_cmd(checkpoint.as_deref(), policy.as_deref(), &out, weights, calibration.as_deref())
+        }
         Command::Report { runs, paper, out, plots, diagnosis, steps } => report_cmd(&runs, &paper, &out, &plots, &diagnosis, steps),
         Command::Train(args) => train_cmd(args),
         Command::Publish(args) => publish_cmd(args),

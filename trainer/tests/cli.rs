@@ -775,3 +775,68 @@ fn publish_copies_a_finished_run_names_it_and_refuses_an_unfinished_one() {
     // Paper's BC on hopper-random, from results/paper-scores.toml.
     assert!(row.contains(&format!("`{}`", run.display())) && row.contains("| 400 |") && row.contains("| 3.7 |"), "{row}");
 }
+
+/// `ilq export --weights int8 --calibration DATA`: the same format, its kernels rounded by GPTQ
+/// on the data's observations, moves the policy's actions less than rounding each weight to its
+/// nearest code; a re-export keeps those codes (re-rounding them from their values would not).
+#[test]
+fn an_int8_export_calibrated_on_its_data_moves_the_actions_less() {
+    use ilq_sim::policy::Policy as _;
+    let guard = fresh_dir("gptq");
+    let dir = guard.path();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let (f32_policy, data) = (root.join("models/hopper-medium.safetensors"), dir.join("hopper-medium.hdf5"));
+    let behavior = root.join("models/behavior/hopper");
+    let out = ilq(&[
+        "collect",
+        "--env",
+        "hopper",
+        "--level",
+        "medium",
+        "--transitions",
+        "3000",
+        "--behavior",
+        behavior.to_str().unwrap(),
+        "--out",
+        data.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let export = |name: &str, extra: &[&str]| {
+        let prefix = dir.join(name);
+        let mut args = vec!["export", "--policy", f32_policy.to_str().unwrap(), "--out", prefix.to_str().unwrap(), "--weights", "int8"];
+        args.extend(extra);
+        let out = ilq(&args);
+        assert!(out.status.success(), "{name}: {}", String::from_utf8_lossy(&out.stderr));
+        prefix.with_extension("safetensors")
+    };
+    let (nearest, gptq) = (export("nearest", &[]), export("gptq", &["--calibration", data.to_str().unwrap()]));
+
+    let states = ilq_trainer::data::dataset::D4rlData::read(&data, Some(ilq_sim::EnvKind::Hopper)).unwrap().observations;
+    let actions = |file: &Path| {
+        let mut p = ilq_sim::backends::RuntimePolicy::load(file, ilq_sim::EnvKind::Hopper).unwrap();
+        let mut a = [0.0; 3];
+        states
+            .chunks(11)
+            .flat_map(|s| {
+                p.act(&s.iter().map(|&v| v as f64).collect::<Vec<f64>>(), &mut a).unwrap();
+                a
+            })
+            .collect::<Vec<f64>>()
+    };
+    let exact = actions(&f32_policy);
+    let gap = |file: &Path| actions(file).iter().zip(&exact).map(|(x, y)| (x - y).abs()).sum::<f64>() / exact.len() as f64;
+    let (g_nearest, g_gptq) = (gap(&nearest), gap(&gptq));
+    assert!(g_gptq < 0.7 * g_nearest, "mean |action - f32 action|: GPTQ {g_gptq:.4} against nearest {g_nearest:.4}");
+
+    let codes = |file: &Path| ilq_trainer::export::ExportedPolicy::read(file).unwrap().stored.unwrap();
+    let again = dir.join("again");
+    let out = ilq(&["export", "--policy", gptq.to_str().unwrap(), "--out", again.to_str().unwrap(), "--weights", "int8"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(codes(&again.with_extension("safetensors")) == codes(&gptq), "a re-export of the calibrated file changed its codes");
+
+    assert_refused(
+        &["export", "--policy", f32_policy.to_str().unwrap(), "--out", dir.join("x").to_str().unwrap(), "--calibration", data.to_str().unwrap()],
+        "--calibration: rounds int8 kernels, but --weights is f32",
+    );
+}

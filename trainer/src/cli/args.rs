@@ -72,6 +72,11 @@ pub enum Command {
         /// per output column; format ilq-policy/2, which readers before it refuse).
         #[arg(long, default_value = "f32", value_parser = weight_format)]
         weights: WeightFormat,
+        /// With int8: a D4RL file of the policy's env (its own dataset) whose observations
+        /// (up to 4096, evenly spaced) the kernels are rounded for, by GPTQ, instead of each to
+        /// its nearest code. Same format and scales; the actions move 1.6-3x less.
+        #[arg(long)]
+        calibration: Option<PathBuf>,
     },
     /// An experiment grid as Slurm job arrays: `--grid GRID.toml --out DIR` writes one `ilq train`
     /// command per cell (DIR/cells.tsv), DIR/prepare.sh and DIR/slurm-<algo>.sh; `status DIR`

@@ -180,13 +180,34 @@ pub fn maze_plot_cmd(kind: EnvKind, dataset: Option<&std::path::Path>, policies:
     Ok(())
 }
 
-pub fn export_cmd(checkpoint: Option<&std::path::Path>, policy: Option<&std::path::Path>, out: &std::path::Path, weights: WeightFormat) -> anyhow::Result<()> {
+/// The most observations `ilq export --calibration` rounds for.
+const CALIBRATION_STATES: usize = 4096;
+
+pub fn export_cmd(
+    checkpoint: Option<&std::path::Path>,
+    policy: Option<&std::path::Path>,
+    out: &std::path::Path,
+    weights: WeightFormat,
+    calibration: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
+    if calibration.is_some() && weights != WeightFormat::Int8 {
+        anyhow::bail!("--calibration: rounds int8 kernels, but --weights is {} (use --weights int8)", weights.name());
+    }
     let (source, policy) = match (checkpoint, policy) {
         (Some(c), _) => (c, ExportedPolicy::from_actor(&crate::algos::actor::load(c, tch::Device::Cpu)?)),
         (None, Some(p)) => (p, ExportedPolicy::read(p)?),
         (None, None) => anyhow::bail!("--checkpoint or --policy: what to export"),
     };
-    let policy = policy.with_weights(weights);
+    let mut policy = policy.with_weights(weights);
+    if let Some(path) = calibration {
+        let data = crate::data::dataset::D4rlData::read(path, Some(policy.env))?;
+        let o = data.obs_dim;
+        let rows = data.observations.len() / o;
+        let every = rows.div_ceil(CALIBRATION_STATES).max(1);
+        let states: Vec<f32> = data.observations.chunks(o).step_by(every).flatten().copied().collect();
+        policy = policy.calibrate_int8(&states).with_context(|| format!("--calibration {}", path.display()))?;
+        ilq_sim::say!("int8 kernels rounded by GPTQ on {} observations of {}", states.len() / o, path.display());
+    }
     let (st, onnx) = policy.write(out)?;
     let hidden: Vec<usize> = policy.layers[..policy.layers.len() - 1].iter().map(|l| l.3).collect();
     let size = std::fs::metadata(&st).with_context(|| format!("{}", st.display()))?.len();
