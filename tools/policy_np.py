@@ -1,20 +1,28 @@
-"""Exported policies (`ilq-policy/1` f32 files) read and run in numpy, for the analysis tools
-(tools/quantization-error, tools/policy-distance); the runtime is ilq-core, this is a reference."""
+"""Exported policies read and run in numpy, for the analysis tools (tools/quantization-error,
+tools/policy-distance); the runtime is ilq-core, this is a reference."""
 import json
 
 import numpy as np
 
+DTYPES = {"F32": np.float32, "I8": np.int8, "BF16": np.uint16}
 
-def load(path):
-    """(tensors, metadata) of an f32 policy file."""
+
+def load(path, quantized=False):
+    """(tensors, metadata) of a policy file; with `quantized`, an `ilq-policy/2` file's kernels
+    as the f32 values they stand for (int8: code * its column's scale; bf16: the upper half of an
+    f32), else only f32 files are read."""
     raw = open(path, "rb").read()
     n = int.from_bytes(raw[:8], "little")
     header = json.loads(raw[8:8 + n])
     meta = header.pop("__metadata__")
-    if any(v["dtype"] != "F32" for v in header.values()):
+    if not quantized and any(v["dtype"] != "F32" for v in header.values()):
         raise ValueError(f"{path}: expected an f32 policy (ilq-policy/1)")
-    tensors = {k: np.frombuffer(raw[8 + n + v["data_offsets"][0]:8 + n + v["data_offsets"][1]], np.float32).reshape(v["shape"])
+    tensors = {k: np.frombuffer(raw[8 + n + v["data_offsets"][0]:8 + n + v["data_offsets"][1]], DTYPES[v["dtype"]]).reshape(v["shape"])
                for k, v in header.items()}
+    for k in [k for k, v in tensors.items() if v.dtype == np.int8]:
+        tensors[k] = tensors[k].astype(np.float32) * tensors.pop(f"{k}_scale")
+    for k in [k for k, v in tensors.items() if v.dtype == np.uint16]:
+        tensors[k] = (tensors[k].astype(np.uint32) << 16).view(np.float32)
     return tensors, meta
 
 
