@@ -74,7 +74,7 @@ pub enum Command {
         weights: WeightFormat,
         /// With int8: a D4RL file of the policy's env (its own dataset) whose observations
         /// (up to 4096, evenly spaced) the kernels are rounded for, by GPTQ, instead of each to
-        /// its nearest code. Same format and scales; the actions move 1.6-3x less.
+        /// its nearest code. Same format and scales; the actions move 1.6-2.9x less (results/quantized.md).
         #[arg(long)]
         calibration: Option<PathBuf>,
     },
