@@ -1,6 +1,7 @@
 """Exported policies read and run in numpy, for the analysis tools (tools/quantization-error,
 tools/policy-distance); the runtime is ilq-core, this is a reference."""
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -36,3 +37,11 @@ def actions(tensors, meta, obs, kernel=None):
         x = x @ (kernel(k) if kernel and i > 0 else k) + tensors[f"layers.{i}.bias"]
         x = np.maximum(x, 0) if i < n - 1 else x
     return np.tanh(x[:, :int(meta["act_dim"])])
+
+
+def dataset_for(policy, env, data="data"):
+    """The D4RL file a policy is measured on: DATA/<policy name>-v2.hdf5 (its own task), else the
+    first DATA/<env>-*-v2.hdf5, else None."""
+    own = Path(data) / f"{Path(policy).stem}-v2.hdf5"
+    found = own if own.exists() else next(iter(sorted(Path(data).glob(f"{env}-*-v2.hdf5"))), None)
+    return None if found is None else str(found)
