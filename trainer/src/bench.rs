@@ -1,5 +1,6 @@
 //! `ilq bench`: actor inference at batches 1 to 256 of one exported policy in the runtime
-//! (ilq-core), ONNX Runtime (one thread) and libtorch, interleaved in rounds after a warm-up.
+//! (ilq-core), ONNX Runtime (one thread) and libtorch, interleaved in rounds after a warm-up,
+//! beside a reference computation of the runtime's batch-1 length that touches no memory.
 
 use std::path::Path;
 use std::time::Instant;
@@ -69,6 +70,13 @@ enum Backend {
     Runtime(Kernel),
     Onnx,
     Torch,
+    /// The machine's own tail: a chain of `n` dependent multiplies and adds in registers, no memory
+    /// traffic, calibrated to last as long as the runtime's batch-1 call. Its p99 / p50 is what
+    /// the machine (interrupts, the hypervisor) gives any code of that length.
+    Reference(u64),
+    /// The same for code that reads memory: `n` floats summed from a buffer as large as the
+    /// policy's file, cyclically. Its tail against `Reference`'s is the memory system's.
+    ReferenceMemory(usize),
 }
 
 impl Backend {
@@ -81,6 +89,8 @@ impl Backend {
             Backend::Runtime(Kernel::Neon) => "runtime-neon",
             Backend::Onnx => "onnx",
             Backend::Torch => "tch",
+            Backend::Reference(_) => "reference",
+            Backend::ReferenceMemory(_) => "reference-memory",
         }
     }
 }
@@ -95,6 +105,8 @@ struct Bench {
     obs: Vec<f32>,
     out: Vec<f32>,
     scratch: Vec<f32>,
+    /// `ReferenceMemory`'s buffer, a multiple of 8 floats.
+    memory: Vec<f32>,
     obs_t: Vec<Tensor>,
     o: usize,
     a: usize,
@@ -119,10 +131,47 @@ impl Bench {
                 let y = self.torch.forward(&self.obs_t[i]);
                 let _ = y.double_value(&[0, 0]);
             }
+            Backend::Reference(n) => {
+                let mut x = 1.0f64;
+                for _ in 0..n {
+                    x = std::hint::black_box(x) * 0.999_999 + 1e-6;
+                }
+                self.out[0] = x as f32;
+            }
+            Backend::ReferenceMemory(n) => {
+                let mut acc = [0.0f32; 8];
+                let mut left = n;
+                while left > 0 {
+                    let take = left.min(self.memory.len());
+                    for c in self.memory[..take].chunks_exact(8) {
+                        for (a, v) in acc.iter_mut().zip(c) {
+                            *a += v;
+                        }
+                    }
+                    left -= take;
+                }
+                self.out[0] = std::hint::black_box(acc).iter().sum();
+            }
         }
         Ok(())
     }
+
+    /// The median ns of `calls` calls.
+    fn median_ns(&mut self, backend: Backend, batch: usize, calls: usize) -> anyhow::Result<u64> {
+        let mut t = Vec::with_capacity(calls);
+        for _ in 0..calls {
+            let t0 = Instant::now();
+            self.call(backend, batch)?;
+            t.push(t0.elapsed().as_nanos() as u64);
+        }
+        t.sort_unstable();
+        Ok(t[t.len() / 2].max(1))
+    }
 }
+
+/// Untimed batch-1 calls of a case at the start of each of its rounds (batch b: calls / b, at
+/// least 1).
+const REWARM_CALLS: usize = 20;
 
 /// Times `rounds` x `per_round` calls of each backend and batch size, interleaved (batch `b`
 /// gets `per_round / b` calls per round, at least 10).
@@ -143,12 +192,24 @@ pub fn run(prefix: &Path, env: EnvKind, rounds: usize, per_round: usize, warmup:
         obs,
         out: vec![0.0; max * a],
         scratch,
+        memory: vec![1e-3; (std::fs::metadata(&st).with_context(|| format!("reading {}", st.display()))?.len() as usize / 4).next_multiple_of(8)],
         o,
         a,
     };
     let mut backends: Vec<Backend> = b.cores.iter().map(|&(k, _)| Backend::Runtime(k)).collect();
     backends.extend([Backend::Onnx, Backend::Torch]);
-    let cases: Vec<(Backend, usize)> = BATCHES.iter().flat_map(|&n| backends.iter().map(move |&k| (k, n))).collect();
+    let mut cases: Vec<(Backend, usize)> = BATCHES.iter().flat_map(|&n| backends.iter().map(move |&k| (k, n))).collect();
+    // Warm, then scale the reference chain to the detected kernel's batch-1 median.
+    let runtime = Backend::Runtime(Kernel::detect());
+    b.median_ns(runtime, 1, 2000)?;
+    let target = b.median_ns(runtime, 1, 2000)?;
+    let probe = 10_000;
+    let n = (probe as f64 * target as f64 / b.median_ns(Backend::Reference(probe), 1, 101)? as f64).round().max(1.0) as u64;
+    let reads = b.memory.len();
+    b.median_ns(Backend::ReferenceMemory(reads), 1, 200)?;
+    let m = (reads as f64 * target as f64 / b.median_ns(Backend::ReferenceMemory(reads), 1, 200)? as f64) as usize;
+    cases.insert(1, (Backend::Reference(n), 1));
+    cases.insert(2, (Backend::ReferenceMemory(m.next_multiple_of(8).max(8)), 1));
     let mut samples: Vec<Vec<u64>> = vec![Vec::with_capacity(rounds * per_round); cases.len()];
     let mut allocs = vec![0usize; cases.len()];
     for &(backend, batch) in &cases {
@@ -158,6 +219,11 @@ pub fn run(prefix: &Path, env: EnvKind, rounds: usize, per_round: usize, warmup:
     }
     for _ in 0..rounds {
         for (i, &(backend, batch)) in cases.iter().enumerate() {
+            // The cases before this one evicted its weights from the caches: the first calls after
+            // a switch would time the interleaving, not a control loop's steady state.
+            for _ in 0..(REWARM_CALLS / batch).max(1) {
+                b.call(backend, batch)?;
+            }
             for _ in 0..(per_round / batch).max(10) {
                 let t0 = Instant::now();
                 let mut r = Ok(());

@@ -214,7 +214,8 @@ fn bench_updates_times_every_algorithm() {
 }
 
 /// `ilq bench --policy` times every backend at every batch size, the runtime with each kernel
-/// this CPU has, and the runtime allocates nothing per call at any batch.
+/// this CPU has, and the runtime allocates nothing per call at any batch; at batch 1 beside the
+/// two references, calibrated to the runtime's length.
 #[test]
 fn bench_policy_times_every_backend_and_batch_and_the_runtime_allocates_nothing() {
     let policy = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/ilq/hopper-medium");
@@ -225,8 +226,18 @@ fn bench_policy_times_every_backend_and_batch_and_the_runtime_allocates_nothing(
     for batch in [1, 8, 32, 256] {
         let at: Vec<&serde_json::Value> = rows.iter().filter(|r| r["batch"] == batch).collect();
         let backends: Vec<&str> = at.iter().map(|r| r["backend"].as_str().unwrap()).collect();
-        assert_eq!(backends.len(), kernels + 2, "batch {batch}: {backends:?}");
+        let references = if batch == 1 { 2 } else { 0 };
+        assert_eq!(backends.len(), kernels + 2 + references, "batch {batch}: {backends:?}");
         assert!(backends.starts_with(&["runtime"]) && backends.ends_with(&["onnx", "tch"]), "batch {batch}: {backends:?}");
+        if batch == 1 {
+            assert_eq!(backends[1..3], ["reference", "reference-memory"], "{backends:?}");
+            let p50 = |i: usize| at[i]["p50_us"].as_f64().unwrap();
+            for i in [1, 2] {
+                // Calibrated on 2000 calls; a shared machine's noise, not a miscalibration, within 3x.
+                let r = p50(i) / p50(0);
+                assert!((1.0 / 3.0..3.0).contains(&r), "{}: {} us against the runtime's {} us", backends[i], p50(i), p50(0));
+            }
+        }
         for r in &at {
             assert!(r["p50_us"].as_f64().unwrap() > 0.0 && r["calls"].as_u64().unwrap() >= 10, "{r}");
             if r["backend"].as_str().unwrap().starts_with("runtime") {
