@@ -1,6 +1,7 @@
 //! `ilq bench`: actor inference at batches 1 to 256 of one exported policy in the runtime
 //! (ilq-core), ONNX Runtime (one thread) and libtorch, interleaved in rounds after a warm-up,
-//! beside a reference computation of the runtime's batch-1 length that touches no memory.
+//! beside two references as long as the runtime's batch-1 call (one in registers, one reading
+//! memory): what the machine's own tail is for code of that length.
 
 use std::path::Path;
 use std::time::Instant;
@@ -74,8 +75,9 @@ enum Backend {
     /// traffic, calibrated to last as long as the runtime's batch-1 call. Its p99 / p50 is what
     /// the machine (interrupts, the hypervisor) gives any code of that length.
     Reference(u64),
-    /// The same for code that reads memory: `n` floats summed from a buffer as large as the
-    /// policy's file, cyclically. Its tail against `Reference`'s is the memory system's.
+    /// The same for code that reads memory: `n` floats summed in order from a buffer as large
+    /// as the policy's file (from its start again when `n` is larger). Its tail against
+    /// `Reference`'s is the memory system's.
     ReferenceMemory(usize),
 }
 
@@ -199,7 +201,8 @@ pub fn run(prefix: &Path, env: EnvKind, rounds: usize, per_round: usize, warmup:
     let mut backends: Vec<Backend> = b.cores.iter().map(|&(k, _)| Backend::Runtime(k)).collect();
     backends.extend([Backend::Onnx, Backend::Torch]);
     let mut cases: Vec<(Backend, usize)> = BATCHES.iter().flat_map(|&n| backends.iter().map(move |&k| (k, n))).collect();
-    // Warm, then scale the reference chain to the detected kernel's batch-1 median.
+    // Warm (the first thousand calls or so run slower), then scale both references to the
+    // detected kernel's batch-1 median.
     let runtime = Backend::Runtime(Kernel::detect());
     b.median_ns(runtime, 1, 2000)?;
     let target = b.median_ns(runtime, 1, 2000)?;
