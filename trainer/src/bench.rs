@@ -167,7 +167,7 @@ impl Bench {
             t.push(t0.elapsed().as_nanos() as u64);
         }
         t.sort_unstable();
-        Ok(t[t.len() / 2].max(1))
+        Ok(percentile_sorted(&t, 0.5).unwrap_or(0).max(1))
     }
 }
 

@@ -93,7 +93,7 @@ pub enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
-    /// Latency of an exported policy at batches 1, 8, 32 and 256 in the runtime (each kernel this CPU has), ONNX Runtime and libtorch, and of a register-only reference as long as the runtime's batch-1 call (the machine's own tail).
+    /// Latency of an exported policy at batches 1, 8, 32 and 256 in the runtime (each kernel this CPU has), ONNX Runtime and libtorch, and at batch 1 of two references as long as the runtime's call, one in registers and one reading memory (the machine's own tail).
     Bench {
         /// The export prefix (PREFIX.safetensors and PREFIX.onnx).
         #[arg(long, required_unless_present = "updates")]
