@@ -518,12 +518,12 @@ fn cases() -> Vec<Case> {
         case("config 0 behavior samples", ILQ, &ilq_train(&["--config", "{d}/config.toml", "--steps", "10"]), 1, &["m_samples = 0"], config("m_samples = 0\n")),
         case("config gamma of 1", ILQ, &ilq_train(&["--config", "{d}/config.toml", "--steps", "10"]), 1, &["gamma = 1", "[0, 1)"], config("gamma = 1.0\n")),
         case(
-            "config OOD next states with stored samples",
+            "config 0 OOD actions",
             ILQ,
             &ilq_train(&["--config", "{d}/config.toml", "--steps", "10"]),
             1,
-            &["ood_next_states = true needs behavior_samples = \"fresh\""],
-            config("ood_next_states = true\n"),
+            &["ood_actions = 0", "expected at least 1 OOD action per state"],
+            config("ood_actions = 0\n"),
         ),
         case(
             "layered configs with a bad value",

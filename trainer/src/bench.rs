@@ -304,16 +304,21 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
     use crate::algos::ilq::{Behavior, BehaviorSamples, FrozenPrecision};
     let cfg = IlqConfig { m_samples, frozen_precision: FrozenPrecision::F32, ..IlqConfig::default() };
     let bf16 = |c: &IlqConfig| IlqConfig { frozen_precision: FrozenPrecision::Bf16, ..c.clone() };
-    let stored = |rng: &mut TrainRng| Behavior::Stored(rng.uniform(&[n, m_samples as i64, a], -1.0, 1.0, device));
+    // Row i's successor is row i + 1, as in an episode.
+    let successor = tch::Tensor::arange_start(1, n + 1, (tch::Kind::Int64, device)).clamp_max(n - 1);
+    let stored =
+        |rng: &mut TrainRng| Behavior::Stored { samples: rng.uniform(&[n, m_samples as i64, a], -1.0, 1.0, device), successor: successor.shallow_clone() };
     let ilq = |cfg: IlqConfig, behavior: Behavior| IlqLearner {
         ilq: Ilq::new(cfg, o, a, device),
         dynamics: Dynamics::new(DynamicsConfig::default(), o, a, device),
         behavior,
         healthy: ilq_sim::EnvKind::Walker2d.healthy(),
     };
-    // The OOD sampling choices the paper leaves open: 10 actions per state (stored behavior
-    // samples), and MCQ's 10 at s and s' with fresh behavior samples.
+    // The OOD sampling choices the paper leaves open: actions at s' too, 10 actions per state
+    // (stored behavior samples), and MCQ's 10 at s and s' with stored and fresh samples.
+    let next = IlqConfig { ood_next_states: true, ..cfg.clone() };
     let ood10 = IlqConfig { ood_actions: 10, ..cfg.clone() };
+    let ood10_next = IlqConfig { ood_next_states: true, ..ood10.clone() };
     let mcq = IlqConfig { ood_actions: 10, ood_next_states: true, behavior_samples: BehaviorSamples::Fresh, ..cfg.clone() };
     let fresh = || Behavior::Fresh(Box::new(DiffusionBehavior::new(DiffusionConfig::default(), o, a, device)));
     // The same steps with their no-grad forward passes in bf16 ("-bf16").
@@ -322,6 +327,8 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
         ("ilq-bf16", Box::new(ilq(bf16(&cfg), stored(&mut rng)))),
         ("ilq-ood10", Box::new(ilq(ood10.clone(), stored(&mut rng)))),
         ("ilq-ood10-bf16", Box::new(ilq(bf16(&ood10), stored(&mut rng)))),
+        ("ilq-next", Box::new(ilq(next, stored(&mut rng)))),
+        ("ilq-ood10-next", Box::new(ilq(ood10_next, stored(&mut rng)))),
         ("ilq-ood10-next-fresh", Box::new(ilq(mcq.clone(), fresh()))),
         ("ilq-ood10-next-fresh-bf16", Box::new(ilq(bf16(&mcq), fresh()))),
         ("bc", Box::new(Bc::new(BcConfig::default(), o, a, device))),

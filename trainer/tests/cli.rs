@@ -194,6 +194,8 @@ fn bench_updates_times_every_algorithm() {
             "ilq-bf16",
             "ilq-ood10",
             "ilq-ood10-bf16",
+            "ilq-next",
+            "ilq-ood10-next",
             "ilq-ood10-next-fresh",
             "ilq-ood10-next-fresh-bf16",
             "bc",

@@ -108,7 +108,8 @@ pub struct IlqConfig {
     /// OOD actions drawn from the policy per state (1; the paper does not say; MCQ draws 10).
     pub ood_actions: usize,
     /// Whether OOD actions are drawn at the batch's next states s' too (false; the paper does
-    /// not say; MCQ does). Needs fresh behavior samples: none are stored for s'.
+    /// not say; MCQ does). Stored behavior samples serve s' from the row that holds it; an s'
+    /// that no dataset row holds (a terminal's, a timeout's) is left out of the OOD term there.
     pub ood_next_states: bool,
     /// Steps of the imagined rollout behind y_img (1: Eq. 14, one step through the dynamics
     /// model and then the target critics). More follows the policy through the model, with SAC's
@@ -188,10 +189,6 @@ impl IlqConfig {
                 self.ood_support_radius.is_none_or(|r| r > 0.0 && r.is_finite()),
                 format!("ood_support_radius = {}: expected a positive number", self.ood_support_radius.unwrap_or_default()),
             ),
-            (
-                !self.ood_next_states || self.behavior_samples == BehaviorSamples::Fresh,
-                "ood_next_states = true needs behavior_samples = \"fresh\": behavior actions are stored for the dataset states only".into(),
-            ),
         ])
     }
 }
@@ -253,8 +250,9 @@ pub fn outside_support(a_oos: &Tensor, behavior: &Tensor, radius: f64) -> Tensor
 }
 
 /// What Eqs. 12-15 give for a minibatch: the in-sample target per row, and per OOD row its
-/// state, action, imagined and limitation values and OOD target, and (with
-/// `ood_support_radius`) whether it lies outside the behavior's support.
+/// state, action, imagined and limitation values and OOD target, (with `ood_support_radius`)
+/// whether it lies outside the behavior's support, and which rows take the OOD target (1) or
+/// are left out of it (0; `None`: all take it).
 pub struct Targets {
     pub y_in: Tensor,
     pub s_ood: Tensor,
@@ -263,23 +261,54 @@ pub struct Targets {
     pub y_lmt: Tensor,
     pub y_ood: Tensor,
     pub outside: Option<Tensor>,
+    pub ood_rows: Option<Tensor>,
 }
 
 /// The behavior actions of Eq. 15, as a run holds them.
 pub enum Behavior {
-    /// `[N, M, act]`: M samples for each dataset state, drawn once.
-    Stored(Tensor),
+    /// M samples for each dataset state, drawn once: `samples` `[N, M, act]`, and `successor`
+    /// `[N]` (int64), the row whose state is row i's next state, or -1 where no row holds it
+    /// (`Transitions::successor_rows`), for the OOD actions at s'.
+    Stored { samples: Tensor, successor: Tensor },
     /// The frozen diffusion model, sampled at every step (boxed: it is far larger than a tensor handle).
     Fresh(Box<DiffusionBehavior>),
 }
 
 impl Behavior {
-    /// `[S, M, act]` for `states` `[S, obs]`, which are the dataset rows `idx` when stored.
-    pub fn actions(&self, states: &Tensor, idx: &Tensor, m: usize, rng: &mut TrainRng) -> Tensor {
+    /// The M behavior actions `[S, M, act]` at the OOD states: the batch `b`'s states (the
+    /// dataset rows `idx`), then with `next` its next states; and where stored samples leave
+    /// some next states without any, `[S]` with 1 for the states that have them and 0 for
+    /// those that do not (their samples are another row's, to be left out).
+    pub fn actions(&self, b: &Batch, idx: &Tensor, next: bool, m: usize, rng: &mut TrainRng) -> (Tensor, Option<Tensor>) {
         match self {
-            Behavior::Stored(t) => t.index_select(0, idx),
-            Behavior::Fresh(d) => d.sample_per_state(states, m, rng),
+            Behavior::Stored { samples, successor } => {
+                let at_s = samples.index_select(0, idx);
+                if !next {
+                    return (at_s, None);
+                }
+                let succ = successor.index_select(0, idx);
+                let at_next = samples.index_select(0, &succ.clamp_min(0));
+                let known = Tensor::cat(&[succ.ones_like(), succ.ge(0).to_kind(Kind::Int64)], 0).to_kind(Kind::Float);
+                (Tensor::cat(&[at_s, at_next], 0), Some(known))
+            }
+            Behavior::Fresh(d) => {
+                let states = if next { Tensor::cat(&[&b.obs, &b.next_obs], 0) } else { b.obs.shallow_clone() };
+                (d.sample_per_state(&states, m, rng), None)
+            }
         }
+    }
+
+    /// One draw from `diffusion` at the batch `b`'s states (and with `next` at its next
+    /// states), stored as rows 0..B (and B..2B, row i's successor B + i), with the batch's own
+    /// rows 0..B as `idx`: the same samples for every computation of targets on that batch.
+    pub fn drawn_once(diffusion: &DiffusionBehavior, b: &Batch, next: bool, m: usize, rng: &mut TrainRng) -> (Behavior, Tensor) {
+        let n = b.obs.size()[0];
+        let device = b.obs.device();
+        let states = if next { Tensor::cat(&[&b.obs, &b.next_obs], 0) } else { b.obs.shallow_clone() };
+        let samples = diffusion.sample_per_state(&states, m, rng);
+        let none = Tensor::full([n], -1, (Kind::Int64, device));
+        let successor = if next { Tensor::cat(&[Tensor::arange_start(n, 2 * n, (Kind::Int64, device)), none], 0) } else { none };
+        (Behavior::Stored { samples, successor }, Tensor::arange(n, (Kind::Int64, device)))
     }
 }
 
@@ -356,16 +385,17 @@ impl Ilq {
             let y_img = steps.iter().rev().fold(q_last, |y, (r_hat, done, logp)| bellman_target(r_hat, done, &y, logp, alpha_v, cfg.gamma));
             // Eq. 15 over the M behavior samples of each state, shared by its OOD actions.
             let m = cfg.m_samples;
-            let behavior = behavior.actions(&states, idx, m, rng);
+            let (behavior, known) = behavior.actions(b, idx, cfg.ood_next_states, m, rng);
+            let per_action = |t: &Tensor| if k > 1 { t.repeat_interleave_self_int(k, 0, None) } else { t.shallow_clone() };
             let obs_m = states.unsqueeze(1).expand([states.size()[0], m as i64, -1], false);
-            let y_lmt = limitation_value(&q(&ac.target.net, &obs_m, &behavior));
-            let y_lmt = if k > 1 { y_lmt.repeat_interleave_self_int(k, 0, None) } else { y_lmt };
+            let y_lmt = per_action(&limitation_value(&q(&ac.target.net, &obs_m, &behavior)));
             let y_ood = ood_target(&y_img, &y_lmt, cfg.delta, cfg.ood_target);
-            let outside = cfg.ood_support_radius.map(|radius| {
-                let behavior = if k > 1 { behavior.repeat_interleave_self_int(k, 0, None) } else { behavior.shallow_clone() };
-                outside_support(&a_oos, &behavior, radius)
-            });
-            Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood, outside }
+            let outside = cfg.ood_support_radius.map(|radius| outside_support(&a_oos, &per_action(&behavior), radius));
+            let ood_rows = match (&outside, known.as_ref().map(per_action)) {
+                (Some(o), Some(k)) => Some(o * k),
+                (o, k) => o.as_ref().map(Tensor::shallow_clone).or(k),
+            };
+            Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood, outside, ood_rows }
         })
     }
 
@@ -383,12 +413,12 @@ impl Ilq {
     ) -> Stats {
         self.schedule(step);
         let alpha = self.alpha();
-        let Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood, outside } = self.targets(b, idx, behavior, dynamics, healthy, self.precision, rng);
+        let Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood, outside, ood_rows } = self.targets(b, idx, behavior, dynamics, healthy, self.precision, rng);
         let (cfg, ac) = (&self.cfg, &mut self.ac);
         // Eq. 11.
         let q_in = q(&ac.critic, &b.obs, &b.act);
         let q_ood = q(&ac.critic, &s_ood, &a_oos);
-        let critic_loss = critic_loss(&q_in, &y_in, &q_ood, &y_ood, outside.as_ref(), cfg.eta);
+        let critic_loss = critic_loss(&q_in, &y_in, &q_ood, &y_ood, ood_rows.as_ref(), cfg.eta);
         ac.critic_opt.backward_step(&critic_loss);
         // Eq. 16.
         let (actor_loss, logp) = ac.actor_step(&b.obs, &alpha, rng);
@@ -627,13 +657,44 @@ mod tests {
         assert!(grid >= 4, "a layer for each task of the grid");
     }
 
+    /// Stored samples serve an OOD state s' from the row that holds it; an s' that no row holds
+    /// takes another row's samples and is left out of the OOD term.
     #[test]
-    fn ood_at_next_states_needs_fresh_behavior_samples() {
-        let e = from_toml("ood_next_states = true").unwrap_err();
-        assert!(e.contains("needs behavior_samples = \"fresh\""), "{e}");
-        let c = from_toml("ood_next_states = true\nbehavior_samples = \"fresh\"\nood_actions = 10").unwrap();
-        assert_eq!((c.ood_actions, c.ood_next_states, c.behavior_samples), (10, true, BehaviorSamples::Fresh));
+    fn stored_samples_at_next_states_are_the_successor_rows() {
+        // 4 rows of 4 samples (the targets' m_samples), row r's 4r..4r + 3.
+        let samples = Tensor::arange(16, (Kind::Float, Device::Cpu)).view([4, 4, 1]);
+        let behavior = Behavior::Stored { samples, successor: Tensor::from_slice(&[1i64, 2, -1, -1]) };
+        let mut rng = TrainRng::new(0);
+        let b = Batch {
+            obs: rng.normal(&[2, 3], Device::Cpu),
+            act: rng.normal(&[2, 1], Device::Cpu),
+            rew: rng.normal(&[2], Device::Cpu),
+            next_obs: rng.normal(&[2, 3], Device::Cpu),
+            done: Tensor::zeros([2], (Kind::Float, Device::Cpu)),
+        };
+        let idx = Tensor::from_slice(&[0i64, 2]);
+        let (at, known) = behavior.actions(&b, &idx, true, 4, &mut rng);
+        // Rows 0 and 2 at s; at s' row 0's successor 1, and row 2's none (row 0's, left out).
+        let rows = |r: &[f32]| r.iter().flat_map(|&r| (0..4).map(move |j| 4.0 * r + j as f32)).collect::<Vec<f32>>();
+        close(&at, &rows(&[0.0, 2.0, 1.0, 0.0]));
+        close(&known.unwrap(), &[1.0, 1.0, 1.0, 0.0]);
+        let (at, known) = behavior.actions(&b, &idx, false, 4, &mut rng);
+        close(&at, &rows(&[0.0, 2.0]));
+        assert!(known.is_none());
+        // Through the targets, with 2 OOD actions per state: the left-out state's two rows.
+        let inputs = TargetInputs { b, idx, behavior, dynamics: tiny_dynamics(3, 1) };
+        let ood_rows = |cfg: IlqConfig| inputs.targets(IlqConfig { ood_next_states: true, ood_actions: 2, ..cfg }, None).ood_rows;
+        close(&ood_rows(IlqConfig::default()).unwrap(), &[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0]);
+        // With the radius, a row takes the target where it is outside the support and held.
+        let t = inputs.targets(IlqConfig { ood_next_states: true, ood_actions: 2, ood_support_radius: Some(0.5), ..Default::default() }, None);
+        let want = t.outside.unwrap() * Tensor::from_slice(&[1.0f32, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0]);
+        close(&t.ood_rows.unwrap(), &Vec::<f32>::try_from(want).unwrap());
         assert!(from_toml("ood_actions = 0").unwrap_err().contains("ood_actions = 0"));
+        assert!(from_toml("ood_next_states = true").unwrap().ood_next_states, "stored samples serve s'");
+    }
+
+    fn tiny_dynamics(o: i64, a: i64) -> Dynamics {
+        Dynamics::new(DynamicsConfig { members: 3, elites: 2, hidden: 8, hidden_layers: 1, ..Default::default() }, o, a, Device::Cpu)
     }
 
     /// What `Ilq::targets` reads: a batch of random transitions from these observations (the
@@ -653,9 +714,9 @@ mod tests {
             let rew = rng.normal(&[n], Device::Cpu);
             let next_obs = next_obs.unwrap_or_else(|| rng.normal(&[n, o], Device::Cpu));
             let b = Batch { obs, act, rew, next_obs, done: Tensor::zeros([n], (Kind::Float, Device::Cpu)) };
-            let behavior = Behavior::Stored(rng.uniform(&[n, 4, a], -1.0, 1.0, Device::Cpu));
-            let dynamics = Dynamics::new(DynamicsConfig { members: 3, elites: 2, hidden: 8, hidden_layers: 1, ..Default::default() }, o, a, Device::Cpu);
-            TargetInputs { b, idx: Tensor::arange(n, (Kind::Int64, Device::Cpu)), behavior, dynamics }
+            let behavior =
+                Behavior::Stored { samples: rng.uniform(&[n, 4, a], -1.0, 1.0, Device::Cpu), successor: Tensor::full([n], -1, (Kind::Int64, Device::Cpu)) };
+            TargetInputs { b, idx: Tensor::arange(n, (Kind::Int64, Device::Cpu)), behavior, dynamics: tiny_dynamics(o, a) }
         }
 
         /// The targets of a fresh 16-unit ILQ with `cfg`'s other fields, the same draws each call.
@@ -699,11 +760,11 @@ mod tests {
         assert!(from_toml("imagination_steps = 0").unwrap_err().contains("imagination_steps = 0"));
     }
 
-    /// MCQ's choices (10 OOD actions at s and s', fresh behavior samples) and the stored
-    /// default both train; the binding fraction is a fraction.
+    /// MCQ's choices (several OOD actions at s and s', fresh or stored behavior samples) and
+    /// the stored default all train; the binding fraction is a fraction.
     #[test]
     fn updates_run_on_a_tiny_batch() {
-        for (k, next, fresh) in [(1, false, false), (3, true, true), (2, false, true)] {
+        for (k, next, fresh) in [(1, false, false), (3, true, true), (2, false, true), (2, true, false)] {
             updates_run(k, next, fresh);
         }
     }
@@ -716,7 +777,7 @@ mod tests {
         let cfg = IlqConfig { hidden: vec![16, 16], m_samples: m, ood_actions, ood_next_states, behavior_samples, ..Default::default() };
         cfg.validate().unwrap();
         let mut ilq = Ilq::new(cfg, o, a, Device::Cpu);
-        let dynamics = Dynamics::new(DynamicsConfig { members: 3, elites: 2, hidden: 8, hidden_layers: 1, ..Default::default() }, o, a, Device::Cpu);
+        let dynamics = tiny_dynamics(o, a);
         let mut rng = TrainRng::new(0);
         let b = Batch {
             obs: rng.normal(&[n, o], Device::Cpu),
@@ -728,7 +789,8 @@ mod tests {
         let behavior = if fresh {
             Behavior::Fresh(Box::new(DiffusionBehavior::new(DiffusionConfig { hidden: 8, ..Default::default() }, o, a, Device::Cpu)))
         } else {
-            Behavior::Stored(rng.uniform(&[n, m as i64, a], -1.0, 1.0, Device::Cpu))
+            let successor = Tensor::arange_start(1, n + 1, (Kind::Int64, Device::Cpu)).clamp_max(n - 1);
+            Behavior::Stored { samples: rng.uniform(&[n, m as i64, a], -1.0, 1.0, Device::Cpu), successor }
         };
         let idx = Tensor::arange(n, (Kind::Int64, Device::Cpu));
         let before = ilq.ac.critic_vars()[0].1.copy();

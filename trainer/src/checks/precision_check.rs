@@ -58,7 +58,7 @@ pub fn check(run_dir: &Path, batches: usize, device: Device) -> anyhow::Result<P
     }
     let cfg = &run.cfg;
     let (ilq, dynamics) = (run.learner(device)?, run.dynamics(device)?);
-    let fresh = Behavior::Fresh(Box::new(run.diffusion(device)?));
+    let diffusion = run.diffusion(device)?;
     let data = DeviceData::new(&run.transitions()?, None, device);
     let healthy = run.origin.env.healthy();
 
@@ -68,9 +68,7 @@ pub fn check(run_dir: &Path, batches: usize, device: Device) -> anyhow::Result<P
         let idx = rng.indices(data.n, cfg.batch_size, device);
         let b = data.batch(&idx);
         // The same f32 behavior samples for both, as a run stores them.
-        let states = if cfg.ood_next_states { Tensor::cat(&[&b.obs, &b.next_obs], 0) } else { b.obs.shallow_clone() };
-        let all = Tensor::arange(states.size()[0], (Kind::Int64, device));
-        let stored = Behavior::Stored(frozen(Precision::F32, || fresh.actions(&states, &all, cfg.m_samples, &mut rng)));
+        let (stored, all) = frozen(Precision::F32, || Behavior::drawn_once(&diffusion, &b, cfg.ood_next_states, cfg.m_samples, &mut rng));
         let draws = rng.state();
         let at = |p: Precision| -> Targets {
             let mut r = TrainRng::from_state(&draws).expect("a state it just gave");

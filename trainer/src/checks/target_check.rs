@@ -13,6 +13,7 @@ use crate::algos::actor_critic::q;
 use crate::algos::ilq::{Behavior, img_binds};
 use crate::algos::ilq_run::IlqRunDir;
 use crate::algos::nets::Precision;
+use crate::data::dataset::Transitions;
 use crate::data::device_data::DeviceData;
 use crate::rng::{Stream, TrainRng};
 
@@ -42,11 +43,11 @@ pub struct TargetCheck {
     pub others: RowMeans,
 }
 
-/// The rows of `obs` (row-major, `o` wide) that start an episode: the first, and every row whose
-/// observation is not its predecessor's successor.
-pub fn episode_starts(obs: &[f32], next_obs: &[f32], o: usize) -> Vec<usize> {
-    let n = obs.len() / o;
-    (0..n).filter(|&i| i == 0 || next_obs[(i - 1) * o..i * o] != obs[i * o..(i + 1) * o]).collect()
+/// The rows that start an episode: the first, and every row that is not its predecessor's
+/// successor.
+pub fn episode_starts(t: &Transitions) -> Vec<usize> {
+    let successor = t.successor_rows();
+    (0..t.len()).filter(|&i| i == 0 || successor[i - 1] != i as i64).collect()
 }
 
 /// Measures the run in `run_dir` (its latest checkpoint, fresh behavior samples from its
@@ -55,9 +56,9 @@ pub fn check(run_dir: &Path, device: Device) -> anyhow::Result<TargetCheck> {
     let run = IlqRunDir::open(run_dir, "targets")?;
     let cfg = run.cfg.clone();
     let (ilq, dynamics) = (run.learner(device)?, run.dynamics(device)?);
-    let diffusion = Behavior::Fresh(Box::new(run.diffusion(device)?));
+    let diffusion = run.diffusion(device)?;
     let t = run.transitions()?;
-    let starts = episode_starts(&t.obs, &t.next_obs, t.obs_dim);
+    let starts = episode_starts(&t);
     // Half a stride in: fixed-length episodes (halfcheetah's) would put every multiple of the
     // stride on a start.
     let stride = (t.len() / starts.len().max(1)).max(1);
@@ -69,9 +70,7 @@ pub fn check(run_dir: &Path, device: Device) -> anyhow::Result<TargetCheck> {
     let mut means = |rows: &[usize]| -> RowMeans {
         let idx = Tensor::from_slice(&rows.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(device);
         let b = data.batch(&idx);
-        let states = if cfg.ood_next_states { Tensor::cat(&[&b.obs, &b.next_obs], 0) } else { b.obs.shallow_clone() };
-        let all = Tensor::arange(states.size()[0], (Kind::Int64, device));
-        let stored = Behavior::Stored(tch::no_grad(|| diffusion.actions(&states, &all, cfg.m_samples, &mut rng)));
+        let (stored, all) = tch::no_grad(|| Behavior::drawn_once(&diffusion, &b, cfg.ood_next_states, cfg.m_samples, &mut rng));
         let tg = ilq.targets(&b, &all, &stored, &dynamics, healthy, Precision::F32, &mut rng);
         let mean = |x: &Tensor| x.to_kind(Kind::Double).mean(Kind::Double).double_value(&[]);
         let q_min = |s: &Tensor, a: &Tensor| tch::no_grad(|| q(&ilq.ac.critic, s, a).amin(&[0i64][..], false));
@@ -97,9 +96,20 @@ mod tests {
 
     #[test]
     fn a_start_is_a_row_that_does_not_continue_its_predecessor() {
-        // Rows 0-2 one episode (each next_obs is the next row's obs), row 3 a reset, row 4 goes on.
-        let obs = [0.0, 1.0, 2.0, 9.0, 10.0];
-        let next = [1.0, 2.0, 3.0, 10.0, 11.0];
-        assert_eq!(episode_starts(&obs, &next, 1), [0, 3]);
+        // Rows 0-2 one episode (each next_obs is the next row's obs) cut by a dropped timeout,
+        // rows 3-4 one that ends in a terminal whose next_obs is the next row's (a file without
+        // next_observations: the reset), row 5 the last.
+        let t = Transitions {
+            obs_dim: 1,
+            act_dim: 1,
+            obs: vec![0.0, 1.0, 2.0, 9.0, 10.0, 11.0],
+            next_obs: vec![1.0, 2.0, 3.0, 10.0, 11.0, 12.0],
+            done: vec![0.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+            act: vec![0.0; 6],
+            rew: vec![0.0; 6],
+            ..Default::default()
+        };
+        assert_eq!(t.successor_rows(), [1, 2, -1, 4, -1, -1]);
+        assert_eq!(episode_starts(&t), [0, 3, 5]);
     }
 }

@@ -87,6 +87,22 @@ impl Transitions {
         self.rew.is_empty()
     }
 
+    /// For each row, the row whose state is its successor (the next row, where its `obs` equals
+    /// this row's `next_obs`), or -1 where none is: terminal rows (whose next row, without
+    /// `next_observations`, is a reset), the rows before a dropped timeout, the last row.
+    pub fn successor_rows(&self) -> Vec<i64> {
+        let o = self.obs_dim;
+        (0..self.len())
+            .map(|i| {
+                if i + 1 < self.len() && self.done[i] == 0.0 && self.next_obs[i * o..(i + 1) * o] == self.obs[(i + 1) * o..(i + 2) * o] {
+                    i as i64 + 1
+                } else {
+                    -1
+                }
+            })
+            .collect()
+    }
+
     /// The rows a model of the dynamics may learn from: all of them when terminal rows carry
     /// their true successor, else all but the terminal rows (as MOPO's loaders do). A terminal
     /// row's next row is a reset: learnt as a successor, it teaches the model that a falling

@@ -112,7 +112,8 @@ pub fn pretrain(
         eprintln!("reusing the behavior samples in {}", dir.display());
         seconds.diffusion = recorded_seconds(&dir.join("diffusion.safetensors"))?;
         seconds.behavior_samples = t.metadata.get(WALL_SECONDS).and_then(|w| w.parse().ok());
-        return Ok((dynamics, Behavior::Stored(t.get("samples", &[data.n as i64, cfg.m_samples as i64, a])?.to_device(req.device)), seconds));
+        let samples = t.get("samples", &[data.n as i64, cfg.m_samples as i64, a])?.to_device(req.device);
+        return Ok((dynamics, Behavior::Stored { samples, successor: successor(transitions, req.device) }, seconds));
     }
     tch::manual_seed(Stream::DiffusionInit.seed(req.seed) as i64);
     let mut diffusion = DiffusionBehavior::new(cfg.diffusion.clone(), o, a, req.device);
@@ -140,7 +141,11 @@ pub fn pretrain(
     crate::atomic::write_json(&dir.join("behavior_samples.key.json"), &samples_key)?;
     stages.share(&stage_cache::SAMPLES, &samples_key);
     seconds.behavior_samples = Some(wall);
-    Ok((dynamics, Behavior::Stored(samples), seconds))
+    Ok((dynamics, Behavior::Stored { samples, successor: successor(transitions, req.device) }, seconds))
+}
+
+fn successor(transitions: &Transitions, device: Device) -> tch::Tensor {
+    tch::Tensor::from_slice(&transitions.successor_rows()).to_device(device)
 }
 
 /// The metadata key of a pre-trained stage's training time in its safetensors file.
