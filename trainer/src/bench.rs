@@ -304,7 +304,7 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
     use crate::algos::ilq::{Behavior, BehaviorSamples, FrozenPrecision};
     let cfg = IlqConfig { m_samples, frozen_precision: FrozenPrecision::F32, ..IlqConfig::default() };
     let bf16 = |c: &IlqConfig| IlqConfig { frozen_precision: FrozenPrecision::Bf16, ..c.clone() };
-    // Row i's successor is row i + 1, as in an episode.
+    // Row i's successor is row i + 1, as in an episode (the last row's, itself).
     let successor = tch::Tensor::arange_start(1, n + 1, (tch::Kind::Int64, device)).clamp_max(n - 1);
     let stored =
         |rng: &mut TrainRng| Behavior::Stored { samples: rng.uniform(&[n, m_samples as i64, a], -1.0, 1.0, device), successor: successor.shallow_clone() };

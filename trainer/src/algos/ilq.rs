@@ -275,11 +275,11 @@ pub enum Behavior {
 }
 
 impl Behavior {
-    /// The M behavior actions `[S, M, act]` at the OOD states: the batch `b`'s states (the
-    /// dataset rows `idx`), then with `next` its next states; and where stored samples leave
-    /// some next states without any, `[S]` with 1 for the states that have them and 0 for
-    /// those that do not (their samples are another row's, to be left out).
-    pub fn actions(&self, b: &Batch, idx: &Tensor, next: bool, m: usize, rng: &mut TrainRng) -> (Tensor, Option<Tensor>) {
+    /// The M behavior actions `[S, M, act]` at the OOD states `states` (`ood_states`: the
+    /// states of the dataset rows `idx`, then with `next` their next states); and where stored
+    /// samples leave some next states without any, `[S]` with 1 for the states that have them
+    /// and 0 for those that do not (their samples are another row's, to be left out).
+    pub fn actions(&self, states: &Tensor, idx: &Tensor, next: bool, m: usize, rng: &mut TrainRng) -> (Tensor, Option<Tensor>) {
         match self {
             Behavior::Stored { samples, successor } => {
                 let at_s = samples.index_select(0, idx);
@@ -291,10 +291,7 @@ impl Behavior {
                 let known = Tensor::cat(&[succ.ones_like(), succ.ge(0).to_kind(Kind::Int64)], 0).to_kind(Kind::Float);
                 (Tensor::cat(&[at_s, at_next], 0), Some(known))
             }
-            Behavior::Fresh(d) => {
-                let states = if next { Tensor::cat(&[&b.obs, &b.next_obs], 0) } else { b.obs.shallow_clone() };
-                (d.sample_per_state(&states, m, rng), None)
-            }
+            Behavior::Fresh(d) => (d.sample_per_state(states, m, rng), None),
         }
     }
 
@@ -304,12 +301,16 @@ impl Behavior {
     pub fn drawn_once(diffusion: &DiffusionBehavior, b: &Batch, next: bool, m: usize, rng: &mut TrainRng) -> (Behavior, Tensor) {
         let n = b.obs.size()[0];
         let device = b.obs.device();
-        let states = if next { Tensor::cat(&[&b.obs, &b.next_obs], 0) } else { b.obs.shallow_clone() };
-        let samples = diffusion.sample_per_state(&states, m, rng);
+        let samples = diffusion.sample_per_state(&ood_states(b, next), m, rng);
         let none = Tensor::full([n], -1, (Kind::Int64, device));
         let successor = if next { Tensor::cat(&[Tensor::arange_start(n, 2 * n, (Kind::Int64, device)), none], 0) } else { none };
         (Behavior::Stored { samples, successor }, Tensor::arange(n, (Kind::Int64, device)))
     }
+}
+
+/// The states that OOD actions are drawn at: the batch's, then with `next` its next states.
+pub fn ood_states(b: &Batch, next: bool) -> Tensor {
+    if next { Tensor::cat(&[&b.obs, &b.next_obs], 0) } else { b.obs.shallow_clone() }
 }
 
 pub struct Ilq {
@@ -364,7 +365,7 @@ impl Ilq {
             let q2 = q(&ac.target.net, &b.next_obs, &a2).amin(&[0i64][..], false);
             let y_in = bellman_target(&b.rew, &b.done, &q2, &logp2, alpha_v, cfg.gamma);
             // OOD actions from the current policy: ood_actions per state, at s (and s').
-            let states = if cfg.ood_next_states { Tensor::cat(&[&b.obs, &b.next_obs], 0) } else { b.obs.shallow_clone() };
+            let states = ood_states(b, cfg.ood_next_states);
             let k = cfg.ood_actions as i64;
             let s_ood = if k > 1 { states.repeat_interleave_self_int(k, 0, None) } else { states.shallow_clone() };
             let rows = s_ood.size()[0];
@@ -385,7 +386,7 @@ impl Ilq {
             let y_img = steps.iter().rev().fold(q_last, |y, (r_hat, done, logp)| bellman_target(r_hat, done, &y, logp, alpha_v, cfg.gamma));
             // Eq. 15 over the M behavior samples of each state, shared by its OOD actions.
             let m = cfg.m_samples;
-            let (behavior, known) = behavior.actions(b, idx, cfg.ood_next_states, m, rng);
+            let (behavior, known) = behavior.actions(&states, idx, cfg.ood_next_states, m, rng);
             let per_action = |t: &Tensor| if k > 1 { t.repeat_interleave_self_int(k, 0, None) } else { t.shallow_clone() };
             let obs_m = states.unsqueeze(1).expand([states.size()[0], m as i64, -1], false);
             let y_lmt = per_action(&limitation_value(&q(&ac.target.net, &obs_m, &behavior)));
@@ -673,12 +674,12 @@ mod tests {
             done: Tensor::zeros([2], (Kind::Float, Device::Cpu)),
         };
         let idx = Tensor::from_slice(&[0i64, 2]);
-        let (at, known) = behavior.actions(&b, &idx, true, 4, &mut rng);
+        let (at, known) = behavior.actions(&ood_states(&b, true), &idx, true, 4, &mut rng);
         // Rows 0 and 2 at s; at s' row 0's successor 1, and row 2's none (row 0's, left out).
         let rows = |r: &[f32]| r.iter().flat_map(|&r| (0..4).map(move |j| 4.0 * r + j as f32)).collect::<Vec<f32>>();
         close(&at, &rows(&[0.0, 2.0, 1.0, 0.0]));
         close(&known.unwrap(), &[1.0, 1.0, 1.0, 0.0]);
-        let (at, known) = behavior.actions(&b, &idx, false, 4, &mut rng);
+        let (at, known) = behavior.actions(&ood_states(&b, false), &idx, false, 4, &mut rng);
         close(&at, &rows(&[0.0, 2.0]));
         assert!(known.is_none());
         // Through the targets, with 2 OOD actions per state: the left-out state's two rows.
