@@ -4,8 +4,16 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-fn ilq(args: &[&str]) -> Output {
+fn ilq<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_ilq")).args(args).output().unwrap()
+}
+
+/// `ilq ARGS`, which must succeed.
+fn ilq_ok<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Output {
+    let out = ilq(args);
+    let shown: Vec<_> = args.iter().map(|a| a.as_ref().to_string_lossy()).collect();
+    assert!(out.status.success(), "ilq {}: {}", shown.join(" "), String::from_utf8_lossy(&out.stderr));
+    out
 }
 
 /// An empty folder of this test process under the temp dir.
@@ -37,6 +45,26 @@ fn same_stage(a: &std::path::Path, b: &std::path::Path, file: &str, after: &str)
     assert_eq!(meta(a), meta(b), "{file} {after}");
 }
 
+/// Runs `ilq ARGS` to a successful end; returns how long it took.
+fn run_to_end(args: &[String]) -> std::time::Duration {
+    let t0 = std::time::Instant::now();
+    ilq_ok(args);
+    t0.elapsed()
+}
+
+/// Starts `ilq ARGS` once per delay and SIGKILLs it after that delay (`after_kill` sees each
+/// delay once the process is gone), then runs it once more to a successful end.
+fn killed_then_finished(args: &[String], delays: impl IntoIterator<Item = std::time::Duration>, mut after_kill: impl FnMut(std::time::Duration)) {
+    for delay in delays {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args).stderr(std::process::Stdio::null()).spawn().unwrap();
+        std::thread::sleep(delay);
+        let _ = child.kill();
+        let _ = child.wait();
+        after_kill(delay);
+    }
+    run_to_end(args);
+}
+
 fn assert_refused(args: &[&str], expected: &str) {
     let out = ilq(args);
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -63,8 +91,7 @@ fn collect_random_then_dataset_info() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains(&format!("note: --out {}: created the missing folder {}", file.display(), dir.join("new").display())), "{stderr}");
-    let out = ilq(&["dataset", "info", file.to_str().unwrap(), "--json"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = ilq_ok(&["dataset", "info", file.to_str().unwrap(), "--json"]);
     let stdout = String::from_utf8_lossy(&out.stdout);
     let v: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
     assert_eq!(v["env"], "walker2d", "from metadata/env: walker2d and halfcheetah share dimensions");
@@ -98,8 +125,7 @@ fn collect_random_then_dataset_info() {
     }
     assert!(v["episodes"].as_u64().unwrap() > 10);
     // The same file as a row of results/datasets.md's table.
-    let out = ilq(&["dataset", "table", file.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = ilq_ok(&["dataset", "table", file.to_str().unwrap()]);
     let table = String::from_utf8_lossy(&out.stdout);
     let row = table.lines().nth(2).unwrap_or_default();
     let transitions = v["transitions"].as_u64().unwrap();
@@ -137,8 +163,7 @@ fn collect_random_then_dataset_info() {
     let data = ilq_trainer::data::dataset::D4rlData::read(&file, None).unwrap();
     let data_row = format!("0,0,{}{rest}", data.observations[17 * 10..17 * 11].iter().map(|&x| f64::from(x).to_string()).collect::<Vec<_>>().join(","));
     std::fs::write(&trace, format!("{}\n{data_row}\n{}\n", header.join(","), row(1, 1e6))).unwrap();
-    let out = ilq(&["dataset", "coverage", file.to_str().unwrap(), "--trace", trace.to_str().unwrap(), "--quantile", "0.0001", "--json"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = ilq_ok(&["dataset", "coverage", file.to_str().unwrap(), "--trace", trace.to_str().unwrap(), "--quantile", "0.0001", "--json"]);
     let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
     assert_eq!((v["steps"].as_u64(), v["outside_any"].as_f64()), (Some(2), Some(0.5)), "{v}");
     assert_eq!(v["first_outside"], serde_json::json!([1]));
@@ -183,8 +208,7 @@ fn bad_arguments_are_refused_clearly() {
 /// `ilq bench --updates` times one step of everything results/updates.md compares.
 #[test]
 fn bench_updates_times_every_algorithm() {
-    let out = ilq(&["--threads", "1", "bench", "--updates", "--rounds", "1", "--calls", "1", "--json"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = ilq_ok(&["--threads", "1", "bench", "--updates", "--rounds", "1", "--calls", "1", "--json"]);
     let rows: Vec<serde_json::Value> = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
     let names: Vec<&str> = rows.iter().map(|r| r["algorithm"].as_str().unwrap()).collect();
     assert_eq!(
@@ -221,8 +245,7 @@ fn bench_updates_times_every_algorithm() {
 #[test]
 fn bench_policy_times_every_backend_and_batch_and_the_runtime_allocates_nothing() {
     let policy = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/ilq/hopper-medium");
-    let out = ilq(&["--threads", "1", "bench", "--policy", policy.to_str().unwrap(), "--rounds", "1", "--calls", "20", "--json"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = ilq_ok(&["--threads", "1", "bench", "--policy", policy.to_str().unwrap(), "--rounds", "1", "--calls", "20", "--json"]);
     let rows: Vec<serde_json::Value> = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
     let kernels = ilq_core::Kernel::ALL.iter().filter(|k| k.is_supported()).count();
     for batch in [1, 8, 32, 256] {
@@ -257,8 +280,7 @@ fn bench_policy_times_a_quantized_export() {
     let policy = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/hopper-medium.safetensors");
     for weights in ["bf16", "int8"] {
         let prefix = dir.path().join(weights);
-        let out = ilq(&["export", "--policy", policy.to_str().unwrap(), "--out", prefix.to_str().unwrap(), "--weights", weights]);
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        ilq_ok(&["export", "--policy", policy.to_str().unwrap(), "--out", prefix.to_str().unwrap(), "--weights", weights]);
         let out = ilq(&["--threads", "1", "bench", "--policy", prefix.to_str().unwrap(), "--rounds", "1", "--calls", "10", "--json"]);
         assert!(out.status.success(), "{weights}: {}", String::from_utf8_lossy(&out.stderr));
         let rows: Vec<serde_json::Value> = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
@@ -313,8 +335,7 @@ fn a_write_error_at_a_checkpoint_names_the_file_and_keeps_the_last_checkpoint() 
     let guard = fresh_dir("fault");
     let dir = guard.path();
     let data = dir.join("hopper-random-v2.hdf5");
-    let out = ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "2000", "--seed", "3", "--out", data.to_str().unwrap(), "--quiet"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    ilq_ok(&["collect", "--env", "hopper", "--level", "random", "--transitions", "2000", "--seed", "3", "--out", data.to_str().unwrap(), "--quiet"]);
     let config = dir.join("bc.toml");
     std::fs::write(&config, "[run]\neval_every = 100\neval_episodes = 1\n").unwrap();
     let run = dir.join("run");
@@ -370,25 +391,19 @@ fn a_collect_killed_at_any_point_then_rerun_writes_the_same_file() {
             .map(String::from)
     };
     let straight = dir.join("straight.hdf5");
-    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&straight)).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    run_to_end(&args(&straight));
     let want = ilq_trainer::pretrain::stage_cache::sha256_file(&straight).unwrap();
     let killed = dir.join("killed.hdf5");
-    for ms in [150, 600, 1500] {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).spawn().unwrap();
-        std::thread::sleep(std::time::Duration::from_millis(ms));
-        let _ = child.kill();
-        let _ = child.wait();
+    let delays = [150, 600, 1500].map(std::time::Duration::from_millis);
+    killed_then_finished(&args(&killed), delays, |delay| {
         if killed.exists() {
             assert_eq!(
                 ilq_trainer::pretrain::stage_cache::sha256_file(&killed).unwrap(),
                 want,
-                "killed after {ms} ms: a file under the final name is the whole file"
+                "killed after {delay:?}: a file under the final name is the whole file"
             );
         }
-    }
-    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    });
     assert_eq!(ilq_trainer::pretrain::stage_cache::sha256_file(&killed).unwrap(), want);
 }
 
@@ -401,8 +416,7 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
     let guard = fresh_dir("kill-pretrain");
     let dir = guard.path();
     let data = dir.join("data.hdf5");
-    let out = ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "4000", "--seed", "3", "--out", data.to_str().unwrap(), "--quiet"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    ilq_ok(&["collect", "--env", "hopper", "--level", "random", "--transitions", "4000", "--seed", "3", "--out", data.to_str().unwrap(), "--quiet"]);
     let config = dir.join("config.toml");
     std::fs::write(&config, "hidden = [32, 32]\nm_samples = 4\n[run]\nsteps = 200\neval_every = 100\neval_episodes = 1\n[dynamics]\nhidden = 32\nmax_epochs = 6\n[diffusion]\nhidden = 32\ntrain_steps = 1500\n").unwrap();
     let args = |run: &std::path::Path| {
@@ -428,10 +442,7 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
         .map(String::from)
     };
     let straight = dir.join("straight");
-    let t0 = std::time::Instant::now();
-    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&straight)).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let whole = t0.elapsed();
+    let whole = run_to_end(&args(&straight));
     let killed = dir.join("killed");
     // The stage a kill lands in, from the files the run had finished by then.
     let stage = |run: &std::path::Path| {
@@ -444,17 +455,9 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
         }
     };
     let mut stages = Vec::new();
-    for frac in [0.1, 0.3, 0.5, 0.7] {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).stderr(std::process::Stdio::null()).spawn().unwrap();
-        std::thread::sleep(whole.mul_f64(frac));
-        let _ = child.kill();
-        let _ = child.wait();
-        stages.push(stage(&killed));
-    }
+    killed_then_finished(&args(&killed), [0.1, 0.3, 0.5, 0.7].map(|f| whole.mul_f64(f)), |_| stages.push(stage(&killed)));
     eprintln!("kills landed in {stages:?}");
     assert!(stages.contains(&"dynamics") && stages.contains(&"diffusion"), "kills landed in {stages:?}: the pre-training stages must be hit");
-    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let hash = |run: &std::path::Path, f: &str| {
         ilq_trainer::pretrain::stage_cache::sha256_file(&run.join(f)).unwrap_or_else(|e| panic!("{}: {e}", run.join(f).display()))
     };
@@ -479,8 +482,7 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
     assert_eq!(out.status.code(), Some(143), "{stderr}");
     assert!(stderr.contains("stopped by SIGTERM in the"), "a pre-training stage: {stderr}");
     eprintln!("{}", stderr.lines().find(|l| l.contains("SIGTERM")).unwrap_or_default());
-    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&termed)).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    run_to_end(&args(&termed));
     assert_eq!(hash(&termed, "pretrained/dynamics.safetensors"), hash(&straight, "pretrained/dynamics.safetensors"), "after SIGTERM");
     same_stage(&termed, &straight, "pretrained/diffusion.safetensors", "after SIGTERM");
     same_tensors(&termed, &straight, "state.safetensors", "after SIGTERM");
@@ -515,19 +517,9 @@ fn behavior_training_killed_then_rerun_ends_as_an_uninterrupted_run() {
         .map(String::from)
     };
     let straight = dir.join("straight");
-    let t0 = std::time::Instant::now();
-    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&straight)).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let whole = t0.elapsed();
+    let whole = run_to_end(&args(&straight));
     let killed = dir.join("killed");
-    for frac in [0.2, 0.45, 0.7] {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).stderr(std::process::Stdio::null()).spawn().unwrap();
-        std::thread::sleep(whole.mul_f64(frac));
-        let _ = child.kill();
-        let _ = child.wait();
-    }
-    let out = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&killed)).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    killed_then_finished(&args(&killed), [0.2, 0.45, 0.7].map(|f| whole.mul_f64(f)), |_| ());
     for f in ["actor-0000200.safetensors", "actor-0000400.safetensors", "actor-0000600.safetensors", "state.safetensors"] {
         same_tensors(&killed, &straight, f, "after the kills");
     }
@@ -543,7 +535,7 @@ fn a_sweep_cell_stopped_by_slurm_is_requeued_and_resumes() {
     let guard = fresh_dir("sweep");
     let dir = guard.path();
     let data = dir.join("data");
-    let out = ilq(&[
+    ilq_ok(&[
         "collect",
         "--env",
         "hopper",
@@ -557,7 +549,6 @@ fn a_sweep_cell_stopped_by_slurm_is_requeued_and_resumes() {
         data.join("hopper-random-v2.hdf5").to_str().unwrap(),
         "--quiet",
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     std::fs::write(dir.join("bc.toml"), "hidden = [32, 32]\nbatch_size = 64\n[run]\neval_every = 1000\neval_episodes = 1\n").unwrap();
     let grid = dir.join("grid.toml");
     std::fs::write(
@@ -570,8 +561,7 @@ fn a_sweep_cell_stopped_by_slurm_is_requeued_and_resumes() {
     )
     .unwrap();
     let sweep = dir.join("sweep");
-    let out = ilq(&["sweep", "--grid", grid.to_str().unwrap(), "--out", sweep.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = ilq_ok(&["sweep", "--grid", grid.to_str().unwrap(), "--out", sweep.to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&out.stdout).contains("1 cells (1 tasks x 1 algorithms x 1 seeds)"));
     let status = || String::from_utf8_lossy(&ilq(&["sweep", "status", sweep.to_str().unwrap()]).stdout).into_owned();
     assert!(status().contains("0 hopper-random bc seed 4: pending"), "{}", status());
@@ -622,14 +612,12 @@ fn check_runs_tells_a_runs_data_from_another_file() {
     let dir = guard.path();
     let (ours, other) = (dir.join("ours.hdf5"), dir.join("other.hdf5"));
     for (file, seed) in [(&ours, "1"), (&other, "2")] {
-        let out =
-            ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "3000", "--seed", seed, "--out", file.to_str().unwrap(), "--quiet"]);
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        ilq_ok(&["collect", "--env", "hopper", "--level", "random", "--transitions", "3000", "--seed", seed, "--out", file.to_str().unwrap(), "--quiet"]);
     }
     let config = dir.join("bc.toml");
     std::fs::write(&config, "hidden = [32, 32]\nbatch_size = 64\n[run]\neval_every = 200\neval_episodes = 1\n").unwrap();
     let run = dir.join("bc");
-    let out = ilq(&[
+    ilq_ok(&[
         "--threads",
         "1",
         "train",
@@ -647,7 +635,6 @@ fn check_runs_tells_a_runs_data_from_another_file() {
         run.to_str().unwrap(),
         "--quiet",
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let check = |file: &std::path::Path| {
         let out = ilq(&["dataset", "check-runs", file.to_str().unwrap(), run.to_str().unwrap()]);
         let line: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
@@ -677,8 +664,7 @@ fn a_maze_dataset_is_collected_trained_on_and_drawn() {
     let guard = fresh_dir("maze");
     let dir = guard.path();
     let data = dir.join("maze2d-umaze-v1.hdf5");
-    let out = ilq(&["collect", "--env", "maze2d-umaze", "--level", "noisy", "--transitions", "20000", "--out", data.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    ilq_ok(&["collect", "--env", "maze2d-umaze", "--level", "noisy", "--transitions", "20000", "--out", data.to_str().unwrap()]);
     let d = ilq_trainer::data::dataset::D4rlData::read(&data, Some("maze2d-umaze".parse().unwrap())).unwrap();
     assert_eq!((d.len(), d.obs_dim, d.act_dim), (20_000, 4, 2));
     assert!(d.terminals.iter().all(|&t| !t));
@@ -691,7 +677,7 @@ fn a_maze_dataset_is_collected_trained_on_and_drawn() {
     let run = dir.join("bc");
     let config = dir.join("bc.toml");
     std::fs::write(&config, "[run]\nsteps = 300\neval_every = 300\neval_episodes = 2\n").unwrap();
-    let out = ilq(&[
+    ilq_ok(&[
         "train",
         "--algo",
         "bc",
@@ -705,13 +691,12 @@ fn a_maze_dataset_is_collected_trained_on_and_drawn() {
         run.to_str().unwrap(),
         "--quiet",
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["env"], "maze2d-umaze");
 
     let svg = dir.join("umaze.svg");
     let policy = run.join("policy");
-    let out = ilq(&[
+    ilq_ok(&[
         "maze-plot",
         "--env",
         "maze2d-umaze",
@@ -724,7 +709,6 @@ fn a_maze_dataset_is_collected_trained_on_and_drawn() {
         "--out",
         svg.to_str().unwrap(),
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = std::fs::read_to_string(&svg).unwrap();
     // umaze's 18 wall cells, the background, coverage squares; one line per episode.
     assert!(text.matches("<rect").count() > 18 + 1 + 50, "walls and coverage");
@@ -743,8 +727,7 @@ fn publish_copies_a_finished_run_names_it_and_refuses_an_unfinished_one() {
     let guard = fresh_dir("publish");
     let dir = guard.path();
     let data = dir.join("hopper-random-v2.hdf5");
-    let out = ilq(&["collect", "--env", "hopper", "--level", "random", "--transitions", "3000", "--out", data.to_str().unwrap(), "--quiet"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    ilq_ok(&["collect", "--env", "hopper", "--level", "random", "--transitions", "3000", "--out", data.to_str().unwrap(), "--quiet"]);
     let config = dir.join("bc.toml");
     std::fs::write(&config, "hidden = [32, 32]\nbatch_size = 64\n[run]\neval_every = 200\neval_episodes = 2\n").unwrap();
     let run = dir.join("bc");
@@ -753,8 +736,7 @@ fn publish_copies_a_finished_run_names_it_and_refuses_an_unfinished_one() {
         let mut args =
             vec!["--threads", "1", "train", "--algo", "bc", "--dataset", data_arg, "--env", "hopper", "--config", config_arg, "--out", run_arg, "--quiet"];
         args.extend(budget);
-        let out = ilq(&args);
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        ilq_ok(&args);
     };
     let (models, table) = (dir.join("models"), dir.join("bc.md"));
     let paper = concat!(env!("CARGO_MANIFEST_DIR"), "/../results/paper-scores.toml");
@@ -800,7 +782,7 @@ fn an_int8_export_calibrated_on_its_data_moves_the_actions_less() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let (f32_policy, data) = (root.join("models/hopper-medium.safetensors"), dir.join("hopper-medium.hdf5"));
     let behavior = root.join("models/behavior/hopper");
-    let out = ilq(&[
+    ilq_ok(&[
         "collect",
         "--env",
         "hopper",
@@ -814,7 +796,6 @@ fn an_int8_export_calibrated_on_its_data_moves_the_actions_less() {
         data.to_str().unwrap(),
         "--quiet",
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let export = |name: &str, extra: &[&str]| {
         let prefix = dir.join(name);
         let mut args = vec!["export", "--policy", f32_policy.to_str().unwrap(), "--out", prefix.to_str().unwrap(), "--weights", "int8"];
@@ -844,8 +825,7 @@ fn an_int8_export_calibrated_on_its_data_moves_the_actions_less() {
 
     let codes = |file: &Path| ilq_trainer::export::ExportedPolicy::read(file).unwrap().stored.unwrap();
     let again = dir.join("again");
-    let out = ilq(&["export", "--policy", gptq.to_str().unwrap(), "--out", again.to_str().unwrap(), "--weights", "int8"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    ilq_ok(&["export", "--policy", gptq.to_str().unwrap(), "--out", again.to_str().unwrap(), "--weights", "int8"]);
     assert!(codes(&again.with_extension("safetensors")) == codes(&gptq), "a re-export of the calibrated file changed its codes");
 
     assert_refused(

@@ -20,6 +20,20 @@ pub fn ignore_sigxfsz() {
     }
 }
 
+/// The body of a tool's `main`: the dispositions above, then `run`; an error is printed as
+/// `NAME: error: ...` with its causes, and exits 1.
+pub fn tool_main(name: &str, run: impl FnOnce() -> anyhow::Result<()>) -> std::process::ExitCode {
+    restore_default_sigpipe();
+    ignore_sigxfsz();
+    match run() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("{name}: error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
 static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 extern "C" fn request_stop(_: libc::c_int) {

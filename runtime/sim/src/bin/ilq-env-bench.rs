@@ -49,12 +49,5 @@ fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn main() -> ExitCode {
-    ilq_sim::signals::restore_default_sigpipe();
-    match run(Args::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("ilq-env-bench: error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    ilq_sim::signals::tool_main("ilq-env-bench", || run(Args::parse()))
 }

@@ -181,13 +181,5 @@ fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn main() -> ExitCode {
-    ilq_sim::signals::restore_default_sigpipe();
-    ilq_sim::signals::ignore_sigxfsz();
-    match run(Args::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("ilq-eval: error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    ilq_sim::signals::tool_main("ilq-eval", || run(Args::parse()))
 }
