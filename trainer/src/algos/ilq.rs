@@ -124,6 +124,10 @@ pub struct IlqConfig {
     /// and is left out of Eq. 11's OOD term, as the ILB operator (Eq. 8) gives the OOD target only
     /// where beta(a|s) = 0. A deviation to test (results/ilq-diagnosis.md, session 18).
     pub ood_support_radius: Option<f64>,
+    /// Whether Eq. 11's OOD term counts only the OOD values above their target (false: the
+    /// paper's squared error both ways). MCQ's code zeroes the error where Q(s, a_oos) <= y_ood,
+    /// so the term pushes OOD values down and never pulls them up. A deviation to test.
+    pub ood_hinge: bool,
     /// The precision of the no-grad forward passes (auto: bf16 on CPUs with AVX512-BF16).
     pub frozen_precision: FrozenPrecision,
     /// Cosine learning-rate schedule (the paper: Adroit only).
@@ -161,6 +165,7 @@ impl Default for IlqConfig {
             imagination_steps: 1,
             behavior_samples: BehaviorSamples::Stored,
             ood_support_radius: None,
+            ood_hinge: false,
             frozen_precision: FrozenPrecision::Auto,
             cosine_schedule: false,
             critic_layer_norm: false,
@@ -233,12 +238,16 @@ pub fn ood_target(y_img: &Tensor, y_lmt: &Tensor, delta: f64, which: OodTarget) 
 
 /// Eq. 11 for each of the twin critics, summed: eta E[(Q(s,a) - y_in)^2] + (1 - eta) E[(Q(s,a_oos) - y_ood)^2].
 /// With `ood_rows` (1 where an OOD row takes its target, 0 where it is left out), the OOD mean
-/// still runs over every row: the term shrinks with the share of rows left out.
-pub fn critic_loss(q_in: &Tensor, y_in: &Tensor, q_ood: &Tensor, y_ood: &Tensor, ood_rows: Option<&Tensor>, eta: f64) -> Tensor {
-    let ood = match ood_rows {
-        None => twin_mse(q_ood, y_ood),
-        Some(rows) => ((q_ood - y_ood.unsqueeze(0)).square() * rows.unsqueeze(0)).mean_dim(1, false, Kind::Float).sum(Kind::Float),
+/// still runs over every row: the term shrinks with the share of rows left out. With `hinge`
+/// an OOD error counts only where Q(s,a_oos) > y_ood (`ood_hinge`).
+pub fn critic_loss(q_in: &Tensor, y_in: &Tensor, q_ood: &Tensor, y_ood: &Tensor, ood_rows: Option<&Tensor>, eta: f64, hinge: bool) -> Tensor {
+    let error = q_ood - y_ood.unsqueeze(0);
+    let error = if hinge { error.clamp_min(0.0) } else { error };
+    let squared = match ood_rows {
+        None => error.square(),
+        Some(rows) => error.square() * rows.unsqueeze(0),
     };
+    let ood = squared.mean_dim(1, false, Kind::Float).sum(Kind::Float);
     twin_mse(q_in, y_in) * eta + ood * (1.0 - eta)
 }
 
@@ -419,7 +428,7 @@ impl Ilq {
         // Eq. 11.
         let q_in = q(&ac.critic, &b.obs, &b.act);
         let q_ood = q(&ac.critic, &s_ood, &a_oos);
-        let critic_loss = critic_loss(&q_in, &y_in, &q_ood, &y_ood, ood_rows.as_ref(), cfg.eta);
+        let critic_loss = critic_loss(&q_in, &y_in, &q_ood, &y_ood, ood_rows.as_ref(), cfg.eta, cfg.ood_hinge);
         ac.critic_opt.backward_step(&critic_loss);
         // Eq. 16.
         let (actor_loss, logp) = ac.actor_step(&b.obs, &alpha, rng);
@@ -560,13 +569,22 @@ mod tests {
         let q_ood = t(&[0.0, 1.0, 1.0, 0.0]).reshape([2, 2]);
         let y_ood = t(&[1.0, 1.0]);
         // critic 0: in (1 + 4) / 2 = 2.5, ood (1 + 0) / 2 = 0.5; critic 1: in (9 + 16) / 2 = 12.5, ood 0.5
-        let l = critic_loss(&q_in, &y_in, &q_ood, &y_ood, None, 0.8);
+        let l = critic_loss(&q_in, &y_in, &q_ood, &y_ood, None, 0.8, false);
         close(&l, &[0.8 * (2.5 + 12.5) + 0.2 * (0.5 + 0.5)]);
-        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, None, 1.0), &[15.0]);
+        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, None, 1.0, false), &[15.0]);
         // Row 0 left out of the OOD term: critic 0's OOD error (1 + 0) / 2 becomes (0 + 0) / 2.
         let rows = t(&[0.0, 1.0]);
-        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, Some(&rows), 0.8), &[0.8 * 15.0 + 0.2 * (0.0 + 0.5)]);
-        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, Some(&t(&[1.0, 1.0])), 0.8), &[l.double_value(&[]) as f32]);
+        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, Some(&rows), 0.8, false), &[0.8 * 15.0 + 0.2 * (0.0 + 0.5)]);
+        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, Some(&t(&[1.0, 1.0])), 0.8, false), &[l.double_value(&[]) as f32]);
+        // The hinge: every OOD value here is at or below its target of 1, so no OOD error is
+        // left; against a target of 0 the errors are 0 or +1, all counted.
+        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, None, 0.8, true), &[0.8 * 15.0]);
+        let y_low = t(&[0.0, 0.0]);
+        let both_ways = critic_loss(&q_in, &y_in, &q_ood, &y_low, None, 0.8, false);
+        close(&critic_loss(&q_in, &y_in, &q_ood, &y_low, None, 0.8, true), &[both_ways.double_value(&[]) as f32]);
+        // Mixed signs: critic 0 errors (-0.5, +0.5), critic 1 (+0.5, -0.5): half of each counts.
+        let y_mid = t(&[0.5, 0.5]);
+        close(&critic_loss(&q_in, &y_in, &q_ood, &y_mid, None, 0.8, true), &[0.8 * 15.0 + 0.2 * (0.125 + 0.125)]);
     }
 
     /// A policy action is outside the support when every behavior sample of its state differs
