@@ -458,6 +458,11 @@ impl Ilq {
         if let Some(outside) = outside {
             stats.push(("ood_outside", outside.mean(Kind::Float)));
         }
+        // With the hinge, the share of OOD errors it keeps (values above their target), over
+        // every critic and OOD row.
+        if cfg.ood_hinge {
+            stats.push(("ood_above", q_ood.detach().gt_tensor(&y_ood.unsqueeze(0)).to_kind(Kind::Float).mean(Kind::Float)));
+        }
         stats
     }
 }
@@ -783,17 +788,17 @@ mod tests {
     /// the stored default all train; the binding fraction is a fraction.
     #[test]
     fn updates_run_on_a_tiny_batch() {
-        for (k, next, fresh) in [(1, false, false), (3, true, true), (2, false, true), (2, true, false)] {
-            updates_run(k, next, fresh);
+        for (k, next, fresh, hinge) in [(1, false, false, false), (3, true, true, false), (2, false, true, true), (2, true, false, true)] {
+            updates_run(k, next, fresh, hinge);
         }
     }
 
-    fn updates_run(ood_actions: usize, ood_next_states: bool, fresh: bool) {
+    fn updates_run(ood_actions: usize, ood_next_states: bool, fresh: bool, ood_hinge: bool) {
         tch::manual_seed(0);
         tch::set_num_threads(1);
         let (o, a, n, m) = (3, 2, 32, 4);
         let behavior_samples = if fresh { BehaviorSamples::Fresh } else { BehaviorSamples::Stored };
-        let cfg = IlqConfig { hidden: vec![16, 16], m_samples: m, ood_actions, ood_next_states, behavior_samples, ..Default::default() };
+        let cfg = IlqConfig { hidden: vec![16, 16], m_samples: m, ood_actions, ood_next_states, behavior_samples, ood_hinge, ..Default::default() };
         cfg.validate().unwrap();
         let mut ilq = Ilq::new(cfg, o, a, Device::Cpu);
         let dynamics = tiny_dynamics(o, a);
@@ -815,8 +820,12 @@ mod tests {
         let before = ilq.ac.critic_vars()[0].1.copy();
         for step in 0..5 {
             let stats = ilq.update(step, &b, &idx, &behavior, &dynamics, None, &mut rng);
-            let s = |name: &str| stats.iter().find(|(n, _)| *n == name).map(|(_, t)| t.double_value(&[])).unwrap();
+            let get = |name: &str| stats.iter().find(|(n, _)| *n == name).map(|(_, t)| t.double_value(&[]));
+            let s = |name: &str| get(name).unwrap_or_else(|| panic!("no {name} logged"));
             assert!(["critic_loss", "actor_loss", "y_in", "y_ood"].iter().all(|n| s(n).is_finite()));
+            // Only a run with the hinge logs the share of OOD errors it keeps.
+            assert_eq!(get("ood_above").is_some(), ood_hinge);
+            assert!(get("ood_above").is_none_or(|share| (0.0..=1.0).contains(&share)));
             assert!(s("gap_min") <= s("gap_max"));
             assert!((0.0..=1.0).contains(&s("img_binds")));
         }
