@@ -703,6 +703,14 @@ fn the_target_check_compares_the_episode_starts_with_other_rows() {
         let values = [m.q_data, m.q_policy, m.y_in, m.y_img, m.y_lmt, m.y_ood, m.logp_next];
         assert!(values.iter().all(|v| v.is_finite()) && (0.0..=1.0).contains(&m.img_binds), "{c:?}");
     }
+    // The tail: every row of the (small) file once (one OOD action each in this run), its lowest
+    // 1% at least one of them and below the mean, the quantiles in order, the parts in range.
+    let t = &c.tail;
+    assert_eq!(t.all.rows, ilq_trainer::data::dataset::D4rlData::read(&dataset(), None).unwrap().qlearning().len().min(20_000), "{t:?}");
+    assert!(t.lowest.rows >= 1 && t.lowest.y_img <= t.all.y_img, "{t:?}");
+    assert!(t.y_img_p1 <= t.y_img_p5 && t.y_img_p5 <= t.y_img_p50, "{t:?}");
+    let parts = [t.all.y_lmt, t.all.reward, t.all.q_last, t.lowest.y_lmt, t.lowest.reward, t.lowest.q_last];
+    assert!(parts.iter().all(|v| v.is_finite()) && (0.0..=1.0).contains(&t.all.done) && t.all.penalty >= 0.0, "{t:?}");
     let e = ilq_trainer::checks::target_check::check(&dir().join("bc-straight-missing"), tch::Device::Cpu).unwrap_err();
     assert!(format!("{e:#}").contains("bc-straight-missing"), "{e:#}");
 }

@@ -36,6 +36,15 @@ pub enum OodTarget {
     ImaginationOnly,
 }
 
+/// The imagined successor of Eq. 14: a draw from a random elite's Gaussian (MOPO's rollouts), or
+/// that elite's mean (MOPO's `deterministic` mode).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ImaginedSuccessor {
+    Sampled,
+    Mean,
+}
+
 /// Where the M behavior actions of the limitation value (Eq. 15) come from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -116,6 +125,10 @@ pub struct IlqConfig {
     /// soft backup and the healthy test at every step, before bootstrapping: a deviation from
     /// the paper, which lets y_img see a fall that one step cannot.
     pub imagination_steps: usize,
+    /// Whether the imagined reward and next state are drawn from the elite's Gaussian
+    /// (`sampled`, MOPO's practice) or are its mean (`mean`, MOPO's deterministic mode). The
+    /// paper does not say.
+    pub imagined_successor: ImaginedSuccessor,
     /// Where the behavior actions of Eq. 15 come from (stored).
     pub behavior_samples: BehaviorSamples,
     /// `None` (the paper's practice, u = pi in Eq. 11): every policy action takes the OOD
@@ -163,6 +176,7 @@ impl Default for IlqConfig {
             ood_actions: 1,
             ood_next_states: false,
             imagination_steps: 1,
+            imagined_successor: ImaginedSuccessor::Sampled,
             behavior_samples: BehaviorSamples::Stored,
             ood_support_radius: None,
             ood_hinge: false,
@@ -271,6 +285,14 @@ pub struct Targets {
     pub y_ood: Tensor,
     pub outside: Option<Tensor>,
     pub ood_rows: Option<Tensor>,
+    /// Per OOD row, where y_img comes from: the first imagined step's reward as the model gives
+    /// it, MOPO's penalty taken off it (lambda times the ensemble's uncertainty) and whether
+    /// its state fails the healthy test (1); and the target critics' min at the last imagined
+    /// state and the policy's action there, which y_img bootstraps from.
+    pub img_reward: Tensor,
+    pub img_penalty: Tensor,
+    pub img_done: Tensor,
+    pub q_last: Tensor,
 }
 
 /// The behavior actions of Eq. 15, as a run holds them.
@@ -383,16 +405,20 @@ impl Ilq {
             // then backed up from the last one: y_h = r_h + gamma (1 - d_h) (y_{h+1} - alpha log pi).
             let (mut state, mut action) = (s_ood.shallow_clone(), a_oos.shallow_clone());
             let mut steps = Vec::with_capacity(cfg.imagination_steps);
+            let mut first = None;
             for _ in 0..cfg.imagination_steps {
-                let img = dynamics.step(&state, &action, rng);
-                let r_hat = img.reward - img.uncertainty * cfg.reward_penalty;
+                let img = dynamics.step(&state, &action, cfg.imagined_successor == ImaginedSuccessor::Sampled, rng);
+                let penalty = img.uncertainty * cfg.reward_penalty;
+                let r_hat = &img.reward - &penalty;
                 let done = imagined_terminal(healthy, &img.next_obs);
                 let (a_next, logp_next) = ac.actor.sample(&img.next_obs, &ac.noise(rows, rng));
+                first.get_or_insert_with(|| (img.reward, penalty, done.shallow_clone()));
                 steps.push((r_hat, done, logp_next));
                 (state, action) = (img.next_obs, a_next);
             }
+            let (img_reward, img_penalty, img_done) = first.expect("validated: imagination_steps >= 1");
             let q_last = q(&ac.target.net, &state, &action).amin(&[0i64][..], false);
-            let y_img = steps.iter().rev().fold(q_last, |y, (r_hat, done, logp)| bellman_target(r_hat, done, &y, logp, alpha_v, cfg.gamma));
+            let y_img = steps.iter().rev().fold(q_last.shallow_clone(), |y, (r_hat, done, logp)| bellman_target(r_hat, done, &y, logp, alpha_v, cfg.gamma));
             // Eq. 15 over the M behavior samples of each state, shared by its OOD actions.
             let m = cfg.m_samples;
             let (behavior, known) = behavior.actions(&states, idx, cfg.ood_next_states, m, rng);
@@ -405,7 +431,7 @@ impl Ilq {
                 (Some(o), Some(k)) => Some(o * k),
                 (o, k) => o.as_ref().map(Tensor::shallow_clone).or(k),
             };
-            Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood, outside, ood_rows }
+            Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood, outside, ood_rows, img_reward, img_penalty, img_done, q_last }
         })
     }
 
@@ -423,7 +449,7 @@ impl Ilq {
     ) -> Stats {
         self.schedule(step);
         let alpha = self.alpha();
-        let Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood, outside, ood_rows } = self.targets(b, idx, behavior, dynamics, healthy, self.precision, rng);
+        let Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood, outside, ood_rows, .. } = self.targets(b, idx, behavior, dynamics, healthy, self.precision, rng);
         let (cfg, ac) = (&self.cfg, &mut self.ac);
         // Eq. 11.
         let q_in = q(&ac.critic, &b.obs, &b.act);
@@ -782,6 +808,34 @@ mod tests {
         assert_eq!((y_img(3, hopper) - y_img(1, hopper)).abs().max().double_value(&[]), 0.0);
         assert!((y_img(3, None) - y_img(1, None)).abs().max().double_value(&[]) > 1e-3);
         assert!(from_toml("imagination_steps = 0").unwrap_err().contains("imagination_steps = 0"));
+        assert_eq!(from_toml("imagined_successor = \"mean\"").unwrap().imagined_successor, ImaginedSuccessor::Mean);
+        assert_eq!(from_toml("").unwrap().imagined_successor, ImaginedSuccessor::Sampled, "MOPO's practice by default");
+    }
+
+    /// The parts the targets report make y_img, row by row (one imagined step, no entropy
+    /// backup: y_img = r - penalty + gamma (1 - fell) Q(last)); with the penalty weight 0 the
+    /// penalty is 0; without a healthy test nothing falls, and with hopper's on states below its
+    /// healthy height everything does; the same with the elite's mean as the successor.
+    #[test]
+    fn the_imagined_parts_add_up_to_y_img() {
+        tch::manual_seed(0);
+        tch::set_num_threads(1);
+        let mut rng = TrainRng::new(2);
+        // Torso height -10: every imagined successor fails hopper's healthy test (z > 0.7).
+        let obs = rng.normal(&[16, 11], Device::Cpu).index_fill(1, &Tensor::from_slice(&[0i64]), -10.0);
+        let inputs = TargetInputs::new(obs, None, 3, &mut rng);
+        let hopper = ilq_sim::EnvKind::Hopper.healthy();
+        let (sampled, mean) = (ImaginedSuccessor::Sampled, ImaginedSuccessor::Mean);
+        for (reward_penalty, healthy, fell, imagined_successor) in
+            [(1.5, None, 0.0, sampled), (0.0, None, 0.0, sampled), (1.5, hopper, 1.0, sampled), (1.5, None, 0.0, mean)]
+        {
+            let t = inputs.targets(IlqConfig { reward_penalty, entropy_backup: false, imagined_successor, ..Default::default() }, healthy);
+            let kept = t.img_done.ones_like() - &t.img_done;
+            let parts: Tensor = &t.img_reward - &t.img_penalty + kept * &t.q_last * 0.99;
+            assert!((&t.y_img - parts).abs().max().double_value(&[]) < 1e-4);
+            assert_eq!(t.img_penalty.abs().max().double_value(&[]) == 0.0, reward_penalty == 0.0);
+            assert_eq!(t.img_done.mean(Kind::Float).double_value(&[]), fell);
+        }
     }
 
     /// MCQ's choices (several OOD actions at s and s', fresh or stored behavior samples) and

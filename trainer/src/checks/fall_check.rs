@@ -64,14 +64,14 @@ pub fn check(dynamics: &Dynamics, t: &Transitions, healthy: Option<Healthy>, see
     let (obs, act, next) = rows(&terminal);
     let means = dynamics.elite_mean_next_obs(&obs, &act);
     let elite_mean_fails = (0..means.size()[0]).map(|e| mean(&fails(&means.get(e)))).collect();
-    let sampled_fails = mean(&fails(&dynamics.step(&obs, &act, &mut rng).next_obs));
+    let sampled_fails = mean(&fails(&dynamics.step(&obs, &act, true, &mut rng).next_obs));
     let successor_fails = mean(&fails(&next));
     let successor_obs0_median = median(&next.select(1, 0));
     let predicted_obs0_median = median(&means.mean_dim(0, false, Kind::Float).select(1, 0));
 
     let (obs, act, next) = rows(&others);
     let ok = fails(&next).eq(0.0);
-    let sampled = fails(&dynamics.step(&obs, &act, &mut rng).next_obs).masked_select(&ok);
+    let sampled = fails(&dynamics.step(&obs, &act, true, &mut rng).next_obs).masked_select(&ok);
     Some(FallCheck {
         terminal_rows: terminal.len(),
         successor_fails,

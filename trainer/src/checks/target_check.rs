@@ -2,7 +2,8 @@
 //! 12-15 with a run's latest networks on the dataset rows that begin an episode (the env's
 //! reset states, one row per episode) and on as many other rows, evenly spaced: Q at the data's
 //! and at the policy's actions, the in-sample, imagined, limitation and OOD targets, and on how
-//! many rows the imagined side of Eq. 13's min binds.
+//! many rows the imagined side of Eq. 13's min binds; and where the lowest imagined values come
+//! from (the model's reward, MOPO's penalty, an imagined fall, the critics at the imagined state).
 
 use std::path::Path;
 
@@ -10,12 +11,15 @@ use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
 use crate::algos::actor_critic::q;
-use crate::algos::ilq::{Behavior, img_binds};
+use crate::algos::ilq::{Behavior, Ilq, ImaginedSuccessor, img_binds};
 use crate::algos::ilq_run::IlqRunDir;
 use crate::algos::nets::Precision;
 use crate::data::dataset::Transitions;
 use crate::data::device_data::DeviceData;
+use crate::pretrain::diffusion::DiffusionBehavior;
+use crate::pretrain::dynamics::Dynamics;
 use crate::rng::{Stream, TrainRng};
+use ilq_sim::Healthy;
 
 /// Means over a set of rows.
 #[derive(Clone, Debug, Serialize)]
@@ -30,9 +34,44 @@ pub struct RowMeans {
     pub y_ood: f64,
     /// The fraction of rows where y_img < y_lmt (the imagined side binds).
     pub img_binds: f64,
+    /// MOPO's penalty on the first imagined step's reward (`reward_penalty` times the
+    /// ensemble's uncertainty at the policy's action), and that reward before it.
+    pub img_penalty: f64,
+    pub img_reward: f64,
+    /// The same penalty at the data's own action: whether the uncertainty is the state's or
+    /// the policy action's.
+    pub data_penalty: f64,
     /// log pi(a'|s') of a sampled policy action at the successor: the in-sample target (Eq.
     /// 12) subtracts gamma alpha log pi per step, with the run's temperature `alpha`.
     pub logp_next: f64,
+}
+
+/// The parts of y_img (Eq. 14) over a set of OOD rows, as means.
+#[derive(Clone, Debug, Serialize)]
+pub struct ImaginedParts {
+    pub rows: usize,
+    pub y_img: f64,
+    pub y_lmt: f64,
+    /// The first imagined step's reward as the model gives it, and MOPO's penalty taken off it.
+    pub reward: f64,
+    pub penalty: f64,
+    /// The fraction of rows whose imagined state fails the healthy test (nothing bootstrapped).
+    pub done: f64,
+    /// The target critics' min at the last imagined state (bootstrapped where not done).
+    pub q_last: f64,
+}
+
+/// y_img over the OOD rows of evenly spaced dataset rows (the run's own: `ood_actions` policy
+/// actions per state, at s' too with `ood_next_states`): its 1%, 5% and 50% points, and the parts
+/// of the rows at or below the 1% point against those of all rows.
+#[derive(Clone, Debug, Serialize)]
+pub struct ImaginedTail {
+    pub successor: ImaginedSuccessor,
+    pub y_img_p1: f64,
+    pub y_img_p5: f64,
+    pub y_img_p50: f64,
+    pub lowest: ImaginedParts,
+    pub all: ImaginedParts,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -41,7 +80,14 @@ pub struct TargetCheck {
     pub alpha: f64,
     pub starts: RowMeans,
     pub others: RowMeans,
+    /// With the run's imagined successor, and with the other one (`imagined_successor`).
+    pub tail: ImaginedTail,
+    pub tail_other_successor: ImaginedTail,
 }
+
+/// Dataset rows of the imagined-value tail: enough that its lowest 1% holds 200 OOD rows or more.
+const TAIL_ROWS: usize = 20_000;
+const TAIL_BATCH: usize = 2_000;
 
 /// The rows that start an episode: the first, and every row that is not its predecessor's
 /// successor.
@@ -83,11 +129,72 @@ pub fn check(run_dir: &Path, device: Device) -> anyhow::Result<TargetCheck> {
             y_lmt: mean(&tg.y_lmt),
             y_ood: mean(&tg.y_ood),
             img_binds: mean(&img_binds(&tg.y_img, &tg.y_lmt)),
+            img_penalty: mean(&tg.img_penalty),
+            img_reward: mean(&tg.img_reward),
+            data_penalty: mean(&(dynamics.step(&b.obs, &b.act, false, &mut rng).uncertainty * cfg.reward_penalty)),
             logp_next: mean(&tch::no_grad(|| ilq.ac.actor.sample(&b.next_obs, &ilq.ac.noise(rows.len() as i64, &mut rng)).1)),
         }
     };
     let (starts, others) = (means(&starts), means(&others));
-    Ok(TargetCheck { delta: cfg.delta, alpha: ilq.ac.alpha().double_value(&[0]), starts, others })
+    let alpha = ilq.ac.alpha().double_value(&[0]);
+    let tail = imagined_tail(&ilq, &dynamics, &diffusion, &data, t.len(), healthy, &mut rng);
+    // The same networks with the other imagined successor (sampled against mean): how much of
+    // the tail the model's sampling noise makes.
+    let mut other = ilq;
+    other.cfg.imagined_successor = match cfg.imagined_successor {
+        ImaginedSuccessor::Sampled => ImaginedSuccessor::Mean,
+        ImaginedSuccessor::Mean => ImaginedSuccessor::Sampled,
+    };
+    let tail_other_successor = imagined_tail(&other, &dynamics, &diffusion, &data, t.len(), healthy, &mut rng);
+    Ok(TargetCheck { delta: cfg.delta, alpha, starts, others, tail, tail_other_successor })
+}
+
+/// y_img and its parts at `TAIL_ROWS` evenly spaced rows of the `n` dataset rows, in batches.
+fn imagined_tail(
+    ilq: &Ilq,
+    dynamics: &Dynamics,
+    diffusion: &DiffusionBehavior,
+    data: &DeviceData,
+    n: usize,
+    healthy: Option<Healthy>,
+    rng: &mut TrainRng,
+) -> ImaginedTail {
+    let device = data.obs.device();
+    let cfg = &ilq.cfg;
+    let spaced: Vec<i64> = (0..TAIL_ROWS.min(n)).map(|k| (k * n / TAIL_ROWS.min(n)) as i64).collect();
+    let parts: Vec<[Tensor; 6]> = spaced
+        .chunks(TAIL_BATCH)
+        .map(|rows| {
+            let b = data.batch(&Tensor::from_slice(rows).to_device(device));
+            let (stored, all) = tch::no_grad(|| Behavior::drawn_once(diffusion, &b, cfg.ood_next_states, cfg.m_samples, rng));
+            let tg = ilq.targets(&b, &all, &stored, dynamics, healthy, Precision::F32, rng);
+            [tg.y_img, tg.y_lmt, tg.img_reward, tg.img_penalty, tg.img_done, tg.q_last]
+        })
+        .collect();
+    let columns: Vec<Tensor> = (0..6).map(|j| Tensor::cat(&parts.iter().map(|p| p[j].to_kind(Kind::Double)).collect::<Vec<_>>(), 0)).collect();
+    let y_img = &columns[0];
+    let quantile = |q: f64| y_img.quantile_scalar(q, None, false, "lower").double_value(&[]);
+    let p1 = quantile(0.01);
+    let summarize = |mask: &Tensor| -> ImaginedParts {
+        let m = |x: &Tensor| x.masked_select(mask).mean(Kind::Double).double_value(&[]);
+        ImaginedParts {
+            rows: mask.sum(Kind::Int64).int64_value(&[]) as usize,
+            y_img: m(&columns[0]),
+            y_lmt: m(&columns[1]),
+            reward: m(&columns[2]),
+            penalty: m(&columns[3]),
+            done: m(&columns[4]),
+            q_last: m(&columns[5]),
+        }
+    };
+    ImaginedTail {
+        successor: cfg.imagined_successor,
+        y_img_p1: p1,
+        y_img_p5: quantile(0.05),
+        y_img_p50: quantile(0.5),
+        lowest: summarize(&y_img.le(p1)),
+        all: summarize(&y_img.ones_like().to_kind(Kind::Bool)),
+    }
 }
 
 #[cfg(test)]

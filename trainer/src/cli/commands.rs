@@ -462,7 +462,7 @@ pub fn target_check_cmd(run: &std::path::Path, json: bool) -> anyhow::Result<()>
     let c = crate::checks::target_check::check(run, system::default_device())?;
     ilq_sim::say!("{}: ILQ's targets (delta {}, alpha {:.4}), means over the rows", run.display(), c.delta, c.alpha);
     ilq_sim::say!(
-        "  {:<22} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
+        "  {:<22} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>12} {:>9}",
         "rows",
         "n",
         "Q(data)",
@@ -472,11 +472,14 @@ pub fn target_check_cmd(run: &std::path::Path, json: bool) -> anyhow::Result<()>
         "y_lmt",
         "y_ood",
         "img_binds",
+        "reward",
+        "penalty",
+        "at data's a",
         "logpi(s')"
     );
     for (name, m) in [("episode starts", &c.starts), ("others, evenly spaced", &c.others)] {
         ilq_sim::say!(
-            "  {name:<22} {:>6} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.3} {:>9.1}",
+            "  {name:<22} {:>6} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.3} {:>9.2} {:>9.2} {:>12.2} {:>9.1}",
             m.rows,
             m.q_data,
             m.q_policy,
@@ -485,8 +488,34 @@ pub fn target_check_cmd(run: &std::path::Path, json: bool) -> anyhow::Result<()>
             m.y_lmt,
             m.y_ood,
             m.img_binds,
+            m.img_reward,
+            m.img_penalty,
+            m.data_penalty,
             m.logp_next
         );
+    }
+    for t in [&c.tail, &c.tail_other_successor] {
+        ilq_sim::say!(
+            "y_img with the {:?} imagined successor{}, at the OOD rows of evenly spaced rows: 1% {:.1}, 5% {:.1}, 50% {:.1}; its parts, means (reward and penalty of the first imagined step)",
+            t.successor,
+            if std::ptr::eq(t, &c.tail) { " (the run's)" } else { " (not the run's)" },
+            t.y_img_p1,
+            t.y_img_p5,
+            t.y_img_p50
+        );
+        ilq_sim::say!("  {:<22} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "rows", "n", "y_img", "y_lmt", "reward", "penalty", "fell", "Q(last)");
+        for (name, p) in [("lowest 1% of y_img", &t.lowest), ("all", &t.all)] {
+            ilq_sim::say!(
+                "  {name:<22} {:>6} {:>9.1} {:>9.1} {:>9.2} {:>9.2} {:>9.3} {:>9.1}",
+                p.rows,
+                p.y_img,
+                p.y_lmt,
+                p.reward,
+                p.penalty,
+                p.done,
+                p.q_last
+            );
+        }
     }
     if json {
         ilq_sim::say!("{}", serde_json::to_string(&c)?);

@@ -364,8 +364,9 @@ impl Dynamics {
         Ok(DynamicsReport { epochs, holdout_mse: best, elites: self.elites.clone(), wall_seconds })
     }
 
-    /// One imagined step: each row's reward and next state come from a random elite's Gaussian.
-    pub fn step(&self, obs: &Tensor, act: &Tensor, rng: &mut TrainRng) -> Imagined {
+    /// One imagined step: each row's reward and next state come from a random elite's Gaussian
+    /// (`sample`), or are its mean (MOPO's deterministic mode: no normal draws).
+    pub fn step(&self, obs: &Tensor, act: &Tensor, sample: bool, rng: &mut TrainRng) -> Imagined {
         tch::no_grad(|| {
             let dev = self.device();
             let b = obs.size()[0];
@@ -376,8 +377,8 @@ impl Dynamics {
             let pick = elites.index_select(0, &rng.indices(self.elites.len(), b as usize, dev));
             let rows = Tensor::arange(b, (Kind::Int64, dev));
             let (m, s) = (mean.index(&[Some(&pick), Some(&rows)]), std.index(&[Some(&pick), Some(&rows)]));
-            let sample = m + s * rng.normal(&[b, 1 + self.obs_dim], dev);
-            Imagined { reward: sample.select(1, 0), next_obs: obs + sample.narrow(1, 1, self.obs_dim), uncertainty }
+            let drawn = if sample { m + s * rng.normal(&[b, 1 + self.obs_dim], dev) } else { m };
+            Imagined { reward: drawn.select(1, 0), next_obs: obs + drawn.narrow(1, 1, self.obs_dim), uncertainty }
         })
     }
 
@@ -468,7 +469,7 @@ mod tests {
         let test = data(500, 3);
         let obs = Tensor::from_slice(&test.obs).reshape([500, 3]);
         let act = Tensor::from_slice(&test.act).reshape([500, 2]);
-        let step = model.step(&obs, &act, &mut rng);
+        let step = model.step(&obs, &act, true, &mut rng);
         let next_err = (step.next_obs - Tensor::from_slice(&test.next_obs).reshape([500, 3])).abs().mean(Kind::Float).double_value(&[]);
         let rew_err = (step.reward - Tensor::from_slice(&test.rew)).abs().mean(Kind::Float).double_value(&[]);
         eprintln!("{report:?}: next-state error {next_err}, reward error {rew_err}");
@@ -476,6 +477,12 @@ mod tests {
         // The learned variance found the noise: 4 outputs with std 0.01 give a norm near 0.02.
         let u = step.uncertainty.mean(Kind::Float).double_value(&[]);
         assert!((0.01..0.05).contains(&u), "uncertainty {u}");
+        // The mean step (MOPO's deterministic mode): each row's successor is one elite's mean
+        // prediction, with the same uncertainty.
+        let mean_step = model.step(&obs, &act, false, &mut rng);
+        let off = (model.elite_mean_next_obs(&obs, &act) - mean_step.next_obs.unsqueeze(0)).abs().amax(&[-1i64][..], false).amin(&[0i64][..], false);
+        assert!(off.max().double_value(&[]) < 1e-6, "every row is an elite's mean");
+        assert!((mean_step.uncertainty - &step.uncertainty).abs().max().double_value(&[]) < 1e-6);
 
         // Saved and loaded, it predicts the same.
         let guard = tempfile::Builder::new().prefix("ilq-dynamics-").tempdir().unwrap();
@@ -484,7 +491,7 @@ mod tests {
         let mut loaded = Dynamics::new(model.cfg.clone(), 3, 2, Device::Cpu);
         loaded.load(&path).unwrap();
         assert_eq!(loaded.elites, model.elites);
-        let (a, b) = (model.step(&obs, &act, &mut TrainRng::new(9)), loaded.step(&obs, &act, &mut TrainRng::new(9)));
+        let (a, b) = (model.step(&obs, &act, true, &mut TrainRng::new(9)), loaded.step(&obs, &act, true, &mut TrainRng::new(9)));
         assert!((a.next_obs - b.next_obs).abs().max().double_value(&[]) < 1e-6);
     }
 
