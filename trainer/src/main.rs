@@ -33,7 +33,9 @@ fn main() -> ExitCode {
         Command::Export { checkpoint, policy, out, weights, calibration } => {
             export_cmd(checkpoint.as_deref(), policy.as_deref(), &out, weights, calibration.as_deref())
         }
-        Command::Report { runs, paper, out, plots, diagnosis, steps } => report_cmd(&runs, &paper, &out, &plots, &diagnosis, steps),
+        Command::Report { runs, paper, out, plots, diagnosis, steps, ablations } => {
+            report_cmd(&runs, &paper, &out, &plots, &diagnosis, steps, ablations.as_deref())
+        }
         Command::Train(args) => train_cmd(args),
         Command::Publish(args) => publish_cmd(args),
         Command::Sweep { command: Some(SweepCommand::Status { dir, json }), .. } => sweep_status_cmd(&dir, json),

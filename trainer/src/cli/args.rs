@@ -50,6 +50,10 @@ pub enum Command {
         /// With --diagnosis: score every row up to this step.
         #[arg(long, default_value_t = 30_000)]
         steps: usize,
+        /// The paper's two ablations beside the ILQ cells: the diagnosis rows
+        /// ABLATIONS/<task>/grid-no-imagination and grid-no-limitation.
+        #[arg(long, conflicts_with = "diagnosis")]
+        ablations: Option<PathBuf>,
     },
     /// Publish finished runs' exported actors as MODELS/<task>.{safetensors,onnx} with
     /// MODELS/<task>.json naming the run, after re-running each from the run's evaluation

@@ -162,10 +162,14 @@ pub fn report_cmd(
     plots: &std::path::Path,
     diagnosis: &[String],
     steps: usize,
+    ablations: Option<&std::path::Path>,
 ) -> anyhow::Result<()> {
     use crate::run::report;
-    let md =
-        if diagnosis.is_empty() { report::report(runs, &report::read_paper_scores(paper)?, plots)? } else { report::diagnosis(runs, diagnosis, steps, plots)? };
+    let md = if diagnosis.is_empty() {
+        report::report(runs, &report::read_paper_scores(paper)?, plots, ablations)?
+    } else {
+        report::diagnosis(runs, diagnosis, steps, plots)?
+    };
     report::splice(out, &md)?;
     ilq_sim::say!("{}: table of the runs under {}; curves in {}", out.display(), runs.display(), plots.display());
     Ok(())

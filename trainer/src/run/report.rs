@@ -116,9 +116,59 @@ fn cell(runs: &[&Run]) -> String {
     if runs.len() == 1 { format!("{m:.1}{mark}") } else { format!("{m:.1} ± {s:.1} ({}){mark}", runs.len()) }
 }
 
-/// The markdown of the table, the run list and the per-step times; writes `<task>.svg` curves
-/// into `plots_dir`.
-pub fn report(root: &Path, paper: &PaperScores, plots_dir: &Path) -> anyhow::Result<String> {
+/// The paper's two ablations (Sec. 5.4) as diagnosis rows: the grid's ILQ config with only its
+/// OOD target changed (folder name, column head).
+pub const ABLATIONS: [(&str, &str); 2] =
+    [("grid-no-imagination", "without imagination (y_lmt + delta)"), ("grid-no-limitation", "without limitation (y_img + delta)")];
+
+/// The ablation table: for each task with an ILQ seed-0 run in `by_task` and a run of an
+/// ablation under `ablations/<task>/<row>/`, the final scores side by side. An ablation whose
+/// config differs from the grid run's in more than `ood_target` says where.
+fn ablation_table(by_task: &BTreeMap<String, Vec<Run>>, root: &Path, ablations: &Path) -> anyhow::Result<String> {
+    let score = |r: &Run| match r.unfinished {
+        Some(planned) => format!("{:.1} † ({} of {planned} steps)", r.outcome.final_score, r.outcome.steps),
+        None => format!("{:.1}", r.outcome.final_score),
+    };
+    let defaults = ilq_defaults()?;
+    let mut rows = String::new();
+    for (task, runs) in by_task {
+        let Some(grid) = runs.iter().find(|r| r.outcome.algorithm == Algo::Ilq && r.outcome.seed == 0) else { continue };
+        let dirs: Vec<PathBuf> = ABLATIONS.iter().map(|(row, _)| ablations.join(task).join(row)).collect();
+        if !dirs.iter().any(|d| run_dir::is_run(d)) {
+            continue;
+        }
+        let reference = config_of(&grid.dir)?;
+        let mut cells = vec![format!("{} (`{}`)", score(grid), grid.dir.strip_prefix(root).unwrap_or(&grid.dir).display())];
+        for d in &dirs {
+            cells.push(if run_dir::is_run(d) {
+                let run = read_run(d)?;
+                let mut other = config_changes(&config_of(d)?, &reference, &defaults);
+                other.retain(|c| !c.starts_with("ood_target = "));
+                let note = if other.is_empty() { String::new() } else { format!("; its config also differs: {}", other.join(", ")) };
+                format!("{}{note}", score(&run))
+            } else {
+                "–".into()
+            });
+        }
+        rows.push_str(&format!("| {task} | {} |\n", cells.join(" | ")));
+    }
+    if rows.is_empty() {
+        return Ok(String::new());
+    }
+    let heads: Vec<&str> = ABLATIONS.iter().map(|(_, head)| *head).collect();
+    let folders = ABLATIONS.map(|(row, _)| row).join(",");
+    Ok(format!(
+        "\nThe paper's ablations (Sec. 5.4) of ILQ's seed-0 cell: the same data, seed, pre-training, budget and config but for the OOD target (`{}/<task>/{{{folders}}}`).\n\n| task | ILQ | {} |\n|---|---|{}\n{rows}",
+        ablations.display(),
+        heads.join(" | "),
+        "---|".repeat(heads.len())
+    ))
+}
+
+/// The markdown of the table, the run list and the per-step times (and with `ablations`, the
+/// folder of the diagnosis rows, the ablation table); writes `<task>.svg` curves into
+/// `plots_dir`.
+pub fn report(root: &Path, paper: &PaperScores, plots_dir: &Path, ablations: Option<&Path>) -> anyhow::Result<String> {
     let by_task = runs(root)?;
     std::fs::create_dir_all(plots_dir).with_context(|| format!("{}", plots_dir.display()))?;
     let mut md = String::new();
@@ -166,6 +216,9 @@ pub fn report(root: &Path, paper: &PaperScores, plots_dir: &Path) -> anyhow::Res
     if by_task.values().flatten().any(|r| r.unfinished.is_some()) {
         md.push_str("\n† still training: the score is the mean of the last 10 evaluations so far.\n");
     }
+    if let Some(dir) = ablations {
+        md.push_str(&ablation_table(&by_task, root, dir)?);
+    }
     Ok(md)
 }
 
@@ -188,6 +241,20 @@ fn config_of(dir: &Path) -> anyhow::Result<BTreeMap<String, String>> {
     // The step budget is the protocol's, not a difference between rows.
     out.remove("run.steps");
     Ok(out)
+}
+
+/// ILQ's default config, flattened: what a field that a run's `config.toml` predates ran with.
+fn ilq_defaults() -> anyhow::Result<BTreeMap<String, String>> {
+    let v: toml::Value = toml::from_str(&crate::algos::algo::AlgoConfig::default_for(Algo::Ilq).to_toml()).context("ILQ's default config")?;
+    let mut out = BTreeMap::new();
+    flatten("", &v, &mut out);
+    Ok(out)
+}
+
+/// `key = value` for every field of `config` that differs from `reference` (a field the
+/// reference's file predates counts as its default in `defaults`).
+fn config_changes(config: &BTreeMap<String, String>, reference: &BTreeMap<String, String>, defaults: &BTreeMap<String, String>) -> Vec<String> {
+    config.iter().filter(|(k, v)| reference.get(*k).or_else(|| defaults.get(*k)) != Some(v)).map(|(k, v)| format!("{k} = {v}")).collect()
 }
 
 /// What the dynamics ensemble of an ILQ run was fitted to, from its stage key.
@@ -226,12 +293,7 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
     let dir = |task: &str, row: &str| root.join(task).join(row);
     let base =
         tasks.iter().find_map(|t| config_of(&dir(t, &rows[0])).ok()).with_context(|| format!("{}: no run of the first row, {}", root.display(), rows[0]))?;
-    let defaults = {
-        let v: toml::Value = toml::from_str(&crate::algos::algo::AlgoConfig::default_for(Algo::Ilq).to_toml()).context("ILQ's default config")?;
-        let mut out = BTreeMap::new();
-        flatten("", &v, &mut out);
-        out
-    };
+    let defaults = ilq_defaults()?;
     let mut md = format!("| row | config against `{}` | dynamics fitted to | {} |\n|---|---|---|{}\n", rows[0], tasks.join(" | "), "---|".repeat(tasks.len()));
     let mut curves: BTreeMap<&str, Vec<Curve>> = BTreeMap::new();
     let (mut evals, mut loops) = (String::new(), String::new());
@@ -249,9 +311,7 @@ pub fn diagnosis(root: &Path, rows: &[String], steps: usize, plots_dir: &Path) -
                 // on the first task it ran; a field the reference's file predates counts as the
                 // default it ran with.
                 let same_task = config_of(&dir(task, &rows[0])).ok();
-                let base = same_task.as_ref().unwrap_or(&base);
-                let reference = |k: &String| base.get(k).or_else(|| defaults.get(k));
-                let diff: Vec<String> = c.iter().filter(|(k, v)| reference(k) != Some(v)).map(|(k, v)| format!("{k} = {v}")).collect();
+                let diff = config_changes(&c, same_task.as_ref().unwrap_or(&base), &defaults);
                 changes = Some(if diff.is_empty() { "–".to_string() } else { diff.join(", ") });
                 fitted = Some(fitted_to(&d));
             }
@@ -370,12 +430,30 @@ mod tests {
         std::fs::write(dir.join("config.toml"), "alpha = 2.5\n[run]\nsteps = 1000\n").unwrap();
         std::fs::write(dir.join("metrics.csv"), "step,critic_loss,eval_score\n250,1,30\n500,1,40\n").unwrap();
         let paper: PaperScores = toml::from_str("[hopper-medium]\nBC = 53.4\nILQ = 92.1\n").unwrap();
-        let md = report(&root, &paper, &root.join("plots")).unwrap();
+        let md = report(&root, &paper, &root.join("plots"), None).unwrap();
         // BC, TD3+BC, IQL, ILQ here, then the paper's.
         assert!(md.contains("| hopper-medium | 50.0 | 35.0 † | – | 70.0 ± 10.0 (2) | 53.4 | – | – | 92.1 |"), "{md}");
         assert!(md.contains("| hopper-medium | TD3+BC | 2 | 500 of 1000 † | 35.0 |"), "{md}");
         assert!(md.contains("| hopper-medium | ILQ | 1 | 1000 | 80.0 |"), "{md}");
         assert!(std::fs::read_to_string(root.join("plots/hopper-medium.svg")).unwrap().contains("ILQ seed 1"));
+        assert!(!md.contains("ablations"), "{md}");
+
+        // The ablations beside ILQ's seed-0 cell, each differing from it in the OOD target only,
+        // or saying what else differs.
+        let abl = root.join("ablations");
+        std::fs::write(root.join("hopper-medium/ilq-seed0/config.toml"), "eta = 0.5\n[run]\nsteps = 1000\n").unwrap();
+        for (row, config, score) in [
+            ("grid-no-imagination", "eta = 0.5\nood_target = \"limitation-only\"\n", 20.0),
+            ("grid-no-limitation", "eta = 0.9\nood_target = \"imagination-only\"\n", 2.0),
+        ] {
+            let d = abl.join("hopper-medium").join(row);
+            summary(&d, Algo::Ilq, 1000, 0, score);
+            std::fs::write(d.join("config.toml"), format!("{config}[run]\nsteps = 1000\n")).unwrap();
+            std::fs::write(d.join("metrics.csv"), format!("step,eval_score\n1000,{score}\n")).unwrap();
+        }
+        let md = report(&root, &paper, &root.join("plots"), Some(&abl)).unwrap();
+        assert!(md.contains("| hopper-medium | 60.0 (`hopper-medium/ilq-seed0`) | 20.0 | 2.0; its config also differs: eta = 0.9 |"), "{md}");
+        assert!(md.contains("| task | ILQ | without imagination (y_lmt + delta) | without limitation (y_img + delta) |"), "{md}");
 
         // The diagnosis: rows are variant folders, compared by config and scored up to a step.
         let diag = root.join("diagnosis");
