@@ -118,6 +118,26 @@ impl TrainRng {
     }
 }
 
+/// Rows `rows` (i64 indices) of a batch of `of` rows, for work done on those rows only: random
+/// draws are still made for all `of` rows and these rows' kept, so each row gets the draws that
+/// the work on the whole batch would have given it.
+pub struct Subset {
+    pub of: i64,
+    pub rows: Tensor,
+}
+
+impl Subset {
+    /// The subset's rows of `t` (`[of, ...]`).
+    pub fn select(&self, t: &Tensor) -> Tensor {
+        t.index_select(0, &self.rows)
+    }
+}
+
+/// `t`, or with a subset its rows of `t`.
+pub fn rows_of(subset: Option<&Subset>, t: &Tensor) -> Tensor {
+    subset.map_or_else(|| t.shallow_clone(), |s| s.select(t))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

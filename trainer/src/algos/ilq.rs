@@ -21,7 +21,7 @@ use crate::checkpoint::{CheckpointError, Tensors};
 use crate::data::batch::Batch;
 use crate::pretrain::diffusion::{DiffusionBehavior, DiffusionConfig};
 use crate::pretrain::dynamics::{Dynamics, DynamicsConfig};
-use crate::rng::TrainRng;
+use crate::rng::{Subset, TrainRng, rows_of};
 use ilq_sim::Healthy;
 
 /// Which parts of the OOD target are used (the paper's ablations, Sec. 5.4).
@@ -251,18 +251,25 @@ pub fn ood_target(y_img: &Tensor, y_lmt: &Tensor, delta: f64, which: OodTarget) 
 }
 
 /// Eq. 11 for each of the twin critics, summed: eta E[(Q(s,a) - y_in)^2] + (1 - eta) E[(Q(s,a_oos) - y_ood)^2].
-/// With `ood_rows` (1 where an OOD row takes its target, 0 where it is left out), the OOD mean
-/// still runs over every row: the term shrinks with the share of rows left out. With `hinge`
-/// an OOD error counts only where Q(s,a_oos) > y_ood (`ood_hinge`).
-pub fn critic_loss(q_in: &Tensor, y_in: &Tensor, q_ood: &Tensor, y_ood: &Tensor, ood_rows: Option<&Tensor>, eta: f64, hinge: bool) -> Tensor {
+/// `q_ood` and `y_ood` hold the OOD rows that take their target, of `ood_total` OOD rows in
+/// all: the OOD mean runs over every row, so the term shrinks with the share of rows left out
+/// (their errors count as 0). With `hinge` an OOD error counts only where Q(s,a_oos) > y_ood
+/// (`ood_hinge`).
+pub fn critic_loss(q_in: &Tensor, y_in: &Tensor, q_ood: &Tensor, y_ood: &Tensor, ood_total: i64, eta: f64, hinge: bool) -> Tensor {
     let error = q_ood - y_ood.unsqueeze(0);
     let error = if hinge { error.clamp_min(0.0) } else { error };
-    let squared = match ood_rows {
-        None => error.square(),
-        Some(rows) => error.square() * rows.unsqueeze(0),
-    };
-    let ood = squared.mean_dim(1, false, Kind::Float).sum(Kind::Float);
+    let ood = error.square().sum(Kind::Float) / ood_total as f64;
     twin_mse(q_in, y_in) * eta + ood * (1.0 - eta)
+}
+
+/// Which OOD rows `Ilq::targets` computes the imagined and limitation values of.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TargetRows {
+    /// Every row (the checks, which look at the rows left out too).
+    All,
+    /// The rows that take the OOD target (the update: the others are left out of Eq. 11, so
+    /// their values would go unused). Their values are those `All` gives them, from the same draws.
+    Taken,
 }
 
 /// 1 for each policy action farther than `radius` (the largest difference over the action's
@@ -273,13 +280,16 @@ pub fn outside_support(a_oos: &Tensor, behavior: &Tensor, radius: f64) -> Tensor
 }
 
 /// What Eqs. 12-15 give for a minibatch: the in-sample target per row, and per OOD row its
-/// state, action, imagined and limitation values and OOD target, (with `ood_support_radius`)
-/// whether it lies outside the behavior's support, and which rows take the OOD target (1) or
-/// are left out of it (0; `None`: all take it).
+/// state and action, (with `ood_support_radius`) whether it lies outside the behavior's support,
+/// and which rows take the OOD target (1) or are left out of it (0; `None`: all take it); then,
+/// for the OOD rows `computed` (`None`: every row), the imagined and limitation values and the
+/// OOD target.
 pub struct Targets {
     pub y_in: Tensor,
     pub s_ood: Tensor,
     pub a_oos: Tensor,
+    /// The OOD rows (indices) that `y_img` to `q_last` hold, with `TargetRows::Taken`.
+    pub computed: Option<Subset>,
     pub y_img: Tensor,
     pub y_lmt: Tensor,
     pub y_ood: Tensor,
@@ -385,6 +395,7 @@ impl Ilq {
         dynamics: &Dynamics,
         healthy: Option<Healthy>,
         precision: Precision,
+        which: TargetRows,
         rng: &mut TrainRng,
     ) -> Targets {
         let n = b.obs.size()[0];
@@ -401,17 +412,32 @@ impl Ilq {
             let s_ood = if k > 1 { states.repeat_interleave_self_int(k, 0, None) } else { states.shallow_clone() };
             let rows = s_ood.size()[0];
             let (a_oos, _) = ac.actor.sample(&s_ood, &ac.noise(rows, rng));
+            // The M behavior samples of each state (Eq. 15), shared by its OOD actions; which rows
+            // they leave in the OOD term.
+            let m = cfg.m_samples;
+            let (behavior, known) = behavior.actions(&states, idx, cfg.ood_next_states, m, rng);
+            let per_action = |t: &Tensor| if k > 1 { t.repeat_interleave_self_int(k, 0, None) } else { t.shallow_clone() };
+            let outside = cfg.ood_support_radius.map(|radius| outside_support(&a_oos, &per_action(&behavior), radius));
+            let ood_rows = match (&outside, known.as_ref().map(per_action)) {
+                (Some(o), Some(k)) => Some(o * k),
+                (o, k) => o.as_ref().map(Tensor::shallow_clone).or(k),
+            };
+            let computed = match (which, &ood_rows) {
+                (TargetRows::Taken, Some(taken)) => Some(Subset { of: rows, rows: taken.nonzero().squeeze_dim(1) }),
+                _ => None,
+            };
+            let computed_rows = computed.as_ref().map_or(rows, |c| c.rows.size()[0]);
             // Eq. 14: imagined steps through the dynamics model, rewards penalised as MOPO,
             // then backed up from the last one: y_h = r_h + gamma (1 - d_h) (y_{h+1} - alpha log pi).
-            let (mut state, mut action) = (s_ood.shallow_clone(), a_oos.shallow_clone());
+            let (mut state, mut action) = (rows_of(computed.as_ref(), &s_ood), rows_of(computed.as_ref(), &a_oos));
             let mut steps = Vec::with_capacity(cfg.imagination_steps);
             let mut first = None;
             for _ in 0..cfg.imagination_steps {
-                let img = dynamics.step(&state, &action, cfg.imagined_successor == ImaginedSuccessor::Sampled, rng);
+                let img = dynamics.step_rows(&state, &action, cfg.imagined_successor == ImaginedSuccessor::Sampled, computed.as_ref(), rng);
                 let penalty = img.uncertainty * cfg.reward_penalty;
                 let r_hat = &img.reward - &penalty;
                 let done = imagined_terminal(healthy, &img.next_obs);
-                let (a_next, logp_next) = ac.actor.sample(&img.next_obs, &ac.noise(rows, rng));
+                let (a_next, logp_next) = ac.actor.sample(&img.next_obs, &rows_of(computed.as_ref(), &ac.noise(rows, rng)));
                 first.get_or_insert_with(|| (img.reward, penalty, done.shallow_clone()));
                 steps.push((r_hat, done, logp_next));
                 (state, action) = (img.next_obs, a_next);
@@ -419,19 +445,20 @@ impl Ilq {
             let (img_reward, img_penalty, img_done) = first.expect("validated: imagination_steps >= 1");
             let q_last = q(&ac.target.net, &state, &action).amin(&[0i64][..], false);
             let y_img = steps.iter().rev().fold(q_last.shallow_clone(), |y, (r_hat, done, logp)| bellman_target(r_hat, done, &y, logp, alpha_v, cfg.gamma));
-            // Eq. 15 over the M behavior samples of each state, shared by its OOD actions.
-            let m = cfg.m_samples;
-            let (behavior, known) = behavior.actions(&states, idx, cfg.ood_next_states, m, rng);
-            let per_action = |t: &Tensor| if k > 1 { t.repeat_interleave_self_int(k, 0, None) } else { t.shallow_clone() };
-            let obs_m = states.unsqueeze(1).expand([states.size()[0], m as i64, -1], false);
-            let y_lmt = per_action(&limitation_value(&q(&ac.target.net, &obs_m, &behavior)));
-            let y_ood = ood_target(&y_img, &y_lmt, cfg.delta, cfg.ood_target);
-            let outside = cfg.ood_support_radius.map(|radius| outside_support(&a_oos, &per_action(&behavior), radius));
-            let ood_rows = match (&outside, known.as_ref().map(per_action)) {
-                (Some(o), Some(k)) => Some(o * k),
-                (o, k) => o.as_ref().map(Tensor::shallow_clone).or(k),
+            // Eq. 15: per state, then per OOD action; or per computed row from its state.
+            let (at, behavior) = match &computed {
+                None => (states.shallow_clone(), behavior),
+                Some(c) => {
+                    let state_of = c.rows.floor_divide_scalar(k);
+                    (states.index_select(0, &state_of), behavior.index_select(0, &state_of))
+                }
             };
-            Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood, outside, ood_rows, img_reward, img_penalty, img_done, q_last }
+            let obs_m = at.unsqueeze(1).expand([at.size()[0], m as i64, -1], false);
+            let y_lmt = limitation_value(&q(&ac.target.net, &obs_m, &behavior));
+            let y_lmt = if computed.is_some() { y_lmt } else { per_action(&y_lmt) };
+            debug_assert_eq!(y_lmt.size()[0], computed_rows);
+            let y_ood = ood_target(&y_img, &y_lmt, cfg.delta, cfg.ood_target);
+            Targets { y_in, s_ood, a_oos, computed, y_img, y_lmt, y_ood, outside, ood_rows, img_reward, img_penalty, img_done, q_last }
         })
     }
 
@@ -449,12 +476,13 @@ impl Ilq {
     ) -> Stats {
         self.schedule(step);
         let alpha = self.alpha();
-        let Targets { y_in, s_ood, a_oos, y_img, y_lmt, y_ood, outside, ood_rows, .. } = self.targets(b, idx, behavior, dynamics, healthy, self.precision, rng);
+        let Targets { y_in, s_ood, a_oos, computed, y_img, y_lmt, y_ood, outside, .. } =
+            self.targets(b, idx, behavior, dynamics, healthy, self.precision, TargetRows::Taken, rng);
         let (cfg, ac) = (&self.cfg, &mut self.ac);
-        // Eq. 11.
+        // Eq. 11, over the OOD rows that take their target.
         let q_in = q(&ac.critic, &b.obs, &b.act);
-        let q_ood = q(&ac.critic, &s_ood, &a_oos);
-        let critic_loss = critic_loss(&q_in, &y_in, &q_ood, &y_ood, ood_rows.as_ref(), cfg.eta, cfg.ood_hinge);
+        let q_ood = q(&ac.critic, &rows_of(computed.as_ref(), &s_ood), &rows_of(computed.as_ref(), &a_oos));
+        let critic_loss = critic_loss(&q_in, &y_in, &q_ood, &y_ood, s_ood.size()[0], cfg.eta, cfg.ood_hinge);
         ac.critic_opt.backward_step(&critic_loss);
         // Eq. 16.
         let (actor_loss, logp) = ac.actor_step(&b.obs, &alpha, rng);
@@ -463,8 +491,10 @@ impl Ilq {
         }
         ac.soft_update(cfg.tau);
         let gap = &y_img - &y_lmt;
+        // No row may take the OOD target (all within the radius): its statistics are then NaN.
+        let extreme = |f: fn(&Tensor) -> Tensor| if gap.numel() == 0 { Tensor::from(f32::NAN) } else { f(&gap) };
         // The targets' means and which side of Eq. 13's min binds (the paper's appendix figure
-        // plots the gap y_img - y_lmt over the batch).
+        // plots the gap y_img - y_lmt over the batch), over the OOD rows that take the target.
         let mut stats = vec![
             ("critic_loss", critic_loss.detach()),
             ("actor_loss", actor_loss),
@@ -475,8 +505,8 @@ impl Ilq {
             ("y_img", y_img.mean(Kind::Float)),
             ("y_lmt", y_lmt.mean(Kind::Float)),
             ("img_binds", img_binds(&y_img, &y_lmt).mean(Kind::Float)),
-            ("gap_min", gap.min()),
-            ("gap_max", gap.max()),
+            ("gap_min", extreme(Tensor::min)),
+            ("gap_max", extreme(Tensor::max)),
             ("alpha", alpha.view([])),
         ];
         // Only runs that leave in-support actions out log the share left in (a run's columns
@@ -485,7 +515,7 @@ impl Ilq {
             stats.push(("ood_outside", outside.mean(Kind::Float)));
         }
         // With the hinge, the share of OOD errors it keeps (values above their target), over
-        // every critic and OOD row.
+        // every critic and OOD row that takes the target.
         if cfg.ood_hinge {
             stats.push(("ood_above", q_ood.detach().gt_tensor(&y_ood.unsqueeze(0)).to_kind(Kind::Float).mean(Kind::Float)));
         }
@@ -600,22 +630,22 @@ mod tests {
         let q_ood = t(&[0.0, 1.0, 1.0, 0.0]).reshape([2, 2]);
         let y_ood = t(&[1.0, 1.0]);
         // critic 0: in (1 + 4) / 2 = 2.5, ood (1 + 0) / 2 = 0.5; critic 1: in (9 + 16) / 2 = 12.5, ood 0.5
-        let l = critic_loss(&q_in, &y_in, &q_ood, &y_ood, None, 0.8, false);
+        let l = critic_loss(&q_in, &y_in, &q_ood, &y_ood, 2, 0.8, false);
         close(&l, &[0.8 * (2.5 + 12.5) + 0.2 * (0.5 + 0.5)]);
-        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, None, 1.0, false), &[15.0]);
-        // Row 0 left out of the OOD term: critic 0's OOD error (1 + 0) / 2 becomes (0 + 0) / 2.
-        let rows = t(&[0.0, 1.0]);
-        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, Some(&rows), 0.8, false), &[0.8 * 15.0 + 0.2 * (0.0 + 0.5)]);
-        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, Some(&t(&[1.0, 1.0])), 0.8, false), &[l.double_value(&[]) as f32]);
+        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, 2, 1.0, false), &[15.0]);
+        // Row 0 left out of the OOD term (only row 1 given, of 2): critic 0's OOD error
+        // (1 + 0) / 2 becomes (0 + 0) / 2, critic 1's (0 + 1) / 2 stays.
+        let row1 = |t: &Tensor| t.narrow(-1, 1, 1);
+        close(&critic_loss(&q_in, &y_in, &row1(&q_ood), &row1(&y_ood), 2, 0.8, false), &[0.8 * 15.0 + 0.2 * (0.0 + 0.5)]);
         // The hinge: every OOD value here is at or below its target of 1, so no OOD error is
         // left; against a target of 0 the errors are 0 or +1, all counted.
-        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, None, 0.8, true), &[0.8 * 15.0]);
+        close(&critic_loss(&q_in, &y_in, &q_ood, &y_ood, 2, 0.8, true), &[0.8 * 15.0]);
         let y_low = t(&[0.0, 0.0]);
-        let both_ways = critic_loss(&q_in, &y_in, &q_ood, &y_low, None, 0.8, false);
-        close(&critic_loss(&q_in, &y_in, &q_ood, &y_low, None, 0.8, true), &[both_ways.double_value(&[]) as f32]);
+        let both_ways = critic_loss(&q_in, &y_in, &q_ood, &y_low, 2, 0.8, false);
+        close(&critic_loss(&q_in, &y_in, &q_ood, &y_low, 2, 0.8, true), &[both_ways.double_value(&[]) as f32]);
         // Mixed signs: critic 0 errors (-0.5, +0.5), critic 1 (+0.5, -0.5): half of each counts.
         let y_mid = t(&[0.5, 0.5]);
-        close(&critic_loss(&q_in, &y_in, &q_ood, &y_mid, None, 0.8, true), &[0.8 * 15.0 + 0.2 * (0.125 + 0.125)]);
+        close(&critic_loss(&q_in, &y_in, &q_ood, &y_mid, 2, 0.8, true), &[0.8 * 15.0 + 0.2 * (0.125 + 0.125)]);
     }
 
     /// A policy action is outside the support when every behavior sample of its state differs
@@ -771,10 +801,57 @@ mod tests {
 
         /// The targets of a fresh 16-unit ILQ with `cfg`'s other fields, the same draws each call.
         fn targets(&self, cfg: IlqConfig, healthy: Option<Healthy>) -> Targets {
+            self.targets_of(cfg, healthy, TargetRows::All)
+        }
+
+        fn targets_of(&self, cfg: IlqConfig, healthy: Option<Healthy>, which: TargetRows) -> Targets {
             let (o, a) = (self.b.obs.size()[1], self.b.act.size()[1]);
             tch::manual_seed(0);
             let ilq = Ilq::new(IlqConfig { hidden: vec![16], m_samples: 4, ..cfg }, o, a, Device::Cpu);
-            ilq.targets(&self.b, &self.idx, &self.behavior, &self.dynamics, healthy, Precision::F32, &mut TrainRng::new(7))
+            ilq.targets(&self.b, &self.idx, &self.behavior, &self.dynamics, healthy, Precision::F32, which, &mut TrainRng::new(7))
+        }
+    }
+
+    /// The update computes the imagined and limitation values of the OOD rows that take their
+    /// target only: they are those the computation on every row gives them, from the same draws
+    /// (several OOD actions per state, several imagined steps, sampled and mean successors), and
+    /// the critic loss over them is the one over every row with the others left out.
+    #[test]
+    fn the_update_computes_only_the_ood_rows_that_take_their_target() {
+        tch::manual_seed(0);
+        tch::set_num_threads(1);
+        let mut rng = TrainRng::new(3);
+        let inputs = TargetInputs::new(rng.normal(&[32, 3], Device::Cpu), None, 2, &mut rng);
+        for (ood_actions, imagination_steps, imagined_successor) in
+            [(1, 1, ImaginedSuccessor::Sampled), (3, 2, ImaginedSuccessor::Sampled), (2, 1, ImaginedSuccessor::Mean)]
+        {
+            let cfg =
+                IlqConfig { ood_actions, imagination_steps, imagined_successor, ood_support_radius: Some(0.6), reward_penalty: 1.0, ..Default::default() };
+            let all = inputs.targets_of(cfg.clone(), None, TargetRows::All);
+            let taken = inputs.targets_of(cfg, None, TargetRows::Taken);
+            assert!(all.computed.is_none());
+            let rows = taken.computed.as_ref().expect("a radius leaves rows out");
+            let mask = all.ood_rows.as_ref().unwrap();
+            let total = mask.size()[0];
+            let n = rows.rows.size()[0];
+            assert_eq!(n, mask.sum(Kind::Float).double_value(&[]) as i64);
+            assert!(0 < n && n < total, "rows on both sides of the radius: {n} of {total}");
+            for (name, a, b) in [
+                ("y_img", &all.y_img, &taken.y_img),
+                ("y_lmt", &all.y_lmt, &taken.y_lmt),
+                ("y_ood", &all.y_ood, &taken.y_ood),
+                ("penalty", &all.img_penalty, &taken.img_penalty),
+            ] {
+                assert_eq!(b.size(), [n], "{name}");
+                let diff = (rows.select(a) - b).abs().max().double_value(&[]);
+                assert!(diff < 1e-4, "{name} differs by {diff} (ood_actions {ood_actions})");
+            }
+            let q_ood = rng.normal(&[2, total], Device::Cpu);
+            let (q_in, y_in) = (rng.normal(&[2, 32], Device::Cpu), rng.normal(&[32], Device::Cpu));
+            let left_out = ((&q_ood - all.y_ood.unsqueeze(0)) * mask.unsqueeze(0)).square().sum(Kind::Float) / total as f64;
+            let want = twin_mse(&q_in, &y_in) * 0.7 + left_out * 0.3;
+            let got = critic_loss(&q_in, &y_in, &q_ood.index_select(1, &rows.rows), &taken.y_ood, total, 0.7, false);
+            assert!((got - want).abs().double_value(&[]) < 1e-4);
         }
     }
 

@@ -8,7 +8,7 @@ use anyhow::bail;
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
-use crate::algos::ilq::{Behavior, Targets, img_binds};
+use crate::algos::ilq::{Behavior, TargetRows, Targets, img_binds};
 use crate::algos::ilq_run::IlqRunDir;
 use crate::algos::nets::{Precision, frozen};
 use crate::data::device_data::DeviceData;
@@ -72,7 +72,7 @@ pub fn check(run_dir: &Path, batches: usize, device: Device) -> anyhow::Result<P
         let draws = rng.state();
         let at = |p: Precision| -> Targets {
             let mut r = TrainRng::from_state(&draws).expect("a state it just gave");
-            ilq.targets(&b, &all, &stored, &dynamics, healthy, p, &mut r)
+            ilq.targets(&b, &all, &stored, &dynamics, healthy, p, TargetRows::All, &mut r)
         };
         let (f, h) = (at(Precision::F32), at(Precision::Bf16));
         for (i, t) in [f.y_in, f.y_img, f.y_lmt, f.y_ood, h.y_in, h.y_img, h.y_lmt, h.y_ood].into_iter().enumerate() {

@@ -11,7 +11,7 @@ use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
 use crate::algos::actor_critic::q;
-use crate::algos::ilq::{Behavior, Ilq, ImaginedSuccessor, img_binds};
+use crate::algos::ilq::{Behavior, Ilq, ImaginedSuccessor, TargetRows, img_binds};
 use crate::algos::ilq_run::IlqRunDir;
 use crate::algos::nets::Precision;
 use crate::data::dataset::Transitions;
@@ -117,7 +117,7 @@ pub fn check(run_dir: &Path, device: Device) -> anyhow::Result<TargetCheck> {
         let idx = Tensor::from_slice(&rows.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(device);
         let b = data.batch(&idx);
         let (stored, all) = tch::no_grad(|| Behavior::drawn_once(&diffusion, &b, cfg.ood_next_states, cfg.m_samples, &mut rng));
-        let tg = ilq.targets(&b, &all, &stored, &dynamics, healthy, Precision::F32, &mut rng);
+        let tg = ilq.targets(&b, &all, &stored, &dynamics, healthy, Precision::F32, TargetRows::All, &mut rng);
         let mean = |x: &Tensor| x.to_kind(Kind::Double).mean(Kind::Double).double_value(&[]);
         let q_min = |s: &Tensor, a: &Tensor| tch::no_grad(|| q(&ilq.ac.critic, s, a).amin(&[0i64][..], false));
         RowMeans {
@@ -167,7 +167,7 @@ fn imagined_tail(
         .map(|rows| {
             let b = data.batch(&Tensor::from_slice(rows).to_device(device));
             let (stored, all) = tch::no_grad(|| Behavior::drawn_once(diffusion, &b, cfg.ood_next_states, cfg.m_samples, rng));
-            let tg = ilq.targets(&b, &all, &stored, dynamics, healthy, Precision::F32, rng);
+            let tg = ilq.targets(&b, &all, &stored, dynamics, healthy, Precision::F32, TargetRows::All, rng);
             [tg.y_img, tg.y_lmt, tg.img_reward, tg.img_penalty, tg.img_done, tg.q_last]
         })
         .collect();

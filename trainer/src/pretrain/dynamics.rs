@@ -12,7 +12,7 @@ use crate::algos::nets::{Activation, Mlp};
 use crate::algos::optim::Adam;
 use crate::checkpoint::{self, CheckpointError, Tensors};
 use crate::data::dataset::Transitions;
-use crate::rng::TrainRng;
+use crate::rng::{Subset, TrainRng, rows_of};
 
 /// Every hyperparameter of the dynamics ensemble, with MOPO's values.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -367,17 +367,24 @@ impl Dynamics {
     /// One imagined step: each row's reward and next state come from a random elite's Gaussian
     /// (`sample`), or are its mean (MOPO's deterministic mode: no normal draws).
     pub fn step(&self, obs: &Tensor, act: &Tensor, sample: bool, rng: &mut TrainRng) -> Imagined {
+        self.step_rows(obs, act, sample, None, rng)
+    }
+
+    /// `step` where `obs` and `act` are the rows of `subset` only: the draws are made for the
+    /// whole batch, so each row imagines what `step` on the whole batch would give it.
+    pub fn step_rows(&self, obs: &Tensor, act: &Tensor, sample: bool, subset: Option<&Subset>, rng: &mut TrainRng) -> Imagined {
         tch::no_grad(|| {
             let dev = self.device();
             let b = obs.size()[0];
+            let drawn_for = subset.map_or(b, |s| s.of);
             let (mean, logvar) = self.forward(&self.inputs(obs, act));
             let std = (logvar * 0.5).exp();
             let uncertainty = std.norm_scalaropt_dim(2, &[-1i64][..], false).max_dim(0, false).0;
             let elites = Tensor::from_slice(&self.elites).to_device(dev);
-            let pick = elites.index_select(0, &rng.indices(self.elites.len(), b as usize, dev));
+            let pick = rows_of(subset, &elites.index_select(0, &rng.indices(self.elites.len(), drawn_for as usize, dev)));
             let rows = Tensor::arange(b, (Kind::Int64, dev));
             let (m, s) = (mean.index(&[Some(&pick), Some(&rows)]), std.index(&[Some(&pick), Some(&rows)]));
-            let drawn = if sample { m + s * rng.normal(&[b, 1 + self.obs_dim], dev) } else { m };
+            let drawn = if sample { m + s * rows_of(subset, &rng.normal(&[drawn_for, 1 + self.obs_dim], dev)) } else { m };
             Imagined { reward: drawn.select(1, 0), next_obs: obs + drawn.narrow(1, 1, self.obs_dim), uncertainty }
         })
     }
