@@ -125,6 +125,9 @@ pub const ABLATIONS: [(&str, &str); 2] =
 /// ablation under `ablations/<task>/<row>/`, the final scores side by side. An ablation whose
 /// config differs from the grid run's in more than `ood_target` says where.
 fn ablation_table(by_task: &BTreeMap<String, Vec<Run>>, root: &Path, ablations: &Path) -> anyhow::Result<String> {
+    if !ablations.is_dir() {
+        bail!("--ablations {}: no such folder (expected the diagnosis rows' <task>/{}/ run folders)", ablations.display(), ABLATIONS[0].0);
+    }
     let score = |r: &Run| match r.unfinished {
         Some(planned) => format!("{:.1} † ({} of {planned} steps)", r.outcome.final_score, r.outcome.steps),
         None => format!("{:.1}", r.outcome.final_score),
@@ -454,6 +457,8 @@ mod tests {
         let md = report(&root, &paper, &root.join("plots"), Some(&abl)).unwrap();
         assert!(md.contains("| hopper-medium | 60.0 (`hopper-medium/ilq-seed0`) | 20.0 | 2.0; its config also differs: eta = 0.9 |"), "{md}");
         assert!(md.contains("| task | ILQ | without imagination (y_lmt + delta) | without limitation (y_img + delta) |"), "{md}");
+        let err = report(&root, &paper, &root.join("plots"), Some(&root.join("nowhere"))).unwrap_err().to_string();
+        assert!(err.contains("nowhere: no such folder"), "{err}");
 
         // The diagnosis: rows are variant folders, compared by config and scored up to a step.
         let diag = root.join("diagnosis");
