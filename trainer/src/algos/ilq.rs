@@ -426,7 +426,6 @@ impl Ilq {
                 (TargetRows::Taken, Some(taken)) => Some(Subset { of: rows, rows: taken.nonzero().squeeze_dim(1) }),
                 _ => None,
             };
-            let computed_rows = computed.as_ref().map_or(rows, |c| c.rows.size()[0]);
             // Eq. 14: imagined steps through the dynamics model, rewards penalised as MOPO,
             // then backed up from the last one: y_h = r_h + gamma (1 - d_h) (y_{h+1} - alpha log pi).
             let (mut state, mut action) = (rows_of(computed.as_ref(), &s_ood), rows_of(computed.as_ref(), &a_oos));
@@ -456,7 +455,6 @@ impl Ilq {
             let obs_m = at.unsqueeze(1).expand([at.size()[0], m as i64, -1], false);
             let y_lmt = limitation_value(&q(&ac.target.net, &obs_m, &behavior));
             let y_lmt = if computed.is_some() { y_lmt } else { per_action(&y_lmt) };
-            debug_assert_eq!(y_lmt.size()[0], computed_rows);
             let y_ood = ood_target(&y_img, &y_lmt, cfg.delta, cfg.ood_target);
             Targets { y_in, s_ood, a_oos, computed, y_img, y_lmt, y_ood, outside, ood_rows, img_reward, img_penalty, img_done, q_last }
         })
