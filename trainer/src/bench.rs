@@ -374,7 +374,7 @@ pub fn updates(device: tch::Device, rounds: usize, per_round: usize, m_samples: 
         } else if i == diffusion_at + 2 {
             gemm_bf16.0.matmul(&gemm_bf16.1).sum(tch::Kind::Float)
         } else {
-            ensemble.train_epoch(&mut ensemble_opt, &epoch_data.0, &epoch_data.1, &boot, rng);
+            ensemble.train_epoch(&mut ensemble_opt, &epoch_data.0, &epoch_data.1, &boot, rng, || false);
             ensemble_opt.steps_taken().into()
         };
         let _ = loss.double_value(&[]);

@@ -162,15 +162,23 @@ impl DiffusionBehavior {
     /// `m` actions per state `[N, m, act]` for `obs` `[N, obs]`, drawn 4096 states at a time
     /// (the memory of a whole dataset's chain at once is not needed).
     pub fn sample_per_state(&self, obs: &Tensor, m: usize, rng: &mut TrainRng) -> Tensor {
+        let Ok(samples) = self.sample_per_state_or_stop(obs, m, rng, || false) else { unreachable!("never asked to stop") };
+        samples
+    }
+
+    /// `sample_per_state`, which takes minutes over a whole dataset, asking `stop` before each
+    /// chunk of states: `Err(states drawn)` once it says so.
+    pub fn sample_per_state_or_stop(&self, obs: &Tensor, m: usize, rng: &mut TrainRng, stop: impl Fn() -> bool) -> Result<Tensor, i64> {
         let (n, m) = (obs.size()[0], m as i64);
-        let chunks: Vec<Tensor> = (0..n)
-            .step_by(4096)
-            .map(|start| {
-                let len = 4096.min(n - start);
-                self.sample(&obs.narrow(0, start, len).repeat_interleave_self_int(m, 0, None), rng).view([len, m, self.act_dim])
-            })
-            .collect();
-        Tensor::cat(&chunks, 0)
+        let mut chunks = Vec::new();
+        for start in (0..n).step_by(4096) {
+            if stop() {
+                return Err(start);
+            }
+            let len = 4096.min(n - start);
+            chunks.push(self.sample(&obs.narrow(0, start, len).repeat_interleave_self_int(m, 0, None), rng).view([len, m, self.act_dim]));
+        }
+        Ok(Tensor::cat(&chunks, 0))
     }
 
     /// Actions `a^0 ~ Diff_omega(. | s)` for each row of `obs` (Eq. 7): the reverse chain from
@@ -236,5 +244,24 @@ mod tests {
             eprintln!("state {state:?}: mean {}", a.iter().sum::<f32>() / 200.0);
             assert!(close > 180, "state {state:?}: {close} of 200 samples within 0.15 of {want}");
         }
+    }
+
+    /// The draw over a dataset stops between chunks when asked, and otherwise is the draw that
+    /// cannot stop, chunk for chunk.
+    #[test]
+    fn a_draw_asked_to_stop_ends_at_a_chunk_boundary() {
+        tch::manual_seed(0);
+        tch::set_num_threads(1);
+        let model = DiffusionBehavior::new(DiffusionConfig { hidden: 8, ..DiffusionConfig::default() }, 2, 1, Device::Cpu);
+        let obs = TrainRng::new(1).uniform(&[5000, 2], -1.0, 1.0, Device::Cpu);
+        let asked = std::cell::Cell::new(0);
+        let stop = || {
+            asked.set(asked.get() + 1);
+            asked.get() > 1
+        };
+        assert_eq!(model.sample_per_state_or_stop(&obs, 3, &mut TrainRng::new(2), stop).err(), Some(4096));
+        let whole = model.sample_per_state_or_stop(&obs, 3, &mut TrainRng::new(2), || false).unwrap();
+        assert_eq!(whole.size(), [5000, 3, 1]);
+        assert!(whole.equal(&model.sample_per_state(&obs, 3, &mut TrainRng::new(2))));
     }
 }

@@ -230,18 +230,24 @@ impl Dynamics {
 
     /// One epoch: each member's bootstrap rows `boot` `[E, m]` of the standardised inputs `x`
     /// and targets `y`, shuffled, in minibatches of `batch_size`.
-    pub fn train_epoch(&self, opt: &mut Adam, x: &Tensor, y: &Tensor, boot: &Tensor, rng: &mut TrainRng) {
+    /// One pass over the bootstrap rows; `stop`, asked before each minibatch, abandons the
+    /// epoch (returns false), as SIGTERM must not wait minutes for an epoch of a large dataset.
+    pub fn train_epoch(&self, opt: &mut Adam, x: &Tensor, y: &Tensor, boot: &Tensor, rng: &mut TrainRng, stop: impl Fn() -> bool) -> bool {
         let (e, m) = (boot.size()[0], boot.size()[1]);
         let bs = self.cfg.batch_size as i64;
         let idx = boot.index_select(1, &rng.permutation(m as usize, boot.device()));
         let mut start = 0;
         while start < m {
+            if stop() {
+                return false;
+            }
             let len = bs.min(m - start);
             let b = idx.narrow(1, start, len).reshape([-1]);
             let loss = self.loss(&x.index_select(0, &b).view([e, len, -1]), &y.index_select(0, &b).view([e, len, -1]));
             opt.backward_step(&loss);
             start += len;
         }
+        true
     }
 
     /// Fits the ensemble to `data` (MOPO's procedure); sets the elites. With `resume`, the
@@ -303,7 +309,12 @@ impl Dynamics {
         bar.set_position(epochs as u64);
         let (t0, first_epoch) = (std::time::Instant::now(), epochs);
         while stale < self.cfg.patience && epochs < self.cfg.max_epochs {
-            self.train_epoch(&mut opt, &train_x, &train_y, &boot, rng);
+            // Stopped mid-epoch, the last epoch's checkpoint is where the stage resumes.
+            if !self.train_epoch(&mut opt, &train_x, &train_y, &boot, rng, || resume.is_some() && ilq_sim::signals::stop_requested()) {
+                bar.abandon();
+                let from = if epochs == 0 { "from its start".to_string() } else { format!("after epoch {epochs}, its last checkpoint") };
+                return Err(crate::stop::Stopped { stage: format!("in the dynamics stage during epoch {} (it resumes {from})", epochs + 1) }.into());
+            }
             epochs += 1;
             let mse = holdout_mse(self);
             let mut improved = false;
@@ -343,10 +354,6 @@ impl Dynamics {
                         wall_seconds,
                     },
                 )?;
-                if ilq_sim::signals::stop_requested() && stale < self.cfg.patience && epochs < self.cfg.max_epochs {
-                    bar.abandon();
-                    return Err(crate::stop::Stopped { stage: format!("in the dynamics stage after epoch {epochs} of at most {}", self.cfg.max_epochs) }.into());
-                }
             }
         }
         bar.finish_and_clear();

@@ -131,7 +131,10 @@ pub fn pretrain(
 
     // The behavior model is frozen from here on: sample its M actions per state once.
     let t0 = Instant::now();
-    let samples = diffusion.sample_per_state(&data.obs, cfg.m_samples, &mut TrainRng::stream(req.seed, Stream::BehaviorSamples));
+    let rng = &mut TrainRng::stream(req.seed, Stream::BehaviorSamples);
+    let samples = diffusion.sample_per_state_or_stop(&data.obs, cfg.m_samples, rng, ilq_sim::signals::stop_requested).map_err(|drawn| Stopped {
+        stage: format!("in the behavior-samples stage after {drawn} of {} states (their own stream: the resume draws them again)", data.n),
+    })?;
     let wall = t0.elapsed().as_secs_f64();
     checkpoint::save(
         &samples_path,
@@ -194,7 +197,7 @@ pub(crate) fn train_diffusion(
             checkpoint::save_with_state(&partial, &diffusion.state_tensors(), &progress)?;
             if stop {
                 bar.abandon();
-                return Err(Stopped { stage: format!("in the diffusion stage at step {step} of {}", cfg.train_steps) }.into());
+                return Err(Stopped { stage: format!("in the diffusion stage at step {step} of {} (checkpoint written)", cfg.train_steps) }.into());
             }
             if checkpoints.stop_after.is_some_and(|s| step >= s) {
                 bar.finish_and_clear();

@@ -281,7 +281,7 @@ fn train_locked(req: &TrainRequest, run: &RunConfig) -> anyhow::Result<f64> {
         if ilq_sim::signals::stop_requested() && step < run.steps {
             save(step, &rng, &scores, eval_seconds, learner.as_ref())?;
             bar.abandon();
-            return Err(Stopped { stage: format!("at step {step} of {}", run.steps) }.into());
+            return Err(Stopped { stage: format!("at step {step} of {} (checkpoint written)", run.steps) }.into());
         }
     }
     bar.finish();
