@@ -229,9 +229,9 @@ impl Dynamics {
     }
 
     /// One epoch: each member's bootstrap rows `boot` `[E, m]` of the standardised inputs `x`
-    /// and targets `y`, shuffled, in minibatches of `batch_size`.
-    /// One pass over the bootstrap rows; `stop`, asked before each minibatch, abandons the
-    /// epoch (returns false), as SIGTERM must not wait minutes for an epoch of a large dataset.
+    /// and targets `y`, shuffled, in minibatches of `batch_size`. `stop`, asked before each
+    /// minibatch, abandons the epoch (returns false): SIGTERM must not wait for the minutes an
+    /// epoch of a large dataset takes.
     pub fn train_epoch(&self, opt: &mut Adam, x: &Tensor, y: &Tensor, boot: &Tensor, rng: &mut TrainRng, stop: impl Fn() -> bool) -> bool {
         let (e, m) = (boot.size()[0], boot.size()[1]);
         let bs = self.cfg.batch_size as i64;
