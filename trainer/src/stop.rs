@@ -1,4 +1,4 @@
-//! A run stopped on request (SIGTERM, `ilq_sim::signals`) after its checkpoint, as an error the
+//! A run stopped on request (SIGTERM, `ilq_sim::signals`) where it can resume, as an error the
 //! command line turns into exit status 143.
 
 /// A run that stopped on SIGTERM (`stage`: where, and which checkpoint the resume starts from);
