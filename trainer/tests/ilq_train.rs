@@ -10,7 +10,7 @@ use ilq_trainer::algos::algo::{Algo, AlgoConfig};
 use ilq_trainer::checkpoint::Tensors;
 use ilq_trainer::checks::value_check;
 use ilq_trainer::data::collect::{self, CollectRequest, Level};
-use ilq_trainer::run::progress::{RunProgress, progress};
+use ilq_trainer::run::progress::{Evaluations, RunProgress, progress};
 use ilq_trainer::run::run_dir::{RunDir, RunOrigin};
 use ilq_trainer::run::train::{self, TrainRequest};
 
@@ -206,7 +206,12 @@ fn runs_and_resumes_exactly(algo: Algo, extra_files: &[&str]) {
     let killed = TrainRequest { stop_after: Some(100), ..request(algo, &resumed, 200) };
     train::train(&killed).unwrap();
     let p = progress(&resumed).unwrap();
-    assert!(matches!(p, RunProgress::Training { step: 100, steps: 200, steps_per_s: Some(s) } if s > 0.0), "{algo}: {p:?}");
+    // The run's one evaluation (every 100 steps) is its score so far.
+    assert!(
+        matches!(&p, RunProgress::Training { step: 100, steps: 200, steps_per_s: Some(s), evaluations: Some(e) }
+            if *s > 0.0 && e.count == 1 && e.last_step == 100 && e.final_so_far == e.last_score),
+        "{algo}: {p:?}"
+    );
     let metrics_path = resumed.join("metrics.csv");
     let logged = std::fs::read_to_string(&metrics_path).unwrap();
     assert_eq!(logged.lines().count(), 2);
@@ -277,19 +282,26 @@ fn ilq_runs_writes_all_outputs_and_resumes_exactly() {
     for f in ["run.json", "config.toml", "pretrained/behavior_samples.key.json", "pretrained/behavior_samples.safetensors"] {
         std::fs::copy(straight.join(f), drawn.join(f)).unwrap();
     }
-    assert_eq!(progress(&drawn).unwrap(), RunProgress::Training { step: 0, steps: 200, steps_per_s: None });
+    assert_eq!(progress(&drawn).unwrap(), RunProgress::Training { step: 0, steps: 200, steps_per_s: None, evaluations: None });
     train::train(&request(Algo::Ilq, &restaged, 200)).unwrap();
     same_state(&straight, &restaged);
 }
 
 /// `ilq progress` gives the time left of the stage a run is in, at the speed its checkpoint
-/// recorded (the diffusion and dynamics stages used to give none).
+/// recorded (the diffusion and dynamics stages used to give none), and a training run its latest
+/// evaluation and its score so far.
 #[test]
 fn progress_gives_the_time_left_of_every_stage() {
     let diffusion = RunProgress::Diffusion { step: 120_000, steps: 300_000, steps_per_s: Some(50.0) };
     assert_eq!(diffusion.to_string(), "behavior diffusion model, step 120000 of 300000, about 1.0 h of pre-training left at 50.0 steps/s");
-    let training = RunProgress::Training { step: 30_000, steps: 100_000, steps_per_s: Some(9.0) };
+    let training = RunProgress::Training { step: 30_000, steps: 100_000, steps_per_s: Some(9.0), evaluations: None };
     assert_eq!(training.to_string(), "step 30000 of 100000, about 2.2 h of training left at 9.0 steps/s");
+    let evaluations = Some(Evaluations { count: 14, last_step: 70_000, last_score: 33.64, final_so_far: 27.46 });
+    let training = RunProgress::Training { step: 70_000, steps: 100_000, steps_per_s: Some(9.0), evaluations };
+    assert_eq!(
+        training.to_string(),
+        "step 70000 of 100000, about 0.9 h of training left at 9.0 steps/s; evaluation at step 70000: 33.6, mean of the last 10 so far 27.5"
+    );
     let dynamics = RunProgress::Dynamics { epochs: 16, max_epochs: 40, stale: 2, patience: 5, seconds_per_epoch: Some(300.0) };
     assert_eq!(
         dynamics.to_string(),

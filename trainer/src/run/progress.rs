@@ -35,10 +35,32 @@ pub enum RunProgress {
     Diffusion { step: usize, steps: usize, steps_per_s: Option<f64> },
     /// ILQ pre-training: drawing the diffusion model's M samples per dataset state.
     Samples,
-    /// Gradient steps done, and the training speed of the last logged interval.
-    Training { step: usize, steps: usize, steps_per_s: Option<f64> },
+    /// Gradient steps done, the training speed of the last logged interval, and the
+    /// evaluations so far.
+    Training { step: usize, steps: usize, steps_per_s: Option<f64>, evaluations: Option<Evaluations> },
     /// Where its time went, when the run recorded it.
     Finished { steps: usize, final_score: f64, stage_seconds: Option<StageSeconds> },
+}
+
+/// A training run's evaluations up to its checkpoint.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Evaluations {
+    pub count: usize,
+    pub last_step: usize,
+    pub last_score: f64,
+    /// What the final score would be now: the mean of the last 10.
+    pub final_so_far: f64,
+}
+
+impl Evaluations {
+    /// From `metrics.csv`'s `eval_score` column, the rows up to `step` (a killed run may have
+    /// logged past its checkpoint); none without an evaluation.
+    fn read(run: &RunDir, step: usize) -> Option<Evaluations> {
+        let evals: Vec<(f64, f64)> = run.metrics().ok()?.series("eval_score").into_iter().filter(|&(s, _)| s <= step as f64).collect();
+        let &(last_step, last_score) = evals.last()?;
+        let scores: Vec<f64> = evals.iter().map(|e| e.1).collect();
+        Some(Evaluations { count: evals.len(), last_step: last_step as usize, last_score, final_so_far: crate::run::train::final_score(&scores) })
+    }
 }
 
 impl std::fmt::Display for RunProgress {
@@ -59,9 +81,20 @@ impl std::fmt::Display for RunProgress {
                 time_left(f, "pre-training", steps - step, *steps_per_s)
             }
             RunProgress::Samples => write!(f, "drawing the behavior samples"),
-            RunProgress::Training { step, steps, steps_per_s } => {
+            RunProgress::Training { step, steps, steps_per_s, evaluations } => {
                 write!(f, "step {step} of {steps}")?;
-                time_left(f, "training", steps - step, *steps_per_s)
+                time_left(f, "training", steps - step, *steps_per_s)?;
+                match evaluations {
+                    Some(e) => write!(
+                        f,
+                        "; evaluation at step {}: {:.1}, mean of the last {} so far {:.1}",
+                        e.last_step,
+                        e.last_score,
+                        e.count.min(10),
+                        e.final_so_far
+                    ),
+                    None => Ok(()),
+                }
             }
             RunProgress::Finished { steps, final_score, stage_seconds } => {
                 write!(f, "finished {steps} steps, final score {final_score:.1}")?;
@@ -109,7 +142,8 @@ pub fn progress(dir: &Path) -> anyhow::Result<RunProgress> {
     if let Some(st) = run.state()? {
         // The last logged interval's speed: the `steps_per_s` column of metrics.csv's last row.
         let steps_per_s = run.metrics().ok().and_then(|m| m.last("steps_per_s"));
-        return Ok(RunProgress::Training { step: st.step, steps: cfg.run().steps, steps_per_s });
+        let evaluations = Evaluations::read(&run, st.step);
+        return Ok(RunProgress::Training { step: st.step, steps: cfg.run().steps, steps_per_s, evaluations });
     }
     let pre = dir.join("pretrained");
     if let AlgoConfig::Ilq(c) = &cfg {
@@ -128,7 +162,7 @@ pub fn progress(dir: &Path) -> anyhow::Result<RunProgress> {
         // Finished stages before the next one's first checkpoint. The samples' key is written
         // once they are drawn: from then on the run trains towards its first checkpoint.
         if pre.join("behavior_samples.key.json").is_file() && pre.join("behavior_samples.safetensors").is_file() {
-            return Ok(RunProgress::Training { step: 0, steps: cfg.run().steps, steps_per_s: None });
+            return Ok(RunProgress::Training { step: 0, steps: cfg.run().steps, steps_per_s: None, evaluations: None });
         }
         if pre.join("diffusion.safetensors").is_file() {
             return Ok(RunProgress::Samples);
