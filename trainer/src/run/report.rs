@@ -42,10 +42,19 @@ pub fn read_paper_scores(path: &Path) -> anyhow::Result<PaperScores> {
 }
 
 /// A finished run from its summary, or one in progress from its state, seed (the folder's
-/// `-seed<S>`) and planned steps (`config.toml`'s `run.steps`).
+/// `-seed<S>`) and planned steps (`config.toml`'s `run.steps`). A summary of fewer steps than
+/// planned is that of a run being extended (`ilq train --resume DIR --steps N`): in progress.
 fn read_run(dir: &Path) -> anyhow::Result<Run> {
     let run = RunDir::new(dir);
-    let (outcome, unfinished) = if let Some(s) = run.summary()? {
+    let config_path = dir.join("config.toml");
+    let planned = || -> anyhow::Result<usize> {
+        let config: toml::Value = toml::from_str(&std::fs::read_to_string(&config_path).with_context(|| format!("{}", config_path.display()))?)
+            .with_context(|| format!("{}", config_path.display()))?;
+        Ok(config.get("run").and_then(|r| r.get("steps")).and_then(|s| s.as_integer()).with_context(|| format!("{}: no run.steps", config_path.display()))?
+            as usize)
+    };
+    let summary = run.summary()?.filter(|s| planned().map_or(true, |p| s.steps >= p));
+    let (outcome, unfinished) = if let Some(s) = summary {
         (Outcome { algorithm: s.algorithm, steps: s.steps, seed: s.seed, final_score: s.final_score, wall_seconds: s.wall_seconds, commit: s.commit }, None)
     } else {
         let p = run.state()?.with_context(|| format!("{}: missing", run.file(run_dir::STATE).display()))?;
@@ -58,12 +67,6 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
                     .seed
             }
         };
-        let config_path = dir.join("config.toml");
-        let config: toml::Value = toml::from_str(&std::fs::read_to_string(&config_path).with_context(|| format!("{}", config_path.display()))?)
-            .with_context(|| format!("{}", config_path.display()))?;
-        let planned =
-            config.get("run").and_then(|r| r.get("steps")).and_then(|s| s.as_integer()).with_context(|| format!("{}: no run.steps", config_path.display()))?
-                as usize;
         let outcome = Outcome {
             algorithm: p.algorithm,
             steps: p.step,
@@ -72,7 +75,7 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
             wall_seconds: p.wall_seconds,
             commit: "(in progress)".into(),
         };
-        (outcome, Some(planned))
+        (outcome, Some(planned()?))
     };
     let metrics = run.metrics()?;
     for column in ["step", "eval_score"] {
@@ -409,6 +412,24 @@ mod tests {
         std::fs::write(dir.join("metrics.csv"), format!("step,actor_loss,eval_score\n500,0.1,{}\n1000,0.1,{score}\n", score / 2.0)).unwrap();
     }
 
+    /// A run's checkpoint at its last evaluation, `planned` steps in its config.
+    fn in_progress(dir: &Path, algorithm: Algo, evals: &[(usize, f64)], planned: usize) {
+        std::fs::create_dir_all(dir).unwrap();
+        let state = run_dir::RunState {
+            algorithm,
+            step: evals.last().unwrap().0,
+            rng: crate::rng::TrainRng::new(0).state(),
+            optimizer_steps: vec![],
+            wall_seconds: 5.0,
+            eval_scores: evals.iter().map(|e| e.1).collect(),
+            eval_seconds: 1.0,
+        };
+        crate::checkpoint::save_with_state(&dir.join("state.safetensors"), &[("w".to_string(), tch::Tensor::from_slice(&[0.0f32]))], &state).unwrap();
+        std::fs::write(dir.join("config.toml"), format!("[run]\nsteps = {planned}\n")).unwrap();
+        let rows: String = evals.iter().map(|(s, v)| format!("{s},1,{v}\n")).collect();
+        std::fs::write(dir.join("metrics.csv"), format!("step,critic_loss,eval_score\n{rows}")).unwrap();
+    }
+
     #[test]
     fn table_of_seeds_and_paper_scores() {
         let guard = tempfile::Builder::new().prefix("ilq-report-").tempdir().unwrap();
@@ -419,25 +440,18 @@ mod tests {
         fake_run(&root, "hopper-medium", "bc", 0, 50.0);
         // A TD3+BC run killed at step 500 of 1000.
         let dir = root.join("hopper-medium/td3bc-seed2");
-        std::fs::create_dir_all(&dir).unwrap();
-        let state = run_dir::RunState {
-            algorithm: Algo::Td3bc,
-            step: 500,
-            rng: crate::rng::TrainRng::new(0).state(),
-            optimizer_steps: vec![],
-            wall_seconds: 5.0,
-            eval_scores: vec![30.0, 40.0],
-            eval_seconds: 1.0,
-        };
-        crate::checkpoint::save_with_state(&dir.join("state.safetensors"), &[("w".to_string(), tch::Tensor::from_slice(&[0.0f32]))], &state).unwrap();
-        std::fs::write(dir.join("config.toml"), "alpha = 2.5\n[run]\nsteps = 1000\n").unwrap();
-        std::fs::write(dir.join("metrics.csv"), "step,critic_loss,eval_score\n250,1,30\n500,1,40\n").unwrap();
+        in_progress(&dir, Algo::Td3bc, &[(250, 30.0), (500, 40.0)], 1000);
+        // A finished IQL run being extended to 2000 steps (`--resume --steps`), at 1500: its
+        // summary of 1000 steps is no longer its result (it used to be reported as finished).
+        fake_run(&root, "walker2d-medium", "iql", 0, 60.0);
+        in_progress(&root.join("walker2d-medium/iql-seed0"), Algo::Iql, &[(500, 30.0), (1000, 60.0), (1500, 70.0)], 2000);
         let paper: PaperScores = toml::from_str("[hopper-medium]\nBC = 53.4\nILQ = 92.1\n").unwrap();
         let md = report(&root, &paper, &root.join("plots"), None).unwrap();
         // BC, TD3+BC, IQL, ILQ here, then the paper's.
         assert!(md.contains("| hopper-medium | 50.0 | 35.0 † | – | 70.0 ± 10.0 (2) | 53.4 | – | – | 92.1 |"), "{md}");
         assert!(md.contains("| hopper-medium | TD3+BC | 2 | 500 of 1000 † | 35.0 |"), "{md}");
         assert!(md.contains("| hopper-medium | ILQ | 1 | 1000 | 80.0 |"), "{md}");
+        assert!(md.contains("| walker2d-medium | IQL | 0 | 1500 of 2000 † | 53.3 |"), "{md}");
         assert!(std::fs::read_to_string(root.join("plots/hopper-medium.svg")).unwrap().contains("ILQ seed 1"));
         assert!(!md.contains("ablations"), "{md}");
 
