@@ -133,9 +133,7 @@ pub fn progress(dir: &Path) -> anyhow::Result<RunProgress> {
     let run = RunDir::new(dir);
     let origin = RunOrigin::read(dir)?;
     let cfg = origin.as_ref().map(|o| AlgoConfig::read(o.algorithm, &dir.join("config.toml"))).transpose()?;
-    // A summary of fewer steps than the config asks for is that of a run being extended
-    // (`--resume --steps`): it is training again.
-    if let Some(s) = run.summary()?.filter(|s| cfg.as_ref().is_none_or(|c| s.steps >= c.run().steps)) {
+    if let Some(s) = run.finished_summary(cfg.as_ref().map(|c| c.run().steps))? {
         return Ok(RunProgress::Finished { steps: s.steps, final_score: s.final_score, stage_seconds: s.stage_seconds });
     }
     let Some(cfg) = cfg else { return Ok(RunProgress::Starting) };

@@ -53,8 +53,7 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
         Ok(config.get("run").and_then(|r| r.get("steps")).and_then(|s| s.as_integer()).with_context(|| format!("{}: no run.steps", config_path.display()))?
             as usize)
     };
-    let summary = run.summary()?.filter(|s| planned().map_or(true, |p| s.steps >= p));
-    let (outcome, unfinished) = if let Some(s) = summary {
+    let (outcome, unfinished) = if let Some(s) = run.finished_summary(planned().ok())? {
         (Outcome { algorithm: s.algorithm, steps: s.steps, seed: s.seed, final_score: s.final_score, wall_seconds: s.wall_seconds, commit: s.commit }, None)
     } else {
         let p = run.state()?.with_context(|| format!("{}: missing", run.file(run_dir::STATE).display()))?;
