@@ -723,6 +723,12 @@ fn the_target_check_compares_the_episode_starts_with_other_rows() {
     assert!(t.y_img_p1 <= t.y_img_p5 && t.y_img_p5 <= t.y_img_p50, "{t:?}");
     let parts = [t.all.y_lmt, t.all.reward, t.all.q_last, t.lowest.y_lmt, t.lowest.reward, t.lowest.q_last];
     assert!(parts.iter().all(|v| v.is_finite()) && (0.0..=1.0).contains(&t.all.done) && t.all.penalty >= 0.0, "{t:?}");
+    // A mean of row-wise minima is at most the smaller mean; a sampled successor and the
+    // policy's action there make two draws differ (the mean successor: the action only).
+    for t in [&c.tail, &c.tail_other_successor] {
+        let m = &t.min;
+        assert!(m.below <= 1e-9 && m.below_two_draws <= 1e-9 && m.draw_std > 0.0 && m.gap_std > 0.0, "{m:?}");
+    }
     let e = ilq_trainer::checks::target_check::check(&dir().join("bc-straight-missing"), tch::Device::Cpu).unwrap_err();
     assert!(format!("{e:#}").contains("bc-straight-missing"), "{e:#}");
 }

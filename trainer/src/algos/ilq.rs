@@ -295,13 +295,22 @@ pub struct Targets {
     pub y_ood: Tensor,
     pub outside: Option<Tensor>,
     pub ood_rows: Option<Tensor>,
-    /// Per OOD row, where y_img comes from: the first imagined step's reward as the model gives
-    /// it, MOPO's penalty taken off it (lambda times the ensemble's uncertainty) and whether
-    /// its state fails the healthy test (1); and the target critics' min at the last imagined
-    /// state and the policy's action there, which y_img bootstraps from.
+    /// Per OOD row, where y_img comes from (as `ImaginedValue`).
     pub img_reward: Tensor,
     pub img_penalty: Tensor,
     pub img_done: Tensor,
+    pub q_last: Tensor,
+}
+
+/// Eq. 14's value at OOD rows and where it comes from: the first imagined step's reward as the
+/// model gives it, MOPO's penalty taken off it (lambda times the ensemble's uncertainty) and
+/// whether its state fails the healthy test (1); and the target critics' min at the last
+/// imagined state and the policy's action there, which y_img bootstraps from.
+pub struct ImaginedValue {
+    pub y_img: Tensor,
+    pub reward: Tensor,
+    pub penalty: Tensor,
+    pub done: Tensor,
     pub q_last: Tensor,
 }
 
@@ -374,6 +383,11 @@ impl Ilq {
     }
 
     /// Sets the learning rates for step `step` of `cfg.run.steps` (cosine decay when enabled).
+    /// The temperature of the targets' soft backup (0 without `entropy_backup`).
+    fn backup_alpha(&self) -> f64 {
+        if self.cfg.entropy_backup { self.alpha().double_value(&[0]) } else { 0.0 }
+    }
+
     fn schedule(&mut self, step: usize) {
         if self.cfg.cosine_schedule {
             let f = cosine_factor(step, self.cfg.run.steps);
@@ -399,7 +413,7 @@ impl Ilq {
         rng: &mut TrainRng,
     ) -> Targets {
         let n = b.obs.size()[0];
-        let alpha_v = if self.cfg.entropy_backup { self.alpha().double_value(&[0]) } else { 0.0 };
+        let alpha_v = self.backup_alpha();
         let (cfg, ac) = (&self.cfg, &self.ac);
         frozen(precision, || {
             // Eq. 12.
@@ -426,24 +440,9 @@ impl Ilq {
                 (TargetRows::Taken, Some(taken)) => Some(Subset { of: rows, rows: taken.nonzero().squeeze_dim(1) }),
                 _ => None,
             };
-            // Eq. 14: imagined steps through the dynamics model, rewards penalised as MOPO,
-            // then backed up from the last one: y_h = r_h + gamma (1 - d_h) (y_{h+1} - alpha log pi).
-            let (mut state, mut action) = (rows_of(computed.as_ref(), &s_ood), rows_of(computed.as_ref(), &a_oos));
-            let mut steps = Vec::with_capacity(cfg.imagination_steps);
-            let mut first = None;
-            for _ in 0..cfg.imagination_steps {
-                let img = dynamics.step_rows(&state, &action, cfg.imagined_successor == ImaginedSuccessor::Sampled, computed.as_ref(), rng);
-                let penalty = img.uncertainty * cfg.reward_penalty;
-                let r_hat = &img.reward - &penalty;
-                let done = imagined_terminal(healthy, &img.next_obs);
-                let (a_next, logp_next) = ac.actor.sample(&img.next_obs, &rows_of(computed.as_ref(), &ac.noise(rows, rng)));
-                first.get_or_insert_with(|| (img.reward, penalty, done.shallow_clone()));
-                steps.push((r_hat, done, logp_next));
-                (state, action) = (img.next_obs, a_next);
-            }
-            let (img_reward, img_penalty, img_done) = first.expect("validated: imagination_steps >= 1");
-            let q_last = q(&ac.target.net, &state, &action).amin(&[0i64][..], false);
-            let y_img = steps.iter().rev().fold(q_last.shallow_clone(), |y, (r_hat, done, logp)| bellman_target(r_hat, done, &y, logp, alpha_v, cfg.gamma));
+            let (state, action) = (rows_of(computed.as_ref(), &s_ood), rows_of(computed.as_ref(), &a_oos));
+            let ImaginedValue { y_img, reward: img_reward, penalty: img_penalty, done: img_done, q_last } =
+                self.imagined(&state, &action, rows, computed.as_ref(), dynamics, healthy, rng);
             // Eq. 15: per state, then per OOD action; or per computed row from its state.
             let (at, behavior) = match &computed {
                 None => (states.shallow_clone(), behavior),
@@ -458,6 +457,42 @@ impl Ilq {
             let y_ood = ood_target(&y_img, &y_lmt, cfg.delta, cfg.ood_target);
             Targets { y_in, s_ood, a_oos, computed, y_img, y_lmt, y_ood, outside, ood_rows, img_reward, img_penalty, img_done, q_last }
         })
+    }
+
+    /// Eq. 14 at the OOD rows `computed` of `rows` (`state`, `action`: those rows only):
+    /// imagined steps through the dynamics model, rewards penalised as MOPO, then backed up from
+    /// the last one: y_h = r_h + gamma (1 - d_h) (y_{h+1} - alpha log pi). The policy's noise is
+    /// drawn for all `rows`, so that a subset takes the draws the full batch would. Call it in
+    /// `frozen` (no gradients).
+    #[allow(clippy::too_many_arguments)]
+    pub fn imagined(
+        &self,
+        state: &Tensor,
+        action: &Tensor,
+        rows: i64,
+        computed: Option<&Subset>,
+        dynamics: &Dynamics,
+        healthy: Option<Healthy>,
+        rng: &mut TrainRng,
+    ) -> ImaginedValue {
+        let (cfg, ac, alpha_v) = (&self.cfg, &self.ac, self.backup_alpha());
+        let (mut state, mut action) = (state.shallow_clone(), action.shallow_clone());
+        let mut steps = Vec::with_capacity(cfg.imagination_steps);
+        let mut first = None;
+        for _ in 0..cfg.imagination_steps {
+            let img = dynamics.step_rows(&state, &action, cfg.imagined_successor == ImaginedSuccessor::Sampled, computed, rng);
+            let penalty = img.uncertainty * cfg.reward_penalty;
+            let r_hat = &img.reward - &penalty;
+            let done = imagined_terminal(healthy, &img.next_obs);
+            let (a_next, logp_next) = ac.actor.sample(&img.next_obs, &rows_of(computed, &ac.noise(rows, rng)));
+            first.get_or_insert_with(|| (img.reward, penalty, done.shallow_clone()));
+            steps.push((r_hat, done, logp_next));
+            (state, action) = (img.next_obs, a_next);
+        }
+        let (reward, penalty, done) = first.expect("validated: imagination_steps >= 1");
+        let q_last = q(&ac.target.net, &state, &action).amin(&[0i64][..], false);
+        let y_img = steps.iter().rev().fold(q_last.shallow_clone(), |y, (r_hat, done, logp)| bellman_target(r_hat, done, &y, logp, alpha_v, cfg.gamma));
+        ImaginedValue { y_img, reward, penalty, done, q_last }
     }
 
     /// One iteration of Algorithm 1 (lines 7-12) on the minibatch `b` of dataset rows `idx`.

@@ -13,7 +13,7 @@ use tch::{Device, Kind, Tensor};
 use crate::algos::actor_critic::q;
 use crate::algos::ilq::{Behavior, Ilq, ImaginedSuccessor, TargetRows, img_binds};
 use crate::algos::ilq_run::IlqRunDir;
-use crate::algos::nets::Precision;
+use crate::algos::nets::{Precision, frozen};
 use crate::data::dataset::Transitions;
 use crate::data::device_data::DeviceData;
 use crate::pretrain::diffusion::DiffusionBehavior;
@@ -72,6 +72,32 @@ pub struct ImaginedTail {
     pub y_img_p50: f64,
     pub lowest: ImaginedParts,
     pub all: ImaginedParts,
+    pub min: MinOfDraws,
+}
+
+/// How far Eq. 13's min lies below its sides, and how much of that y_img's draw makes (the
+/// dynamics' elite and Gaussian, the policy's action at the imagined state): y_img drawn twice
+/// at the same OOD actions, over the tail's rows.
+#[derive(Clone, Debug, Serialize)]
+pub struct MinOfDraws {
+    /// The std of one draw about its row's expectation: std over rows of (a - b) / sqrt(2).
+    pub draw_std: f64,
+    /// The std over rows of y_img - y_lmt.
+    pub gap_std: f64,
+    /// mean(min(y_img, y_lmt)) - min(mean(y_img), mean(y_lmt)): the min's offset below the
+    /// lower side, which Eq. 13 passes to the OOD values.
+    pub below: f64,
+    /// The same with y_img the mean of the two draws (half the draw's variance).
+    pub below_two_draws: f64,
+}
+
+impl MinOfDraws {
+    fn new(a: &Tensor, b: &Tensor, y_lmt: &Tensor) -> MinOfDraws {
+        let v = |x: Tensor| x.double_value(&[]);
+        let std = |x: &Tensor| v(x.std(true));
+        let below = |y: &Tensor| v(y.minimum(y_lmt).mean(Kind::Double)) - v(y.mean(Kind::Double)).min(v(y_lmt.mean(Kind::Double)));
+        MinOfDraws { draw_std: std(&(a - b)) / 2f64.sqrt(), gap_std: std(&(a - y_lmt)), below: below(a), below_two_draws: below(&((a + b) / 2.0)) }
+    }
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -162,16 +188,17 @@ fn imagined_tail(
     let device = data.obs.device();
     let cfg = &ilq.cfg;
     let spaced: Vec<i64> = (0..TAIL_ROWS.min(n)).map(|k| (k * n / TAIL_ROWS.min(n)) as i64).collect();
-    let parts: Vec<[Tensor; 6]> = spaced
+    let parts: Vec<[Tensor; 7]> = spaced
         .chunks(TAIL_BATCH)
         .map(|rows| {
             let b = data.batch(&Tensor::from_slice(rows).to_device(device));
             let (stored, all) = tch::no_grad(|| Behavior::drawn_once(diffusion, &b, cfg.ood_next_states, cfg.m_samples, rng));
             let tg = ilq.targets(&b, &all, &stored, dynamics, healthy, Precision::F32, TargetRows::All, rng);
-            [tg.y_img, tg.y_lmt, tg.img_reward, tg.img_penalty, tg.img_done, tg.q_last]
+            let again = frozen(Precision::F32, || ilq.imagined(&tg.s_ood, &tg.a_oos, tg.s_ood.size()[0], None, dynamics, healthy, rng));
+            [tg.y_img, tg.y_lmt, tg.img_reward, tg.img_penalty, tg.img_done, tg.q_last, again.y_img]
         })
         .collect();
-    let columns: Vec<Tensor> = (0..6).map(|j| Tensor::cat(&parts.iter().map(|p| p[j].to_kind(Kind::Double)).collect::<Vec<_>>(), 0)).collect();
+    let columns: Vec<Tensor> = (0..7).map(|j| Tensor::cat(&parts.iter().map(|p| p[j].to_kind(Kind::Double)).collect::<Vec<_>>(), 0)).collect();
     let y_img = &columns[0];
     let quantile = |q: f64| y_img.quantile_scalar(q, None, false, "lower").double_value(&[]);
     let p1 = quantile(0.01);
@@ -194,6 +221,7 @@ fn imagined_tail(
         y_img_p50: quantile(0.5),
         lowest: summarize(&y_img.le(p1)),
         all: summarize(&y_img.ones_like().to_kind(Kind::Bool)),
+        min: MinOfDraws::new(y_img, &columns[6], &columns[1]),
     }
 }
 
@@ -218,5 +246,16 @@ mod tests {
         };
         assert_eq!(t.successor_rows(), [1, 2, -1, 4, -1, -1]);
         assert_eq!(episode_starts(&t), [0, 3, 5]);
+    }
+
+    #[test]
+    fn the_min_of_two_draws_by_hand() {
+        let t = |v: &[f64]| Tensor::from_slice(v);
+        let m = MinOfDraws::new(&t(&[0.0, 4.0]), &t(&[2.0, 2.0]), &t(&[1.0, 1.0]));
+        // a - b = [-2, 2]: std 2 sqrt 2, one draw's 2; a - y_lmt = [-1, 3]: std 2 sqrt 2.
+        assert!((m.draw_std - 2.0).abs() < 1e-12 && (m.gap_std - 8f64.sqrt()).abs() < 1e-12, "{m:?}");
+        // min(a, y_lmt) = [0, 1], mean 0.5, against the lower mean 1 (y_lmt's); the two draws'
+        // mean [1, 3] is never below y_lmt: no offset.
+        assert!((m.below + 0.5).abs() < 1e-12 && m.below_two_draws.abs() < 1e-12, "{m:?}");
     }
 }

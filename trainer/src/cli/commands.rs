@@ -520,6 +520,14 @@ pub fn target_check_cmd(run: &std::path::Path, json: bool) -> anyhow::Result<()>
                 p.q_last
             );
         }
+        let m = &t.min;
+        ilq_sim::say!(
+            "  Eq. 13's min below its lower side: {:.2} ({:.2} with y_img the mean of two draws); std of one draw of y_img {:.2}, of y_img - y_lmt {:.2}",
+            m.below,
+            m.below_two_draws,
+            m.draw_std,
+            m.gap_std
+        );
     }
     if json {
         ilq_sim::say!("{}", serde_json::to_string(&c)?);
