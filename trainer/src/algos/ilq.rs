@@ -382,12 +382,12 @@ impl Ilq {
         if self.cfg.entropy { self.ac.alpha() } else { Tensor::zeros([1], (Kind::Float, self.ac.device)) }
     }
 
-    /// Sets the learning rates for step `step` of `cfg.run.steps` (cosine decay when enabled).
     /// The temperature of the targets' soft backup (0 without `entropy_backup`).
     fn backup_alpha(&self) -> f64 {
         if self.cfg.entropy_backup { self.alpha().double_value(&[0]) } else { 0.0 }
     }
 
+    /// Sets the learning rates for step `step` of `cfg.run.steps` (cosine decay when enabled).
     fn schedule(&mut self, step: usize) {
         if self.cfg.cosine_schedule {
             let f = cosine_factor(step, self.cfg.run.steps);
