@@ -288,18 +288,14 @@ pub struct Targets {
     pub y_in: Tensor,
     pub s_ood: Tensor,
     pub a_oos: Tensor,
-    /// The OOD rows (indices) that `y_img` to `q_last` hold, with `TargetRows::Taken`.
+    /// The OOD rows (indices) that `img`, `y_lmt` and `y_ood` hold, with `TargetRows::Taken`.
     pub computed: Option<Subset>,
-    pub y_img: Tensor,
+    /// Eq. 14's value and its parts.
+    pub img: ImaginedValue,
     pub y_lmt: Tensor,
     pub y_ood: Tensor,
     pub outside: Option<Tensor>,
     pub ood_rows: Option<Tensor>,
-    /// Per OOD row, where y_img comes from (as `ImaginedValue`).
-    pub img_reward: Tensor,
-    pub img_penalty: Tensor,
-    pub img_done: Tensor,
-    pub q_last: Tensor,
 }
 
 /// Eq. 14's value at OOD rows and where it comes from: the first imagined step's reward as the
@@ -383,7 +379,7 @@ impl Ilq {
     }
 
     /// The temperature of the targets' soft backup (0 without `entropy_backup`).
-    fn backup_alpha(&self) -> f64 {
+    pub fn backup_alpha(&self) -> f64 {
         if self.cfg.entropy_backup { self.alpha().double_value(&[0]) } else { 0.0 }
     }
 
@@ -441,8 +437,7 @@ impl Ilq {
                 _ => None,
             };
             let (state, action) = (rows_of(computed.as_ref(), &s_ood), rows_of(computed.as_ref(), &a_oos));
-            let ImaginedValue { y_img, reward: img_reward, penalty: img_penalty, done: img_done, q_last } =
-                self.imagined(&state, &action, rows, computed.as_ref(), dynamics, healthy, rng);
+            let img = self.imagined(&state, &action, rows, computed.as_ref(), dynamics, healthy, alpha_v, rng);
             // Eq. 15: per state, then per OOD action; or per computed row from its state.
             let (at, behavior) = match &computed {
                 None => (states.shallow_clone(), behavior),
@@ -454,16 +449,16 @@ impl Ilq {
             let obs_m = at.unsqueeze(1).expand([at.size()[0], m as i64, -1], false);
             let y_lmt = limitation_value(&q(&ac.target.net, &obs_m, &behavior));
             let y_lmt = if computed.is_some() { y_lmt } else { per_action(&y_lmt) };
-            let y_ood = ood_target(&y_img, &y_lmt, cfg.delta, cfg.ood_target);
-            Targets { y_in, s_ood, a_oos, computed, y_img, y_lmt, y_ood, outside, ood_rows, img_reward, img_penalty, img_done, q_last }
+            let y_ood = ood_target(&img.y_img, &y_lmt, cfg.delta, cfg.ood_target);
+            Targets { y_in, s_ood, a_oos, computed, img, y_lmt, y_ood, outside, ood_rows }
         })
     }
 
     /// Eq. 14 at the OOD rows `computed` of `rows` (`state`, `action`: those rows only):
     /// imagined steps through the dynamics model, rewards penalised as MOPO, then backed up from
     /// the last one: y_h = r_h + gamma (1 - d_h) (y_{h+1} - alpha log pi). The policy's noise is
-    /// drawn for all `rows`, so that a subset takes the draws the full batch would. Call it in
-    /// `frozen` (no gradients).
+    /// drawn for all `rows`, so that a subset takes the draws the full batch would; `alpha_v`
+    /// is the soft backup's temperature (`backup_alpha`). Call it in `frozen` (no gradients).
     #[allow(clippy::too_many_arguments)]
     pub fn imagined(
         &self,
@@ -473,9 +468,10 @@ impl Ilq {
         computed: Option<&Subset>,
         dynamics: &Dynamics,
         healthy: Option<Healthy>,
+        alpha_v: f64,
         rng: &mut TrainRng,
     ) -> ImaginedValue {
-        let (cfg, ac, alpha_v) = (&self.cfg, &self.ac, self.backup_alpha());
+        let (cfg, ac) = (&self.cfg, &self.ac);
         let (mut state, mut action) = (state.shallow_clone(), action.shallow_clone());
         let mut steps = Vec::with_capacity(cfg.imagination_steps);
         let mut first = None;
@@ -509,7 +505,7 @@ impl Ilq {
     ) -> Stats {
         self.schedule(step);
         let alpha = self.alpha();
-        let Targets { y_in, s_ood, a_oos, computed, y_img, y_lmt, y_ood, outside, .. } =
+        let Targets { y_in, s_ood, a_oos, computed, img: ImaginedValue { y_img, .. }, y_lmt, y_ood, outside, .. } =
             self.targets(b, idx, behavior, dynamics, healthy, self.precision, TargetRows::Taken, rng);
         let (cfg, ac) = (&self.cfg, &mut self.ac);
         // Eq. 11, over the OOD rows that take their target.
@@ -870,10 +866,10 @@ mod tests {
             assert_eq!(n, mask.sum(Kind::Float).double_value(&[]) as i64);
             assert!(0 < n && n < total, "rows on both sides of the radius: {n} of {total}");
             for (name, a, b) in [
-                ("y_img", &all.y_img, &taken.y_img),
+                ("y_img", &all.img.y_img, &taken.img.y_img),
                 ("y_lmt", &all.y_lmt, &taken.y_lmt),
                 ("y_ood", &all.y_ood, &taken.y_ood),
-                ("penalty", &all.img_penalty, &taken.img_penalty),
+                ("penalty", &all.img.penalty, &taken.img.penalty),
             ] {
                 assert_eq!(b.size(), [n], "{name}");
                 let diff = (rows.select(a) - b).abs().max().double_value(&[]);
@@ -913,7 +909,8 @@ mod tests {
         // Torso height -10: every imagined successor fails hopper's healthy test (z > 0.7).
         let obs = rng.normal(&[16, 11], Device::Cpu).index_fill(1, &Tensor::from_slice(&[0i64]), -10.0);
         let inputs = TargetInputs::new(obs.shallow_clone(), Some(obs), 3, &mut rng);
-        let y_img = |imagination_steps: usize, healthy: Option<Healthy>| inputs.targets(IlqConfig { imagination_steps, ..Default::default() }, healthy).y_img;
+        let y_img =
+            |imagination_steps: usize, healthy: Option<Healthy>| inputs.targets(IlqConfig { imagination_steps, ..Default::default() }, healthy).img.y_img;
         let hopper = EnvKind::Hopper.healthy();
         assert_eq!((y_img(3, hopper) - y_img(1, hopper)).abs().max().double_value(&[]), 0.0);
         assert!((y_img(3, None) - y_img(1, None)).abs().max().double_value(&[]) > 1e-3);
@@ -940,11 +937,12 @@ mod tests {
             [(1.5, None, 0.0, sampled), (0.0, None, 0.0, sampled), (1.5, hopper, 1.0, sampled), (1.5, None, 0.0, mean)]
         {
             let t = inputs.targets(IlqConfig { reward_penalty, entropy_backup: false, imagined_successor, ..Default::default() }, healthy);
-            let kept = t.img_done.ones_like() - &t.img_done;
-            let parts: Tensor = &t.img_reward - &t.img_penalty + kept * &t.q_last * 0.99;
-            assert!((&t.y_img - parts).abs().max().double_value(&[]) < 1e-4);
-            assert_eq!(t.img_penalty.abs().max().double_value(&[]) == 0.0, reward_penalty == 0.0);
-            assert_eq!(t.img_done.mean(Kind::Float).double_value(&[]), fell);
+            let img = &t.img;
+            let kept = img.done.ones_like() - &img.done;
+            let parts: Tensor = &img.reward - &img.penalty + kept * &img.q_last * 0.99;
+            assert!((&img.y_img - parts).abs().max().double_value(&[]) < 1e-4);
+            assert_eq!(img.penalty.abs().max().double_value(&[]) == 0.0, reward_penalty == 0.0);
+            assert_eq!(img.done.mean(Kind::Float).double_value(&[]), fell);
         }
     }
 

@@ -75,7 +75,7 @@ pub fn check(run_dir: &Path, batches: usize, device: Device) -> anyhow::Result<P
             ilq.targets(&b, &all, &stored, &dynamics, healthy, p, TargetRows::All, &mut r)
         };
         let (f, h) = (at(Precision::F32), at(Precision::Bf16));
-        for (i, t) in [f.y_in, f.y_img, f.y_lmt, f.y_ood, h.y_in, h.y_img, h.y_lmt, h.y_ood].into_iter().enumerate() {
+        for (i, t) in [f.y_in, f.img.y_img, f.y_lmt, f.y_ood, h.y_in, h.img.y_img, h.y_lmt, h.y_ood].into_iter().enumerate() {
             parts[i].push(t);
         }
     }

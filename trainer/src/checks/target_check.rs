@@ -151,12 +151,12 @@ pub fn check(run_dir: &Path, device: Device) -> anyhow::Result<TargetCheck> {
             q_data: mean(&q_min(&b.obs, &b.act)),
             q_policy: mean(&q_min(&tg.s_ood, &tg.a_oos)),
             y_in: mean(&tg.y_in),
-            y_img: mean(&tg.y_img),
+            y_img: mean(&tg.img.y_img),
             y_lmt: mean(&tg.y_lmt),
             y_ood: mean(&tg.y_ood),
-            img_binds: mean(&img_binds(&tg.y_img, &tg.y_lmt)),
-            img_penalty: mean(&tg.img_penalty),
-            img_reward: mean(&tg.img_reward),
+            img_binds: mean(&img_binds(&tg.img.y_img, &tg.y_lmt)),
+            img_penalty: mean(&tg.img.penalty),
+            img_reward: mean(&tg.img.reward),
             data_penalty: mean(&(dynamics.step(&b.obs, &b.act, false, &mut rng).uncertainty * cfg.reward_penalty)),
             logp_next: mean(&tch::no_grad(|| ilq.ac.actor.sample(&b.next_obs, &ilq.ac.noise(rows.len() as i64, &mut rng)).1)),
         }
@@ -194,8 +194,9 @@ fn imagined_tail(
             let b = data.batch(&Tensor::from_slice(rows).to_device(device));
             let (stored, all) = tch::no_grad(|| Behavior::drawn_once(diffusion, &b, cfg.ood_next_states, cfg.m_samples, rng));
             let tg = ilq.targets(&b, &all, &stored, dynamics, healthy, Precision::F32, TargetRows::All, rng);
-            let again = frozen(Precision::F32, || ilq.imagined(&tg.s_ood, &tg.a_oos, tg.s_ood.size()[0], None, dynamics, healthy, rng));
-            [tg.y_img, tg.y_lmt, tg.img_reward, tg.img_penalty, tg.img_done, tg.q_last, again.y_img]
+            let again = frozen(Precision::F32, || ilq.imagined(&tg.s_ood, &tg.a_oos, tg.s_ood.size()[0], None, dynamics, healthy, ilq.backup_alpha(), rng));
+            let img = tg.img;
+            [img.y_img, tg.y_lmt, img.reward, img.penalty, img.done, img.q_last, again.y_img]
         })
         .collect();
     let columns: Vec<Tensor> = (0..7).map(|j| Tensor::cat(&parts.iter().map(|p| p[j].to_kind(Kind::Double)).collect::<Vec<_>>(), 0)).collect();

@@ -47,13 +47,14 @@ pub fn read_paper_scores(path: &Path) -> anyhow::Result<PaperScores> {
 fn read_run(dir: &Path) -> anyhow::Result<Run> {
     let run = RunDir::new(dir);
     let config_path = dir.join("config.toml");
-    let planned = || -> anyhow::Result<usize> {
+    // Read once: a finished run needs it only when it has it, one in progress always.
+    let planned = (|| -> anyhow::Result<usize> {
         let config: toml::Value = toml::from_str(&std::fs::read_to_string(&config_path).with_context(|| format!("{}", config_path.display()))?)
             .with_context(|| format!("{}", config_path.display()))?;
         Ok(config.get("run").and_then(|r| r.get("steps")).and_then(|s| s.as_integer()).with_context(|| format!("{}: no run.steps", config_path.display()))?
             as usize)
-    };
-    let (outcome, unfinished) = if let Some(s) = run.finished_summary(planned().ok())? {
+    })();
+    let (outcome, unfinished) = if let Some(s) = run.finished_summary(planned.as_ref().ok().copied())? {
         (Outcome { algorithm: s.algorithm, steps: s.steps, seed: s.seed, final_score: s.final_score, wall_seconds: s.wall_seconds, commit: s.commit }, None)
     } else {
         let p = run.state()?.with_context(|| format!("{}: missing", run.file(run_dir::STATE).display()))?;
@@ -74,7 +75,7 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
             wall_seconds: p.wall_seconds,
             commit: "(in progress)".into(),
         };
-        (outcome, Some(planned()?))
+        (outcome, Some(planned?))
     };
     let metrics = run.metrics()?;
     for column in ["step", "eval_score"] {

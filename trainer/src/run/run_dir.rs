@@ -143,13 +143,13 @@ impl RunDir {
         }
     }
 
-    /// Writes `summary.json` atomically.
     /// The summary of a finished run of `planned` steps (when known): a summary of fewer steps
     /// is that of a run being extended (`ilq train --resume DIR --steps N`), training again.
     pub fn finished_summary(&self, planned: Option<usize>) -> anyhow::Result<Option<RunSummary>> {
         Ok(self.summary()?.filter(|s| planned.is_none_or(|p| s.steps >= p)))
     }
 
+    /// Writes `summary.json` atomically.
     pub fn write_summary(&self, summary: &RunSummary) -> anyhow::Result<()> {
         Ok(crate::atomic::write_json(&self.file(SUMMARY), summary)?)
     }
