@@ -65,6 +65,23 @@ fn killed_then_finished(args: &[String], delays: impl IntoIterator<Item = std::t
     run_to_end(args);
 }
 
+/// Starts `ilq ARGS`, sends `signal` as soon as `ready` holds (polled every 5 ms) and returns
+/// the process's output once it is gone. The moment is set by what the run has written, not by a
+/// clock, so a loaded machine cannot move it into another stage (CI's run at `abce157` was killed
+/// by a timed kill that landed past the stage it was meant for).
+fn signalled_when(args: &[String], signal: i32, what: &str, ready: impl Fn() -> bool) -> Output {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    while !ready() {
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("ilq ended ({status}) before {what}");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    // SAFETY: a signal to the child this test spawned and has not yet waited for.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, signal) }, 0);
+    child.wait_with_output().unwrap()
+}
+
 fn assert_refused(args: &[&str], expected: &str) {
     let out = ilq(args);
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -407,10 +424,11 @@ fn a_collect_killed_at_any_point_then_rerun_writes_the_same_file() {
     assert_eq!(ilq_trainer::pretrain::stage_cache::sha256_file(&killed).unwrap(), want);
 }
 
-/// `ilq train --algo ilq` SIGKILLed at moments spread over its run (the dynamics epochs, the
-/// diffusion steps, the behavior samples, the first updates) and started again each time ends
-/// with the pre-trained stages and the learner state of an uninterrupted run, bit for bit: a
-/// stage is reused only once whole, and a kill while one is written leaves none half-written.
+/// `ilq train --algo ilq` SIGKILLed once in each stage (a dynamics epoch after its first
+/// checkpoint, the diffusion steps, the behavior samples, the first updates) and started again
+/// each time ends with the pre-trained stages and the learner state of an uninterrupted run, bit
+/// for bit: a stage is reused only once whole, and a kill while one is written leaves none
+/// half-written.
 #[test]
 fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
     let guard = fresh_dir("kill-pretrain");
@@ -442,22 +460,35 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
         .map(String::from)
     };
     let straight = dir.join("straight");
-    let whole = run_to_end(&args(&straight));
+    run_to_end(&args(&straight));
     let killed = dir.join("killed");
+    let written = |run: &std::path::Path, f: &str| run.join("pretrained").join(f).exists();
     // The stage a kill lands in, from the files the run had finished by then.
-    let stage = |run: &std::path::Path| {
-        let done = |f: &str| run.join("pretrained").join(f).exists();
-        match (done("dynamics.safetensors"), done("diffusion.safetensors"), done("behavior_samples.safetensors")) {
-            (false, ..) => "dynamics",
-            (true, false, _) => "diffusion",
-            (true, true, false) => "sampling",
-            (true, true, true) => "ilq",
-        }
+    let stage = |run: &std::path::Path| match (
+        written(run, "dynamics.safetensors"),
+        written(run, "diffusion.safetensors"),
+        written(run, "behavior_samples.safetensors"),
+    ) {
+        (false, ..) => "dynamics",
+        (true, false, _) => "diffusion",
+        (true, true, false) => "sampling",
+        (true, true, true) => "ilq",
     };
+    // Each kill comes when the stage before has just written its file (the first, after the
+    // first epoch's checkpoint), so it lands in the stage it names whatever the machine's speed.
     let mut stages = Vec::new();
-    killed_then_finished(&args(&killed), [0.1, 0.3, 0.5, 0.7].map(|f| whole.mul_f64(f)), |_| stages.push(stage(&killed)));
+    for (aim, after) in [
+        ("dynamics", "dynamics-partial.safetensors"),
+        ("diffusion", "dynamics.safetensors"),
+        ("sampling", "diffusion.safetensors"),
+        ("ilq", "behavior_samples.safetensors"),
+    ] {
+        signalled_when(&args(&killed), libc::SIGKILL, &format!("{after} for a kill in {aim}"), || written(&killed, after));
+        stages.push(stage(&killed));
+    }
+    run_to_end(&args(&killed));
     eprintln!("kills landed in {stages:?}");
-    assert!(stages.contains(&"dynamics") && stages.contains(&"diffusion"), "kills landed in {stages:?}: the pre-training stages must be hit");
+    assert_eq!(stages[..2], ["dynamics", "diffusion"], "kills landed in {stages:?}: the pre-training stages must be hit");
     let hash = |run: &std::path::Path, f: &str| {
         ilq_trainer::pretrain::stage_cache::sha256_file(&run.join(f)).unwrap_or_else(|e| panic!("{}: {e}", run.join(f).display()))
     };
@@ -470,14 +501,10 @@ fn ilq_killed_during_pretraining_then_rerun_ends_as_an_uninterrupted_run() {
     }
     assert!(!killed.join("pretrained/dynamics-partial.safetensors").exists() && !killed.join("pretrained/diffusion-partial.safetensors").exists());
 
-    // SIGTERM in a pre-training stage: a checkpoint of where the stage was, exit 143, and the
-    // rerun ends as the uninterrupted run.
+    // SIGTERM in a pre-training stage (after the first dynamics epoch): a checkpoint of where
+    // the stage was, exit 143, and the rerun ends as the uninterrupted run.
     let termed = dir.join("termed");
-    let child = Command::new(env!("CARGO_BIN_EXE_ilq")).args(args(&termed)).stderr(std::process::Stdio::piped()).spawn().unwrap();
-    std::thread::sleep(whole.mul_f64(0.3));
-    // SAFETY: a signal to the child this test spawned.
-    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGTERM) }, 0);
-    let out = child.wait_with_output().unwrap();
+    let out = signalled_when(&args(&termed), libc::SIGTERM, "the first dynamics epoch", || written(&termed, "dynamics-partial.safetensors"));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(143), "{stderr}");
     assert!(stderr.contains("stopped by SIGTERM in the"), "a pre-training stage: {stderr}");
