@@ -45,6 +45,19 @@ pub enum ImaginedSuccessor {
     Mean,
 }
 
+/// What Eq. 12's in-sample target bootstraps from at the next state s'.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InSampleBootstrap {
+    /// The target critics' min at the policy's action, min_j Q_j^-(s', a'), a' ~ pi(.|s') (Eq. 12).
+    Policy,
+    /// The larger of that and Eq. 15's limitation value at s' (the best of its M behavior
+    /// actions), so that the OOD term's pessimism at the policy's action does not pass into the
+    /// data's values through the bootstrap. A deviation to test (results/ilq-diagnosis.md,
+    /// Session 33).
+    BehaviorFloor,
+}
+
 /// Where the M behavior actions of the limitation value (Eq. 15) come from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -131,6 +144,10 @@ pub struct IlqConfig {
     pub imagined_successor: ImaginedSuccessor,
     /// Where the behavior actions of Eq. 15 come from (stored).
     pub behavior_samples: BehaviorSamples,
+    /// What the in-sample target bootstraps from at s' (`policy`: Eq. 12). With
+    /// `behavior-floor` and stored behavior samples, an s' that no dataset row holds (a
+    /// timeout's) bootstraps as Eq. 12.
+    pub in_sample_bootstrap: InSampleBootstrap,
     /// `None` (the paper's practice, u = pi in Eq. 11): every policy action takes the OOD
     /// target. Some(r): a policy action within r (the largest difference over the action's
     /// dimensions) of one of its state's M behavior samples counts as in the behavior's support
@@ -178,6 +195,7 @@ impl Default for IlqConfig {
             imagination_steps: 1,
             imagined_successor: ImaginedSuccessor::Sampled,
             behavior_samples: BehaviorSamples::Stored,
+            in_sample_bootstrap: InSampleBootstrap::Policy,
             ood_support_radius: None,
             ood_hinge: false,
             frozen_precision: FrozenPrecision::Auto,
@@ -296,6 +314,9 @@ pub struct Targets {
     pub y_ood: Tensor,
     pub outside: Option<Tensor>,
     pub ood_rows: Option<Tensor>,
+    /// With `InSampleBootstrap::BehaviorFloor`: 1 where the floor lifts the in-sample target's
+    /// bootstrap (Eq. 15 at s' above the policy's value there), else 0, `[B]`.
+    pub floor_lifts: Option<Tensor>,
 }
 
 /// Eq. 14's value at OOD rows and where it comes from: the first imagined step's reward as the
@@ -332,12 +353,23 @@ impl Behavior {
                 if !next {
                     return (at_s, None);
                 }
-                let succ = successor.index_select(0, idx);
-                let at_next = samples.index_select(0, &succ.clamp_min(0));
-                let known = Tensor::cat(&[succ.ones_like(), succ.ge(0).to_kind(Kind::Int64)], 0).to_kind(Kind::Float);
-                (Tensor::cat(&[at_s, at_next], 0), Some(known))
+                let (at_next, known) = successor_samples(samples, successor, idx);
+                (Tensor::cat(&[at_s, at_next], 0), Some(Tensor::cat(&[known.ones_like(), known], 0)))
             }
             Behavior::Fresh(d) => (d.sample_per_state(states, m, rng), None),
+        }
+    }
+
+    /// The M behavior actions `[B, M, act]` at `next_obs`, the next states of the dataset rows
+    /// `idx`; stored samples come with `[B]`, 1 where a row holds that next state and 0 where
+    /// none does (the samples there are another row's, to be left out).
+    pub fn at_next_states(&self, next_obs: &Tensor, idx: &Tensor, m: usize, rng: &mut TrainRng) -> (Tensor, Option<Tensor>) {
+        match self {
+            Behavior::Stored { samples, successor } => {
+                let (at_next, known) = successor_samples(samples, successor, idx);
+                (at_next, Some(known))
+            }
+            Behavior::Fresh(d) => (d.sample_per_state(next_obs, m, rng), None),
         }
     }
 
@@ -352,6 +384,13 @@ impl Behavior {
         let successor = if next { Tensor::cat(&[Tensor::arange_start(n, 2 * n, (Kind::Int64, device)), none], 0) } else { none };
         (Behavior::Stored { samples, successor }, Tensor::arange(n, (Kind::Int64, device)))
     }
+}
+
+/// Stored samples at the next states of rows `idx`, from the rows that hold them, and `[B]` with
+/// 1 where one does.
+fn successor_samples(samples: &Tensor, successor: &Tensor, idx: &Tensor) -> (Tensor, Tensor) {
+    let succ = successor.index_select(0, idx);
+    (samples.index_select(0, &succ.clamp_min(0)), succ.ge(0).to_kind(Kind::Float))
 }
 
 /// The states that OOD actions are drawn at: the batch's, then with `next` its next states.
@@ -415,6 +454,20 @@ impl Ilq {
             // Eq. 12.
             let (a2, logp2) = ac.actor.sample(&b.next_obs, &ac.noise(n, rng));
             let q2 = q(&ac.target.net, &b.next_obs, &a2).amin(&[0i64][..], false);
+            let m = cfg.m_samples;
+            let (q2, floor_lifts) = match cfg.in_sample_bootstrap {
+                InSampleBootstrap::Policy => (q2, None),
+                InSampleBootstrap::BehaviorFloor => {
+                    let (samples, known) = behavior.at_next_states(&b.next_obs, idx, m, rng);
+                    let obs_m = b.next_obs.unsqueeze(1).expand([n, m as i64, -1], false);
+                    let lmt = limitation_value(&q(&ac.target.net, &obs_m, &samples));
+                    let floor = match known {
+                        Some(k) => lmt.where_self(&k.to_kind(Kind::Bool), &q2),
+                        None => lmt,
+                    };
+                    (q2.maximum(&floor), Some(floor.gt_tensor(&q2).to_kind(Kind::Float)))
+                }
+            };
             let y_in = bellman_target(&b.rew, &b.done, &q2, &logp2, alpha_v, cfg.gamma);
             // OOD actions from the current policy: ood_actions per state, at s (and s').
             let states = ood_states(b, cfg.ood_next_states);
@@ -424,7 +477,6 @@ impl Ilq {
             let (a_oos, _) = ac.actor.sample(&s_ood, &ac.noise(rows, rng));
             // The M behavior samples of each state (Eq. 15), shared by its OOD actions; which rows
             // they leave in the OOD term.
-            let m = cfg.m_samples;
             let (behavior, known) = behavior.actions(&states, idx, cfg.ood_next_states, m, rng);
             let per_action = |t: &Tensor| if k > 1 { t.repeat_interleave_self_int(k, 0, None) } else { t.shallow_clone() };
             let outside = cfg.ood_support_radius.map(|radius| outside_support(&a_oos, &per_action(&behavior), radius));
@@ -450,7 +502,7 @@ impl Ilq {
             let y_lmt = limitation_value(&q(&ac.target.net, &obs_m, &behavior));
             let y_lmt = if computed.is_some() { y_lmt } else { per_action(&y_lmt) };
             let y_ood = ood_target(&img.y_img, &y_lmt, cfg.delta, cfg.ood_target);
-            Targets { y_in, s_ood, a_oos, computed, img, y_lmt, y_ood, outside, ood_rows }
+            Targets { y_in, s_ood, a_oos, computed, img, y_lmt, y_ood, outside, ood_rows, floor_lifts }
         })
     }
 
@@ -505,7 +557,7 @@ impl Ilq {
     ) -> Stats {
         self.schedule(step);
         let alpha = self.alpha();
-        let Targets { y_in, s_ood, a_oos, computed, img: ImaginedValue { y_img, .. }, y_lmt, y_ood, outside, .. } =
+        let Targets { y_in, s_ood, a_oos, computed, img: ImaginedValue { y_img, .. }, y_lmt, y_ood, outside, floor_lifts, .. } =
             self.targets(b, idx, behavior, dynamics, healthy, self.precision, TargetRows::Taken, rng);
         let (cfg, ac) = (&self.cfg, &mut self.ac);
         // Eq. 11, over the OOD rows that take their target.
@@ -542,6 +594,9 @@ impl Ilq {
         // stay the same across its resumes).
         if let Some(outside) = outside {
             stats.push(("ood_outside", outside.mean(Kind::Float)));
+        }
+        if let Some(lifts) = floor_lifts {
+            stats.push(("floor_lifts", lifts.mean(Kind::Float)));
         }
         // With the hinge, the share of OOD errors it keeps (values above their target), over
         // every critic and OOD row that takes the target.
@@ -839,6 +894,56 @@ mod tests {
             let ilq = Ilq::new(IlqConfig { hidden: vec![16], m_samples: 4, ..cfg }, o, a, Device::Cpu);
             ilq.targets(&self.b, &self.idx, &self.behavior, &self.dynamics, healthy, Precision::F32, which, &mut TrainRng::new(7))
         }
+    }
+
+    /// With `behavior-floor` the in-sample target bootstraps from Eq. 15 at s' where that is
+    /// above the policy's value there, and is Eq. 12's everywhere else: rows whose s' no row
+    /// holds, rows it does not lift, terminal rows.
+    #[test]
+    fn the_behavior_floor_lifts_the_in_sample_bootstrap_to_eq15_at_s_prime() {
+        tch::manual_seed(0);
+        tch::set_num_threads(1);
+        let mut rng = TrainRng::new(5);
+        let mut inputs = TargetInputs::new(rng.normal(&[32, 3], Device::Cpu), None, 2, &mut rng);
+        // Row i's next state is row i + 1's state, but for every fourth row (a timeout's s').
+        let successor: Vec<i64> = (0..32).map(|i| if i % 4 == 3 { -1 } else { i + 1 }).collect();
+        let samples = rng.uniform(&[33, 4, 2], -1.0, 1.0, Device::Cpu);
+        inputs.b.next_obs = Tensor::cat(&[inputs.b.obs.narrow(0, 1, 31), rng.normal(&[1, 3], Device::Cpu)], 0);
+        inputs.b.done = Tensor::from_slice(&(0..32).map(|i| f32::from(i == 5)).collect::<Vec<_>>());
+        inputs.behavior = Behavior::Stored { samples: samples.shallow_clone(), successor: Tensor::from_slice(&successor) };
+        // Without the entropy term, so that y_in = r + gamma (1 - d) V(s') by hand.
+        let cfg = IlqConfig { entropy: false, ..Default::default() };
+        let policy = inputs.targets(cfg.clone(), None);
+        let floor = inputs.targets(IlqConfig { in_sample_bootstrap: InSampleBootstrap::BehaviorFloor, ..cfg.clone() }, None);
+        assert!(policy.floor_lifts.is_none());
+        let lifts = Vec::<f32>::try_from(floor.floor_lifts.unwrap()).unwrap();
+        // Eq. 15 at s' by hand, from the same critics (the helper seeds them alike).
+        tch::manual_seed(0);
+        let ilq = Ilq::new(IlqConfig { hidden: vec![16], m_samples: 4, ..cfg }, 3, 2, Device::Cpu);
+        let at_next = samples.index_select(0, &Tensor::from_slice(&successor).clamp_min(0));
+        let lmt = tch::no_grad(|| limitation_value(&q(&ilq.ac.target.net, &inputs.b.next_obs.unsqueeze(1).expand([32, 4, -1], false), &at_next)));
+        let [y_pol, y_flo, rew, lmt] = [&policy.y_in, &floor.y_in, &inputs.b.rew, &lmt].map(|t| Vec::<f32>::try_from(t.shallow_clone()).unwrap());
+        let v_policy = |i: usize| (y_pol[i] - rew[i]) / 0.99;
+        for i in 0..32 {
+            let lifted = lifts[i] == 1.0;
+            if successor[i] < 0 {
+                assert!(!lifted, "row {i}: its s' has no samples");
+            } else if i != 5 {
+                assert_eq!(lifted, lmt[i] > v_policy(i), "row {i}: lifted exactly where Eq. 15 at s' is above the policy's value");
+            }
+            let want = if i == 5 {
+                rew[i]
+            } else if lifted {
+                rew[i] + 0.99 * lmt[i]
+            } else {
+                y_pol[i]
+            };
+            assert!((y_flo[i] - want).abs() < 1e-4, "row {i}: {} against {want}", y_flo[i]);
+        }
+        let n_lifted = lifts.iter().filter(|&&l| l == 1.0).count();
+        assert!(n_lifted > 0 && n_lifted < 24, "lifted rows and rows left: {n_lifted} of 24 with samples");
+        assert_eq!(from_toml("in_sample_bootstrap = \"behavior-floor\"").unwrap().in_sample_bootstrap, InSampleBootstrap::BehaviorFloor);
+        assert!(from_toml("in_sample_bootstrap = \"floor\"").is_err());
     }
 
     /// The update computes the imagined and limitation values of the OOD rows that take their
