@@ -88,6 +88,7 @@ fn request(algo: Algo, out: &Path, steps: usize) -> TrainRequest {
         progress: false,
         stop_after: None,
         pretrained_cache: None,
+        pretrained_from: None,
     }
 }
 
@@ -352,6 +353,31 @@ fn a_second_ilq_run_reuses_the_shared_pretrained_stages() {
     let later = dir().join("shared-pretrained-later");
     train::train(&TrainRequest { pretrained_cache: Some(later.clone()), ..request(Algo::Ilq, &first, 200) }).unwrap();
     assert_eq!(stages_in(&later), ["behavior_samples", "diffusion", "dynamics"]);
+}
+
+/// A fresh clone's cache is empty, so a diagnosis row names the committed run whose stages it
+/// shares: they are linked from its pretrained/, not copied or trained again, and that folder is
+/// left as it was.
+#[test]
+fn an_ilq_run_takes_the_pretrained_stages_of_another_run_folder() {
+    use std::os::unix::fs::MetadataExt;
+    let _serial = LIBTORCH.lock().unwrap_or_else(|e| e.into_inner());
+    tch::set_num_threads(1);
+    let (committed, row) = (dir().join("ilq-from-committed"), dir().join("ilq-from-row"));
+    train::train(&request(Algo::Ilq, &committed, 100)).unwrap();
+    let listing = |d: &Path| {
+        let mut names: Vec<_> = std::fs::read_dir(d).unwrap().map(|e| e.unwrap().file_name()).collect();
+        names.sort();
+        names
+    };
+    let before = listing(&committed.join("pretrained"));
+    let req = TrainRequest { pretrained_from: Some(committed.join("pretrained")), ..request(Algo::Ilq, &row, 100) };
+    assert!(train::train(&req).unwrap().is_finite());
+    for f in ["dynamics.safetensors", "dynamics.json", "diffusion.safetensors", "behavior_samples.safetensors"] {
+        let inode = |run: &Path| std::fs::metadata(run.join("pretrained").join(f)).unwrap().ino();
+        assert_eq!(inode(&committed), inode(&row), "{f}: linked from the other run");
+    }
+    assert_eq!(listing(&committed.join("pretrained")), before);
 }
 
 #[test]

@@ -46,7 +46,7 @@ fn sigterm_stops_the_dynamics_epoch_and_the_behavior_samples_before_they_end() {
     };
     let req = StageRun { env: EnvKind::Hopper, seed: 0, device: Device::Cpu, progress: false };
     let guard = tempfile::Builder::new().prefix("ilq-sigterm-").tempdir().unwrap();
-    let stages = |name: &str| Stages { run: guard.path().join(name), shared: None };
+    let stages = |name: &str| Stages { run: guard.path().join(name), shared: None, from: None };
 
     // The samples' run trains its models before any signal; then only the draw is left.
     let sampled = stages("samples");

@@ -426,6 +426,11 @@ pub struct TrainArgs {
     /// Only the run folder's own pretrained/ is reused.
     #[arg(long, conflicts_with = "pretrained_cache")]
     pub no_pretrained_cache: bool,
+    /// Another ILQ run folder whose pretrained/ stages this run takes (hard-linked) where their
+    /// keys match, e.g. a committed run of the same data and seed; stages it lacks, or keyed
+    /// otherwise, are trained.
+    #[arg(long, value_name = "RUN_DIR")]
+    pub pretrained_from: Option<PathBuf>,
 }
 
 pub fn weight_format(s: &str) -> Result<WeightFormat, String> {

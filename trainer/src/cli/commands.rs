@@ -111,7 +111,7 @@ pub fn collect_locomotion(
 pub fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
     // Training polls for SIGTERM and stops at a checkpoint; other commands keep the default.
     ilq_sim::signals::stop_on_sigterm();
-    let TrainArgs { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet, pretrained_cache, no_pretrained_cache } = args;
+    let TrainArgs { dataset, env, algo, config, resume, steps, stop_after, seed, out, quiet, pretrained_cache, no_pretrained_cache, pretrained_from } = args;
     let (dataset, env, cfg, seed, out) = match resume {
         Some(dir) => {
             let (origin, cfg) = crate::run::train::resume_request(&dir, steps)?;
@@ -136,6 +136,14 @@ pub fn train_cmd(args: TrainArgs) -> anyhow::Result<()> {
         progress: !quiet,
         stop_after,
         pretrained_cache: if no_pretrained_cache { None } else { pretrained_cache.or_else(stage_cache::default_shared_root) },
+        pretrained_from: match pretrained_from {
+            Some(run) => {
+                let dir = run.join("pretrained");
+                anyhow::ensure!(dir.is_dir(), "--pretrained-from {}: no pretrained/ folder in it (expected an ILQ run folder)", run.display());
+                Some(dir)
+            }
+            None => None,
+        },
     };
     let score = crate::run::train::train(&req).with_context(|| format!("training in {}", req.out.display()))?;
     ilq_sim::say!("{}: final D4RL score (mean of the last 10 evaluations) {score:.1}", req.out.display());

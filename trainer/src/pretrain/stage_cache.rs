@@ -1,8 +1,9 @@
 //! ILQ's frozen pre-training stages (dynamics ensemble, diffusion behavior model, its behavior
 //! samples) are reused instead of retrained when their key (dataset SHA-256, seed, the stage's
-//! config) matches: from the run's own `pretrained/` folder (a resumed run), or from a cache
+//! config) matches: from the run's own `pretrained/` folder (a resumed run), from a cache
 //! shared by the run folders of this checkout (a second run on the same data: an ablation,
-//! another eta or delta). A stage is its files plus `<stage>.key.json`, which is written last: a stage
+//! another eta or delta), or from another run's `pretrained/` named by `--pretrained-from` (a
+//! committed run, whose stages a fresh clone's cache does not hold). A stage is its files plus `<stage>.key.json`, which is written last: a stage
 //! without its key is incomplete and never reused.
 
 use std::path::{Path, PathBuf};
@@ -44,34 +45,32 @@ pub fn default_shared_root() -> Option<PathBuf> {
         .or_else(|| option_env!("ILQ_DEFAULT_PRETRAINED_CACHE").map(PathBuf::from))
 }
 
-/// The stages of one run: its `pretrained/` folder, and the shared cache if there is one.
+/// The stages of one run: its `pretrained/` folder, the shared cache if there is one, and
+/// another run's `pretrained/` to take stages from (read only).
 pub struct Stages {
     pub run: PathBuf,
     pub shared: Option<PathBuf>,
+    pub from: Option<PathBuf>,
 }
 
 impl Stages {
     /// Whether `stage` with `key` is in the run folder, after linking it in from the shared cache
-    /// when only the cache has it (and into the cache when only the run folder has it: a run
-    /// trained before the cache existed shares its stages when it resumes).
+    /// or the `from` folder when only they have it. The shared cache then gets it too when it
+    /// lacks it (a run trained before the cache existed shares its stages when it resumes).
     pub fn find(&self, stage: &Stage, key: &StageKey) -> bool {
-        if holds(&self.run, stage, key) {
-            if self.shared_dir(stage, key).is_some_and(|d| !holds(&d, stage, key)) {
-                self.share(stage, key);
+        if !holds(&self.run, stage, key) {
+            let mut sources = self.shared_dir(stage, key).into_iter().chain(self.from.clone());
+            let Some(source) = sources.find(|d| holds(d, stage, key)) else { return false };
+            if let Err(e) = transfer(&source, &self.run, stage) {
+                eprintln!("warning: cannot reuse the {} stage of {}: {e}", stage.name, source.display());
+                return false;
             }
-            return true;
+            eprintln!("reusing the {} stage of {}", stage.name, source.display());
         }
-        let Some(shared) = self.shared_dir(stage, key).filter(|d| holds(d, stage, key)) else { return false };
-        match transfer(&shared, &self.run, stage) {
-            Ok(()) => {
-                eprintln!("reusing the {} stage of {}", stage.name, shared.display());
-                true
-            }
-            Err(e) => {
-                eprintln!("warning: cannot reuse the {} stage of {}: {e}", stage.name, shared.display());
-                false
-            }
+        if self.shared_dir(stage, key).is_some_and(|d| !holds(&d, stage, key)) {
+            self.share(stage, key);
         }
+        true
     }
 
     /// After `stage` was trained into the run folder: puts it into the shared cache too. A cache

@@ -43,6 +43,8 @@ pub struct TrainRequest {
     /// The cache of ILQ pre-training stages shared between run folders (`stage_cache`); `None`:
     /// only the run's own `pretrained/`.
     pub pretrained_cache: Option<PathBuf>,
+    /// Another run's `pretrained/` whose stages are taken where their keys match.
+    pub pretrained_from: Option<PathBuf>,
 }
 
 /// The request that continues the run in `run_dir` as it was started (`--resume`), with its
@@ -82,7 +84,7 @@ fn learner(
             (Box::new(Iql::new(c.clone(), o, a, dev)), None)
         }
         AlgoConfig::Ilq(c) => {
-            let stages = Stages { run: req.out.join("pretrained"), shared: req.pretrained_cache.clone() };
+            let stages = Stages { run: req.out.join("pretrained"), shared: req.pretrained_cache.clone(), from: req.pretrained_from.clone() };
             let run = StageRun { env: req.env, seed: req.seed, device: req.device, progress: req.progress };
             let (dynamics, behavior, seconds) = ilq_stages::pretrain(&stages, dataset_sha256, c, run, data, transitions)?;
             seeded();
