@@ -23,6 +23,7 @@ fn main() -> ExitCode {
         Command::Collect(args) => collect_cmd(args),
         Command::Dataset { command } => dataset_cmd(command),
         Command::Progress { runs, json } => progress_cmd(&runs, json),
+        Command::Metrics { runs, from, to } => metrics_cmd(&runs, from, to),
         Command::ValueCheck { run, trace, json } => value_check_cmd(&run, &trace, json),
         Command::Coverage { tasks, runs, data, models, out } => coverage_cmd(tasks, &runs, &data, &models, &out),
         Command::MazePlot { env, dataset, policy, episodes, out } => maze_plot_cmd(env, dataset.as_deref(), &policy, episodes, &out),

@@ -126,6 +126,20 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Each metrics.csv column's mean over a window of steps, per run, as one JSON object per run
+    /// (what a side-by-side comparison quotes: eval_score over 55000-100000 is the final score
+    /// of a 100k run; a batch mean such as q_in over 40000-50000).
+    Metrics {
+        /// Run folders.
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        /// First step of the window (inclusive).
+        #[arg(long)]
+        from: usize,
+        /// Last step of the window (inclusive).
+        #[arg(long)]
+        to: usize,
+    },
     /// Where each run's policy takes the closed loop against its task's data: for every
     /// RUNS/<task>/<algo>-seed0 (and MODELS/<env>-medium on a medium task), 10 episodes traced,
     /// the share of steps outside the data's range, and the critics' Q against the returns;

@@ -613,6 +613,17 @@ pub fn progress_cmd(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
+pub fn metrics_cmd(runs: &[PathBuf], from: usize, to: usize) -> anyhow::Result<()> {
+    anyhow::ensure!(from <= to, "--from {from} lies after --to {to}");
+    for run in runs {
+        let metrics = crate::run::run_dir::RunDir::new(run).metrics()?;
+        let (rows, means) = metrics.window(from as f64, to as f64);
+        let means: serde_json::Map<String, serde_json::Value> = means.into_iter().map(|(c, v)| (c, serde_json::json!(v))).collect();
+        ilq_sim::say!("{}", serde_json::json!({ "run": run, "from": from, "to": to, "rows": rows, "means": means }));
+    }
+    Ok(())
+}
+
 pub fn info(json: bool, malloc_tuned: bool) -> anyhow::Result<()> {
     let device = system::default_device();
     let threads = system::set_threads(None);

@@ -192,6 +192,26 @@ impl Metrics {
         let c = self.column(name).ok()?;
         self.rows.last()?.get(c).copied().filter(|v| v.is_finite())
     }
+
+    /// The number of rows with `from <= step <= to`, and each column's mean over those where it
+    /// is finite (`None` where it is nowhere), in the header's order after `step`: the numbers a
+    /// side-by-side comparison of runs quotes (a final score over the evaluations at 55k-100k, a
+    /// batch mean at 40k-50k).
+    pub fn window(&self, from: f64, to: f64) -> (usize, Vec<(String, Option<f64>)>) {
+        let Ok(x) = self.column("step") else { return (0, vec![]) };
+        let rows: Vec<&Vec<f64>> = self.rows.iter().filter(|r| r.get(x).is_some_and(|s| (from..=to).contains(s))).collect();
+        let means = self
+            .header
+            .iter()
+            .enumerate()
+            .filter(|(c, _)| *c != x)
+            .map(|(c, name)| {
+                let v: Vec<f64> = rows.iter().filter_map(|r| r.get(c).copied()).filter(|v| v.is_finite()).collect();
+                (name.clone(), (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64))
+            })
+            .collect();
+        (rows.len(), means)
+    }
 }
 
 /// The data lines of `metrics.csv` text whose step is at most `step` (what a resume keeps of the
@@ -312,6 +332,10 @@ mod tests {
         assert_eq!(m.last("eval_score"), Some(7.0));
         assert!(m.column("absent").unwrap_err().to_string().contains("no `absent` column"));
         assert_eq!(metrics_lines_up_to("step,q\n100,1\n200,2\n300,3\n", 200), "100,1\n200,2\n");
+        let w = Metrics::parse("step,q,eval_score\n100,1,\n200,3,5\n300,8,9\n").unwrap().window(100.0, 200.0);
+        assert_eq!(w, (2, vec![("q".to_string(), Some(2.0)), ("eval_score".to_string(), Some(5.0))]));
+        let (rows, means) = Metrics::parse("step,q,eval_score\n100,1,\n").unwrap().window(100.0, 100.0);
+        assert_eq!((rows, &means[1]), (1, &("eval_score".to_string(), None)));
         assert!(Metrics::parse("").is_err());
     }
 
