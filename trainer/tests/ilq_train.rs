@@ -356,8 +356,8 @@ fn a_second_ilq_run_reuses_the_shared_pretrained_stages() {
 }
 
 /// A fresh clone's cache is empty, so a diagnosis row names the committed run whose stages it
-/// shares: they are linked from its pretrained/, not copied or trained again, and that folder is
-/// left as it was.
+/// shares: they are linked from its pretrained/, not copied or trained again, and no file is
+/// added to or removed from that folder.
 #[test]
 fn an_ilq_run_takes_the_pretrained_stages_of_another_run_folder() {
     use std::os::unix::fs::MetadataExt;

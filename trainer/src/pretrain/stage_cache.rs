@@ -3,8 +3,9 @@
 //! config) matches: from the run's own `pretrained/` folder (a resumed run), from a cache
 //! shared by the run folders of this checkout (a second run on the same data: an ablation,
 //! another eta or delta), or from another run's `pretrained/` named by `--pretrained-from` (a
-//! committed run, whose stages a fresh clone's cache does not hold). A stage is its files plus `<stage>.key.json`, which is written last: a stage
-//! without its key is incomplete and never reused.
+//! committed run, whose stages a fresh clone's cache does not hold). A stage is its files plus
+//! `<stage>.key.json`, which is written last: a stage without its key is incomplete and never
+//! reused.
 
 use std::path::{Path, PathBuf};
 
